@@ -1,0 +1,115 @@
+"""Build the pure pieces (task path, operators, filters, link settings) from a validated Scenario."""
+
+from __future__ import annotations
+
+from common.link import LinkConfig
+from common.operators import (
+    Operator,
+    OperatorSpec,
+    ReplayOperator,
+    SubjectiveError,
+    SyntheticOperator,
+)
+from common.scenario import OperatorConfig, Scenario
+from common.task import TaskPath
+
+
+def task_path(s: Scenario) -> TaskPath:
+    t = s.task
+    return TaskPath(shape=t.shape, center_m=tuple(t.center_m), radius_m=t.radius_m, period_s=t.period_s)
+
+
+def _errors(cfg: OperatorConfig) -> tuple[SubjectiveError, ...]:
+    return tuple(
+        SubjectiveError(start_s=e.start_s, duration_s=e.duration_s, amplitude_m=e.amplitude_m, axis=e.axis)
+        for e in cfg.errors
+    )
+
+
+def make_operator(
+    cfg: OperatorConfig, task: TaskPath, seed: int, attentive_to: tuple[SubjectiveError, ...] = ()
+) -> Operator:
+    """A synthetic operator, or a replayed recording when `replay_csv` is set."""
+    if cfg.replay_csv:
+        return ReplayOperator.from_csv(cfg.replay_csv)
+    spec = OperatorSpec(
+        seed=seed, tremor_m=cfg.tremor_m, lag_s=cfg.lag_s, drift_m=cfg.drift_m, errors=_errors(cfg)
+    )
+    return SyntheticOperator(task, spec, attentive_to=attentive_to)
+
+
+def master_operators(s: Scenario) -> list[Operator]:
+    task = task_path(s)
+    return [make_operator(m, task, s.master_seed(k)) for k, m in enumerate(s.masters)]
+
+
+def copilot_operator(s: Scenario) -> Operator:
+    """The co-pilot; an attentive one knows the masters' error windows (paper §III-A)."""
+    watch: tuple[SubjectiveError, ...] = ()
+    if s.copilot.attentive:
+        watch = tuple(e for m in s.masters for e in _errors(m))
+    return make_operator(s.copilot, task_path(s), s.copilot_seed(), attentive_to=watch)
+
+
+def forward_link(s: Scenario) -> LinkConfig:
+    """Master → slave link (only the link layer and the metrics may read the delay)."""
+    return _link(s, s.link.forward_delay_s, salt=1)
+
+
+def backward_link(s: Scenario) -> LinkConfig:
+    """Slave → master link."""
+    return _link(s, s.link.backward_delay_s, salt=2)
+
+
+def lan_link(s: Scenario) -> LinkConfig:
+    """Co-pilot → slave: LAN, no injected delay."""
+    return LinkConfig(delay_s=0.0, seed=s.link_seed() + 3)
+
+
+def _link(s: Scenario, delay_s: float, salt: int) -> LinkConfig:
+    return LinkConfig(
+        delay_s=delay_s,
+        jitter_s=s.link.jitter_s,
+        loss=s.link.loss,
+        retransmit_timeout_s=s.link.retransmit_timeout_s,
+        mode=s.link.mode,
+        seed=s.link_seed() + salt,
+    )
+
+
+# ---------------------------------------------------------------- station wiring (keys, inboxes)
+
+ROLES = ("master", "copilot", "slave")
+
+
+def station_inputs(role: str, s: Scenario, run_id: str, signals) -> list[tuple[str, object]]:
+    """(key expression, Inbox) pairs a station subscribes to, each with its link emulation."""
+    from common import keys
+    from common.inbox import Inbox
+    from common.messages import CopilotCommand, MasterCommand, SlaveState
+
+    if role == "master":
+        return [(keys.slave_states(run_id), Inbox("slave_state", SlaveState, backward_link(s), signals, {"slave"}))]
+    if role == "slave":
+        inputs = [
+            (keys.master_commands(run_id), Inbox("master", MasterCommand, forward_link(s), signals, {"master"}))
+        ]
+        if s.copilot.enabled:
+            inputs.append(
+                (keys.copilot_commands(run_id), Inbox("copilot", CopilotCommand, lan_link(s), signals, {"copilot"}))
+            )
+        return inputs
+    if role == "copilot":
+        return []
+    raise ValueError(f"unknown role {role!r}; expected one of {ROLES}")
+
+
+def station_outputs(role: str, run_id: str) -> dict[str, str]:
+    """Publish channel → key expression for a station."""
+    from common import keys
+
+    return {
+        "master": {"command": keys.master_command(run_id)},
+        "copilot": {"command": keys.copilot_command(run_id)},
+        "slave": {"state": keys.slave_state(run_id)},
+    }[role]

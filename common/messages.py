@@ -1,0 +1,190 @@
+"""Wire messages: typed, versioned, MessagePack-encoded (schema in docs/messages.md).
+
+Every message is a MessagePack map with a `type` tag, the schema version `v`, and the header of DESIGN.md §2:
+`station` id, boot `epoch`, `seq` and `send_ns` (the sender's `time.time_ns()` when it published). Any
+MessagePack library in any language can read them. `decode` validates everything a receiver relies on
+(types, missing or extra fields, version, shapes, finite and plausible values) and raises `Rejected` with a
+short machine-readable reason, which stations count per reason (`metrics.json` → `rejected`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import ClassVar
+
+import msgspec
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 16 * 1024
+MAX_ABS_POSITION_M = 10.0
+"""Anything farther than this from the robot base is not a command, it is a fault."""
+
+
+class Rejected(Exception):
+    """A received payload that must not be executed; `reason` is one of REJECT_REASONS."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+
+
+REJECT_REASONS = (
+    "oversized",
+    "malformed",  # not MessagePack, wrong types, missing or unknown fields, unknown message type
+    "bad_version",
+    "bad_shape",
+    "non_finite",
+    "out_of_range",
+    "unknown_station",
+    "duplicate_or_replay",  # seq not above the last accepted one of the same boot epoch
+    "old_epoch",  # a message from a previous boot of a station that has since restarted
+    "wrong_type",  # a valid message on a key that carries another type
+)
+
+
+class _Msg(msgspec.Struct, tag_field="type", forbid_unknown_fields=True, kw_only=True):
+    v: int = SCHEMA_VERSION
+    station: str
+    epoch: int
+    seq: int
+    send_ns: int
+
+    SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {}
+    POSITION_FIELDS: ClassVar[tuple[str, ...]] = ()
+
+
+class MasterCommand(_Msg, tag="master_command", kw_only=True):
+    """Master station → slave, over the delayed forward link: the fused KF state of X_mc.
+
+    `state_m[axis] = [x m, ẋ m/s, ẍ m/s²]` for axes x, y, z.
+    """
+
+    state_m: list[list[float]]
+    n_operators: int  # operators that contributed to this fusion step
+
+    SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {"state_m": (3, 3)}
+
+
+class CopilotCommand(_Msg, tag="copilot_command", kw_only=True):
+    """Co-pilot station → slave, over the LAN: the co-pilot KF state X_cpf, Ẋ_cpf (Remark 1)."""
+
+    state_m: list[list[float]]
+
+    SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {"state_m": (3, 3)}
+
+
+class SlaveState(_Msg, tag="slave_state", kw_only=True):
+    """Slave station → master, over the delayed backward link: measured robot state and force."""
+
+    ee_pos_m: list[float]
+    ee_vel_m_s: list[float]
+    force_n: list[float]  # force the environment exerts on the tool, world frame, flange F/T sensor
+    joint_pos_rad: list[float]
+
+    SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {
+        "ee_pos_m": (3,),
+        "ee_vel_m_s": (3,),
+        "force_n": (3,),
+        "joint_pos_rad": (7,),
+    }
+    POSITION_FIELDS: ClassVar[tuple[str, ...]] = ("ee_pos_m",)
+
+
+class StartAnnouncement(_Msg, tag="start", kw_only=True):
+    """The shared task-clock origin `t0_ns` of a run (DESIGN.md §1)."""
+
+    run_id: str
+    t0_ns: int
+
+
+Message = MasterCommand | CopilotCommand | SlaveState | StartAnnouncement
+
+_encoder = msgspec.msgpack.Encoder()
+_decoder = msgspec.msgpack.Decoder(Message)
+
+
+def encode(msg: Message) -> bytes:
+    return _encoder.encode(msg)
+
+
+def _shape(value: object) -> tuple[int, ...]:
+    if isinstance(value, list):
+        inner = {_shape(v) for v in value}
+        if len(inner) > 1:
+            return (len(value), -1)
+        return (len(value), *(inner.pop() if inner else ()))
+    return ()
+
+
+def _flat(value: object) -> list[float]:
+    if isinstance(value, list):
+        return [x for v in value for x in _flat(v)]
+    return [value]  # type: ignore[list-item]
+
+
+def validate(msg: Message) -> Message:
+    """Check version, shapes and values of a decoded message; raise Rejected."""
+    if msg.v != SCHEMA_VERSION:
+        raise Rejected("bad_version", f"schema v{msg.v}, this build reads v{SCHEMA_VERSION}")
+    for name, shape in msg.SHAPES.items():
+        value = getattr(msg, name)
+        if _shape(value) != shape:
+            raise Rejected("bad_shape", f"{name} has shape {_shape(value)}, expected {shape}")
+        if not all(math.isfinite(x) for x in _flat(value)):
+            raise Rejected("non_finite", f"{name} holds NaN or Inf")
+    positions = [getattr(msg, f) for f in msg.POSITION_FIELDS]
+    if isinstance(msg, MasterCommand | CopilotCommand):
+        positions.append([axis[0] for axis in msg.state_m])
+        if any(abs(x) > 1e3 for x in _flat(msg.state_m)):
+            raise Rejected("out_of_range", "state magnitude above 1e3")
+    for p in positions:
+        if any(abs(x) > MAX_ABS_POSITION_M for x in p):
+            raise Rejected("out_of_range", f"position beyond {MAX_ABS_POSITION_M} m")
+    if msg.seq < 0 or msg.send_ns <= 0:
+        raise Rejected("out_of_range", "negative seq or non-positive send_ns")
+    return msg
+
+
+def decode(payload: bytes, expected: type[_Msg] | None = None) -> Message:
+    """Decode and validate one payload; raise Rejected with the reason."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise Rejected("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    try:
+        msg = _decoder.decode(payload)
+    except msgspec.DecodeError as exc:  # ValidationError is a DecodeError
+        raise Rejected("malformed", str(exc).splitlines()[0]) from None
+    if expected is not None and not isinstance(msg, expected):
+        raise Rejected("wrong_type", f"got {type(msg).__name__}, expected {expected.__name__}")
+    return validate(msg)
+
+
+class StreamGuard:
+    """Per-stream ordering checks for one receiver: known senders, boot epochs, sequence numbers.
+
+    A restarted sender has a newer boot `epoch`, so its fresh sequence numbers are accepted; anything from
+    an older epoch, or a `seq` not above the last accepted one of the current epoch, is rejected.
+    """
+
+    def __init__(self, allowed_stations: set[str] | None = None) -> None:
+        self.allowed_stations = allowed_stations
+        self._last: dict[str, tuple[int, int]] = {}  # station -> (epoch, seq)
+
+    def check(self, msg: Message) -> Message:
+        if self.allowed_stations is not None and msg.station not in self.allowed_stations:
+            raise Rejected("unknown_station", f"station {msg.station!r} is not a sender on this stream")
+        last = self._last.get(msg.station)
+        if last is not None:
+            epoch, seq = last
+            if msg.epoch < epoch:
+                raise Rejected("old_epoch", f"{msg.station} epoch {msg.epoch} < {epoch}")
+            if msg.epoch == epoch and msg.seq <= seq:
+                raise Rejected("duplicate_or_replay", f"{msg.station} seq {msg.seq} <= {seq}")
+        self._last[msg.station] = (msg.epoch, msg.seq)
+        return msg
+
+
+def state_array(msg: MasterCommand | CopilotCommand):  # -> np.ndarray (3, 3)
+    import numpy as np
+
+    return np.asarray(msg.state_m, dtype=np.float64)

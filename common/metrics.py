@@ -1,0 +1,240 @@
+"""metrics.json from the stations' recorded signals (DESIGN.md §7). Pure computation.
+
+Every signal is sampled at the slave's control ticks on the shared clock by zero-order hold, from
+`warmup_s` after the slave first received a master command. Baselines come from the same run's signals,
+so every run shows where its strategy stands.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.control import extrapolate
+from common.scenario import Scenario, scenario_from_dict
+from common.signals import StationSignals
+from common.task import TaskPath
+
+ORACLE_WINDOW_S = 0.5
+
+
+def zoh(t_ns: np.ndarray, values: np.ndarray, at_ns: np.ndarray) -> np.ndarray:
+    """Zero-order hold: the last sample at or before each instant (NaN before the first)."""
+    idx = np.searchsorted(t_ns, at_ns, side="right") - 1
+    out = values[np.clip(idx, 0, None)].astype(np.float64)
+    out[idx < 0] = np.nan
+    return out
+
+
+def rmse_x(a: np.ndarray, b: np.ndarray) -> float:
+    """RMSE of the x axis (the paper's figures), metres."""
+    return float(np.sqrt(np.nanmean((a[:, 0] - b[:, 0]) ** 2)))
+
+
+def rmse_3d(a: np.ndarray, b: np.ndarray) -> float:
+    """RMS of the Euclidean error over all three axes, metres."""
+    return float(np.sqrt(np.nanmean(np.sum((a - b) ** 2, axis=1))))
+
+
+def positions(state_flat: np.ndarray) -> np.ndarray:
+    """Positions (N, 3) from flattened (N, 9) states [x, ẋ, ẍ] per axis; plain (N, 3) passes through."""
+    if state_flat.shape[1] == 9:
+        return state_flat.reshape(-1, 3, 3)[:, :, 0]
+    return state_flat
+
+
+def oracle_weights(m: np.ndarray, c: np.ndarray, r: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Best constant co-pilot weight for w·c + (1−w)·m ≈ r in least squares, clipped to [lo, hi]."""
+    d = c - m
+    den = np.sum(d * d)
+    w = np.sum(d * (r - m)) / den if den > 0 else lo
+    return np.clip(w, lo, hi)
+
+
+def oracle_blend(
+    t_ns: np.ndarray, m: np.ndarray, c: np.ndarray, r: np.ndarray, lo: float, hi: float, window_s: float | None
+) -> np.ndarray:
+    """The blend with oracle weights held over `window_s` windows (None: per step), 1-D signals."""
+    if window_s is None:
+        d = c - m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = np.where(np.abs(d) > 1e-12, (r - m) / d, lo)
+        w = np.clip(w, lo, hi)
+        return w * c + (1 - w) * m
+    out = np.empty_like(m)
+    bins = ((t_ns - t_ns[0]) // int(window_s * 1e9)).astype(np.int64)
+    for b in np.unique(bins):
+        sel = bins == b
+        w = oracle_weights(m[sel], c[sel], r[sel], lo, hi)
+        out[sel] = w * c[sel] + (1 - w) * m[sel]
+    return out
+
+
+def _pct(x: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(x, q)) if len(x) else None
+
+
+def force_errors(rendered: np.ndarray, measured: np.ndarray) -> dict:
+    """RMSE of the normal (z) force and its NRMSE over the measured range."""
+    err = rendered[:, 2] - measured[:, 2]
+    rmse = float(np.sqrt(np.nanmean(err**2)))
+    span = float(np.nanmax(measured[:, 2]) - np.nanmin(measured[:, 2]))
+    return {"rmse_n": rmse, "nrmse": rmse / span if span > 0 else None}
+
+
+def loop_stats(st: StationSignals) -> dict | None:
+    if "loop" not in st.signals:
+        return None
+    t, v = st.get("loop")
+    lateness_ns, step_ns, overrun = v[:, 0], v[:, 1], v[:, 2]
+    period_ns = st.meta.get("control_dt_s", 0.01) * 1e9
+    span_ns = float(t[-1] - t[0]) + period_ns if len(t) else 0.0
+    return {
+        "rate_hz": len(t) / (span_ns * 1e-9) if span_ns > 0 else None,
+        "overrun_ratio": float(np.mean(overrun)) if len(t) else None,
+        "step_us_p50": _pct(step_ns / 1e3, 50),
+        "step_us_p99": _pct(step_ns / 1e3, 99),
+        "start_lateness_us_p99": _pct(lateness_ns / 1e3, 99),
+    }
+
+
+def compute_metrics(stations: dict[str, StationSignals]) -> dict:
+    """The metrics.json contents for one run."""
+    for role in ("master", "slave"):
+        if role not in stations:
+            raise ValueError(f"the run has no {role} signals; stations present: {sorted(stations)}")
+    slave, master = stations["slave"], stations["master"]
+    copilot = stations.get("copilot")
+    s: Scenario = scenario_from_dict(slave.meta["scenario"])
+    t0 = int(slave.meta["t0_ns"])
+    ticks, final_flat = slave.get("final")
+    if "delayed" not in slave.signals:
+        raise ValueError("the slave never received a master command; nothing to measure")
+    first_cmd_ns = int(slave.get("delayed")[0][0])
+    at = ticks[ticks >= first_cmd_ns + int(s.warmup_s * 1e9)]
+    if len(at) == 0:
+        raise ValueError("no slave ticks after the warm-up; the run is too short")
+
+    task = TaskPath(s.task.shape, tuple(s.task.center_m), s.task.radius_m, s.task.period_s)
+    ref = task.position_m((at - t0) * 1e-9)
+
+    def sampled(st: StationSignals | None, name: str) -> np.ndarray | None:
+        if st is None or name not in st.signals:
+            return None
+        t, v = st.get(name)
+        return zoh(t, v, at)
+
+    delayed_state = sampled(slave, "delayed")
+    age_s = sampled(slave, "delayed_age_s")[:, 0]
+    sig = {
+        "master_fused": positions(sampled(master, "master_fused")),
+        "delayed": positions(delayed_state),
+        "restored": positions(sampled(slave, "restored")),
+        "final": positions(sampled(slave, "final")),
+        "ee": sampled(slave, "ee"),
+    }
+    copilot_pos = sampled(slave, "copilot_received")
+    sig["copilot"] = positions(copilot_pos) if copilot_pos is not None else None
+
+    pairs: dict[str, tuple[np.ndarray | None, np.ndarray | None]] = {}
+    for k in range(1, len(s.masters) + 1):
+        pairs[f"master_{k}_vs_ref"] = (sampled(master, f"master_{k}"), ref)
+    pairs |= {
+        "master_fused_vs_ref": (sig["master_fused"], ref),
+        "copilot_vs_ref": (sig["copilot"], ref),
+        "delayed_vs_master_fused": (sig["delayed"], sig["master_fused"]),
+        "restored_vs_master_fused": (sig["restored"], sig["master_fused"]),
+        "final_vs_ref": (sig["final"], ref),
+        "slave_ee_vs_final": (sig["ee"], sig["final"]),
+    }
+    rx = {k: (rmse_x(a, b) if a is not None and b is not None else None) for k, (a, b) in pairs.items()}
+    r3 = {k: (rmse_3d(a, b) if a is not None and b is not None else None) for k, (a, b) in pairs.items()}
+
+    # --- baselines from the same signals
+    lo, hi = s.arbitration.weight_bounds
+    m_x, r_x = sig["restored"][:, 0], ref[:, 0]
+    arb: dict[str, float | None] = dict.fromkeys(
+        ("fixed_half", "master_only", "copilot_only", "oracle", "oracle_per_step")
+    )
+    arb["master_only"] = float(np.sqrt(np.mean((m_x - r_x) ** 2)))
+    if sig["copilot"] is not None:
+        c_x = sig["copilot"][:, 0]
+
+        def err(b: np.ndarray) -> float:
+            return float(np.sqrt(np.mean((b - r_x) ** 2)))
+
+        arb["fixed_half"] = err(0.5 * c_x + 0.5 * m_x)
+        arb["copilot_only"] = err(c_x)
+        arb["oracle"] = err(oracle_blend(at, m_x, c_x, r_x, lo, hi, ORACLE_WINDOW_S))
+        arb["oracle_per_step"] = err(oracle_blend(at, m_x, c_x, r_x, lo, hi, None))
+    X_d = delayed_state.reshape(-1, 3, 3)
+    fused_x = sig["master_fused"][:, 0]
+
+    def restore_err(X: np.ndarray) -> float:
+        return float(np.sqrt(np.mean((X[:, 0, 0] - fused_x) ** 2)))
+
+    restoration = {
+        "none": restore_err(X_d),
+        "linear_extrapolation": restore_err(extrapolate(X_d, age_s, order=1)),
+        "quadratic_extrapolation": restore_err(extrapolate(X_d, age_s, order=2)),
+    }
+
+    measured = sampled(slave, "force_measured")
+    received = sampled(master, "force_received")
+    rendered = sampled(master, "force_rendered")
+    ok = ~np.isnan(measured[:, 2]) & ~np.isnan(received[:, 2])
+    direct = force_errors(received[ok], measured[ok]) if ok.any() else {"rmse_n": None, "nrmse": None}
+    ok_r = ~np.isnan(measured[:, 2]) & ~np.isnan(rendered[:, 2])
+    force = {"source": master.meta.get("force_source", "direct_reflection")}
+    force |= force_errors(rendered[ok_r], measured[ok_r]) if ok_r.any() else {"rmse_n": None, "nrmse": None}
+
+    w_x = sampled(slave, "weight")[:, 0]
+
+    def delays(st: StationSignals, name: str) -> tuple[float | None, float | None]:
+        if name not in st.signals:
+            return None, None
+        d = st.get(name)[1][:, 0]
+        return _pct(d, 50), _pct(d, 99)
+
+    fwd50, fwd99 = delays(slave, "forward_delay_s")
+    bwd50, bwd99 = delays(master, "backward_delay_s")
+    rejected: dict[str, int] = {}
+    for st in stations.values():
+        for reason, n in st.rejected.items():
+            rejected[reason] = rejected.get(reason, 0) + int(n)
+
+    return {
+        "scenario": s.name,
+        "mode": slave.meta.get("mode", "unknown"),
+        "duration_s": s.duration_s,
+        "steps": int(len(ticks)),
+        "provenance": {
+            "git_sha": slave.meta.get("git_sha", "unknown"),
+            "packages": slave.meta.get("packages", {}),
+            "scenario": slave.meta["scenario"],
+            "kalman_preset": s.kalman.preset,
+            "restoration": s.restoration.mode,
+            "arbitration": s.arbitration.mode,
+            "models": slave.meta.get("models", {}),
+            "run_id": slave.meta.get("run_id"),
+            "evaluated_ticks": int(len(at)),
+        },
+        "delay": {
+            "configured_forward_s": s.link.forward_delay_s,
+            "measured_forward_s_p50": fwd50,
+            "measured_forward_s_p99": fwd99,
+            "configured_backward_s": s.link.backward_delay_s,
+            "measured_backward_s_p50": bwd50,
+            "measured_backward_s_p99": bwd99,
+        },
+        "rmse_x": rx,
+        "rmse_3d": r3,
+        "baselines": {
+            "final_vs_ref_x": arb,
+            "restored_vs_master_fused_x": restoration,
+            "force_direct_reflection": direct,
+        },
+        "force": force,
+        "weights": {"mean": float(np.mean(w_x)), "min": float(np.min(w_x)), "max": float(np.max(w_x))},
+        "loop": {name: loop_stats(st) for name, st in stations.items()},
+        "rejected": rejected,
+    }

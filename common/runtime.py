@@ -1,0 +1,257 @@
+"""The wall-clock shell around a station's step code, over an open Zenoh session (module exists for I/O).
+
+A station's `__main__` opens the session (`with zenoh.open(conf) as session:`) and hands it here. Zenoh
+callbacks only enqueue payloads with their arrival time; one loop thread owns the station and
+- feeds arrivals into the station's inboxes (decode, validate, link emulation),
+- hands released messages to `station.receive` at the moment the link releases them (the loop wakes for
+  the next release or the next tick, whichever is first, and on every arrival),
+- steps the station on the shared tick grid `t0 + k·dt`, and records per-tick loop timing.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import zenoh
+
+from common import keys
+from common.inbox import Inbox, stamp_and_encode
+from common.messages import Message, Rejected, StartAnnouncement, decode
+from common.signals import SignalLog
+
+log = logging.getLogger(__name__)
+
+START_MARGIN_S = 1.0
+"""When the master announces t0 itself (compose), the run starts this long after all stations are alive."""
+
+
+@dataclass
+class LoopStats:
+    ticks: int = 0
+    overruns: int = 0
+    missed_ticks: int = 0
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGINT/SIGTERM end the loop cleanly (signals written, recording closed)."""
+
+    def handler(signum, frame):
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+class StationRuntime:
+    """Runs one station against a Zenoh session until t0 + duration, or until `stop` is set."""
+
+    def __init__(
+        self,
+        session,
+        station,
+        *,
+        run_id: str,
+        station_id: str,
+        inputs: list[tuple[str, Inbox]],
+        outputs: dict[str, str],
+        signals: SignalLog,
+        control_dt_s: float,
+        duration_s: float,
+        t0_ns: int | None,
+        required_roles: set[str] | None = None,
+        stop: threading.Event | None = None,
+        on_start: Callable[[int], object] | None = None,
+    ) -> None:
+        self.session = session
+        self.station = station
+        self.run_id = run_id
+        self.station_id = station_id
+        self.signals = signals
+        self.period_ns = int(round(control_dt_s * 1e9))
+        self.duration_ns = int(round(duration_s * 1e9))
+        self.t0_ns = t0_ns
+        self.required_roles = required_roles
+        self.stop = stop or threading.Event()
+        self.on_start = on_start
+        self.stats = LoopStats()
+        self._arrivals: queue.SimpleQueue[tuple[int, bytes, int]] = queue.SimpleQueue()
+        self._inboxes = [inbox for _, inbox in inputs]
+        self._subs = []
+        for idx, (key_expr, _inbox) in enumerate(inputs):
+            self._subs.append(session.declare_subscriber(key_expr, self._make_callback(idx)))
+        self._pubs = {
+            ch: session.declare_publisher(
+                key, express=True, priority=zenoh.Priority.REAL_TIME, congestion_control=zenoh.CongestionControl.DROP
+            )
+            for ch, key in outputs.items()
+        }
+        self._token = session.liveliness().declare_token(keys.alive(run_id, station.role, station_id))
+
+    def _make_callback(self, idx: int):
+        q = self._arrivals
+
+        def on_sample(sample) -> None:
+            q.put((idx, sample.payload.to_bytes(), time.time_ns()))
+
+        return on_sample
+
+    # ------------------------------------------------------------ start
+
+    def _publish(self, channel: str, msg: Message) -> None:
+        self._pubs[channel].put(stamp_and_encode(msg, time.time_ns()))
+
+    def _wait_for_t0(self) -> int | None:
+        """t0 from the command line, else from the master's announcement (the master makes it)."""
+        if self.t0_ns is not None:
+            return self.t0_ns
+        if self.required_roles is not None:
+            return self._announce_t0()
+        got: queue.SimpleQueue[int] = queue.SimpleQueue()
+
+        def on_start(sample) -> None:
+            try:
+                msg = decode(sample.payload.to_bytes(), StartAnnouncement)
+                if msg.run_id == self.run_id:
+                    got.put(msg.t0_ns)
+            except Rejected as exc:
+                self.signals.reject(exc.reason)
+
+        sub = self.session.declare_subscriber(keys.start(self.run_id), on_start)
+        log.info("waiting for the master to announce t0 on %s", keys.start(self.run_id))
+        try:
+            while not self.stop.is_set():
+                try:
+                    return got.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+        finally:
+            sub.undeclare()
+        return None
+
+    def _announce_t0(self) -> int | None:
+        """Master without --t0-ns: wait until every required role is alive, then announce t0."""
+        alive: set[str] = set()
+        lock = threading.Lock()
+        prefix = keys.run_root(self.run_id) + "/alive/"
+
+        def on_token(sample) -> None:
+            role = str(sample.key_expr)[len(prefix) :].split("/")[0]
+            with lock:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    alive.add(role)
+                else:
+                    alive.discard(role)
+
+        sub = self.session.liveliness().declare_subscriber(keys.alive_all(self.run_id), on_token, history=True)
+        log.info("waiting for stations %s to be alive", sorted(self.required_roles or ()))
+        try:
+            while not self.stop.is_set():
+                with lock:
+                    ready = self.required_roles <= alive
+                if ready:
+                    break
+                time.sleep(0.05)
+        finally:
+            sub.undeclare()
+        if self.stop.is_set():
+            return None
+        t0 = time.time_ns() + int(START_MARGIN_S * 1e9)
+        self._start_pub = self.session.declare_publisher(keys.start(self.run_id))
+        self._start_msg = StartAnnouncement(
+            station=self.station_id, epoch=self.station.epoch, seq=0, send_ns=0, run_id=self.run_id, t0_ns=t0
+        )
+        self._announce()
+        return t0
+
+    def _announce(self) -> None:
+        pub = getattr(self, "_start_pub", None)
+        if pub is not None:
+            self._start_msg.seq += 1
+            pub.put(stamp_and_encode(self._start_msg, time.time_ns()))
+
+    # ------------------------------------------------------------ loop
+
+    def _drain(self, timeout_s: float) -> None:
+        try:
+            item = self._arrivals.get(timeout=timeout_s) if timeout_s > 0 else self._arrivals.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            idx, payload, arrival_ns = item
+            self._inboxes[idx].push_payload(payload, arrival_ns)
+            try:
+                item = self._arrivals.get_nowait()
+            except queue.Empty:
+                return
+
+    def _release(self) -> None:
+        for inbox in self._inboxes:
+            if inbox.next_release_ns() is None:
+                continue
+            now = time.time_ns()
+            for msg in inbox.pop_ready(now):
+                self.station.receive(msg, now)
+
+    def run(self) -> LoopStats:
+        t0 = self._wait_for_t0()
+        if t0 is None:
+            return self.stats
+        self.station.t0_ns = t0
+        if self.on_start is not None:
+            self.on_start(t0)
+        self.signals.meta["t0_ns"] = t0
+        end_ns = t0 + self.duration_ns
+        log.info("t0 = %d; running %.1f s at %.0f Hz", t0, self.duration_ns * 1e-9, 1e9 / self.period_ns)
+        next_tick = t0
+        next_announce = t0
+        rec = self.signals.record
+        while not self.stop.is_set():
+            now = time.time_ns()
+            if now >= end_ns:
+                break
+            wake = next_tick
+            for inbox in self._inboxes:
+                r = inbox.next_release_ns()
+                if r is not None and r < wake:
+                    wake = r
+            self._drain((wake - now) * 1e-9)
+            self._release()
+            now = time.time_ns()
+            if now < next_tick:
+                continue
+            step_start = now
+            self.station.step(step_start, self._publish)
+            step_end = time.time_ns()
+            overrun = step_end > next_tick + self.period_ns
+            self.stats.ticks += 1
+            self.stats.overruns += overrun
+            rec("loop", next_tick, (step_start - next_tick, step_end - step_start, overrun))
+            next_tick += self.period_ns
+            if step_end >= next_tick:  # fell more than a tick behind: skip to the grid, count it
+                missed = (step_end - next_tick) // self.period_ns + 1
+                self.stats.missed_ticks += missed
+                next_tick += missed * self.period_ns
+            if step_start >= next_announce:
+                self._announce()
+                next_announce += 1_000_000_000
+        self.signals.meta["loop"] = {
+            "ticks": self.stats.ticks,
+            "overruns": self.stats.overruns,
+            "missed_ticks": self.stats.missed_ticks,
+            "period_ns": self.period_ns,
+        }
+        return self.stats
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        for p in self._pubs.values():
+            p.undeclare()
+        self._token.undeclare()

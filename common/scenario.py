@@ -1,0 +1,200 @@
+"""Scenario files (TOML): loading, defaults and validation (DESIGN.md §7).
+
+The schema is a tree of `msgspec.Struct` types, so msgspec does the type checking and reports the
+failing key as a path (`$.link.forward_delay_s`). Unknown keys are errors. Value constraints that types
+cannot express (a workspace box whose min exceeds its max, weights outside their bounds) are checked
+afterwards and reported the same way: one line naming the key.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+from msgspec import Meta
+
+NonNegFloat = Annotated[float, Meta(ge=0.0)]
+PosFloat = Annotated[float, Meta(gt=0.0)]
+UnitFloat = Annotated[float, Meta(ge=0.0, le=1.0)]
+Vec3 = Annotated[tuple[float, float, float], Meta()]
+
+SURFACE_TOP_Z_M = 0.20
+"""World height of the contact surface's top face; the robot base stands at the origin."""
+
+DEFAULT_TASK_CENTER_M = (0.55, 0.0, SURFACE_TOP_Z_M - 0.002)
+"""Centre of the task path: 0.55 m in front of the base (well inside the iiwa 14's 0.82 m reach with the
+tool pointing down) and 2 mm below the surface top, so the pen presses lightly on the material."""
+
+
+class ScenarioError(ValueError):
+    """A scenario file is malformed; the message is one line and names the key."""
+
+
+class _Base(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
+    pass
+
+
+class SubjectiveErrorConfig(_Base):
+    """A scheduled operator mistake: a smooth excursion of `amplitude_m` on `axis` (DESIGN.md §4)."""
+
+    start_s: NonNegFloat
+    duration_s: PosFloat
+    amplitude_m: float
+    axis: Literal["x", "y", "z"] = "x"
+
+
+class OperatorConfig(_Base):
+    """One synthetic human operator (a master, or the co-pilot)."""
+
+    seed: int | None = None  # None: derived from the scenario seed
+    tremor_m: NonNegFloat = 1e-4  # physiological tremor amplitude, 8–12 Hz
+    lag_s: NonNegFloat = 0.0  # reaction lag
+    drift_m: NonNegFloat = 0.0  # slow drift amplitude
+    errors: tuple[SubjectiveErrorConfig, ...] = ()
+    replay_csv: str | None = None  # a recorded trajectory (t_s,x_m,y_m,z_m) instead of the synthetic model
+
+
+class CopilotConfig(OperatorConfig, frozen=True, kw_only=True):
+    """The co-pilot at the slave side (paper §III-A)."""
+
+    enabled: bool = True
+    attentive: bool = False  # suppresses its own errors while a master is in error
+
+
+class TaskConfig(_Base):
+    """The task reference path X_ref, drawn in the horizontal plane over the surface."""
+
+    shape: Literal["circle", "figure8", "line"] = "circle"
+    center_m: Vec3 = DEFAULT_TASK_CENTER_M
+    radius_m: PosFloat = 0.10
+    period_s: PosFloat = 10.0
+    surface: Literal["hard_silicon", "soft_silicon", "sponge", "none"] = "soft_silicon"
+
+
+class LinkSettings(_Base):
+    """The emulated master↔slave link (DESIGN.md §5). Only the link layer and metrics read this."""
+
+    forward_delay_s: NonNegFloat = 0.5
+    backward_delay_s: NonNegFloat = 0.5
+    jitter_s: NonNegFloat = 0.0
+    loss: Annotated[float, Meta(ge=0.0, lt=1.0)] = 0.0
+    retransmit_timeout_s: PosFloat = 0.2
+    mode: Literal["tcp", "udp"] = "tcp"
+    seed: int | None = None
+
+
+class KalmanConfig(_Base):
+    preset: Literal["paper", "consistent"] = "paper"
+
+
+class RestorationConfig(_Base):
+    """How the slave restores the delayed master command X_d into X_mf."""
+
+    mode: Literal["none", "linear_extrapolation", "ddpg", "ddpg_age"] = "linear_extrapolation"
+
+
+class ArbitrationConfig(_Base):
+    """How the slave blends co-pilot and restored master commands, Eq. 13."""
+
+    mode: Literal["fixed", "master_only", "copilot_only", "ddpg", "unknown_target"] = "fixed"
+    weight_bounds: tuple[UnitFloat, UnitFloat] = (0.0, 1.0)
+    initial_copilot_weight: UnitFloat = 0.5
+    fixed_copilot_weight: UnitFloat = 0.5
+    max_weight_rate_per_s: PosFloat = 2.0  # rate limiter on the applied weight
+
+
+class SafetyConfig(_Base):
+    """Limits enforced at the slave."""
+
+    workspace_min_m: Vec3 = (0.25, -0.40, SURFACE_TOP_Z_M - 0.02)
+    workspace_max_m: Vec3 = (0.85, 0.40, 0.70)
+    max_ee_speed_m_s: PosFloat = 0.25  # ISO 10218-1 reduced speed
+
+
+class Scenario(_Base):
+    """A whole run: task, operators, link, filters and strategies."""
+
+    name: str = ""
+    duration_s: PosFloat = 20.0
+    control_rate_hz: Annotated[float, Meta(gt=0.0, le=2000.0)] = 100.0
+    seed: int = 0
+    warmup_s: NonNegFloat = 1.0
+    task: TaskConfig = msgspec.field(default_factory=TaskConfig)
+    link: LinkSettings = msgspec.field(default_factory=LinkSettings)
+    masters: Annotated[tuple[OperatorConfig, ...], Meta(min_length=1, max_length=64)] = (
+        OperatorConfig(),
+        OperatorConfig(),
+    )
+    copilot: CopilotConfig = msgspec.field(default_factory=CopilotConfig)
+    kalman: KalmanConfig = msgspec.field(default_factory=KalmanConfig)
+    restoration: RestorationConfig = msgspec.field(default_factory=RestorationConfig)
+    arbitration: ArbitrationConfig = msgspec.field(default_factory=ArbitrationConfig)
+    safety: SafetyConfig = msgspec.field(default_factory=SafetyConfig)
+
+    @property
+    def control_dt_s(self) -> float:
+        return 1.0 / self.control_rate_hz
+
+    def master_seed(self, k: int) -> int:
+        """Seed of master k (from 0): its own, else derived from the scenario seed."""
+        own = self.masters[k].seed
+        return own if own is not None else 1000 * self.seed + 1 + k
+
+    def copilot_seed(self) -> int:
+        return self.copilot.seed if self.copilot.seed is not None else 1000 * self.seed + 500
+
+    def link_seed(self) -> int:
+        return self.link.seed if self.link.seed is not None else 1000 * self.seed + 900
+
+    def to_dict(self) -> dict:
+        """Every key resolved (defaults filled in), as plain JSON-able data."""
+        return msgspec.to_builtins(self)
+
+
+def _check_values(s: Scenario) -> None:
+    lo, hi = s.arbitration.weight_bounds
+    if lo > hi:
+        raise ScenarioError(f"$.arbitration.weight_bounds: lower bound {lo} exceeds upper bound {hi}")
+    for key in ("initial_copilot_weight", "fixed_copilot_weight"):
+        w = getattr(s.arbitration, key)
+        if not lo <= w <= hi:
+            raise ScenarioError(f"$.arbitration.{key}: {w} lies outside weight_bounds [{lo}, {hi}]")
+    if s.warmup_s >= s.duration_s:
+        raise ScenarioError(f"$.warmup_s: {s.warmup_s} must be shorter than duration_s {s.duration_s}")
+    for axis, (a, b) in enumerate(zip(s.safety.workspace_min_m, s.safety.workspace_max_m, strict=True)):
+        if a >= b:
+            raise ScenarioError(f"$.safety.workspace_min_m[{axis}]: {a} is not below workspace_max_m {b}")
+    for k, m in enumerate((*s.masters, s.copilot)):
+        where = f"$.masters[{k}]" if k < len(s.masters) else "$.copilot"
+        for j, e in enumerate(m.errors):
+            if abs(e.amplitude_m) > 1.0:
+                raise ScenarioError(f"{where}.errors[{j}].amplitude_m: |{e.amplitude_m}| exceeds 1 m")
+
+
+def scenario_from_dict(data: dict, *, name: str = "scenario") -> Scenario:
+    """Validate a parsed scenario mapping; raise ScenarioError naming the offending key."""
+    try:
+        s = msgspec.convert(data, Scenario)
+    except msgspec.ValidationError as exc:
+        raise ScenarioError(str(exc).replace("\n", " ")) from None
+    if not s.name:
+        s = msgspec.structs.replace(s, name=name)
+    _check_values(s)
+    return s
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file; `name` defaults to the file stem."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(f"scenario file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        return scenario_from_dict(data, name=path.stem)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{path}: {exc}") from None

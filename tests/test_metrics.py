@@ -1,0 +1,42 @@
+"""Metrics maths on synthetic signals with known answers."""
+
+import numpy as np
+
+from common.metrics import force_errors, oracle_blend, rmse_3d, rmse_x, zoh
+
+
+def test_zoh_holds_the_last_sample():
+    t = np.array([10, 20, 30])
+    v = np.array([[1.0], [2.0], [3.0]])
+    out = zoh(t, v, np.array([5, 10, 15, 29, 30, 99]))
+    assert np.isnan(out[0, 0])
+    assert out[1:, 0].tolist() == [1.0, 1.0, 2.0, 3.0, 3.0]
+
+
+def test_rmse():
+    a = np.zeros((4, 3))
+    b = np.array([[3.0, 4.0, 0.0]] * 4)
+    assert rmse_x(a, b) == 3.0
+    assert rmse_3d(a, b) == 5.0
+
+
+def test_oracle_blend_finds_the_best_weight():
+    t = np.arange(100) * 10_000_000  # 1 s at 100 Hz
+    r = np.sin(np.linspace(0, 3, 100))
+    m = r + 0.1  # master off by +0.1
+    c = r - 0.3  # co-pilot off by −0.3 → w = 0.25 is exact
+    out = oracle_blend(t, m, c, r, 0.0, 1.0, 0.5)
+    assert np.allclose(out, r)
+    clipped = oracle_blend(t, m, c, r, 0.0, 0.1, 0.5)  # bound 0.1: best is the bound
+    assert np.allclose(clipped, 0.1 * c + 0.9 * m)
+    per_step = oracle_blend(t, m, c, r, 0.0, 1.0, None)
+    assert np.allclose(per_step, r)
+
+
+def test_force_errors():
+    measured = np.zeros((4, 3))
+    measured[:, 2] = [0.0, 2.0, 4.0, 2.0]
+    rendered = measured.copy()
+    rendered[:, 2] += 1.0
+    e = force_errors(rendered, measured)
+    assert e["rmse_n"] == 1.0 and e["nrmse"] == 0.25

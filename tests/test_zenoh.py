@@ -1,0 +1,53 @@
+"""Two client sessions through a Python router on its own port, scouting off."""
+
+import threading
+import time
+
+import zenoh
+
+from common import keys
+from common.messages import MasterCommand, decode, encode
+from common.zenoh_net import client_config, free_tcp_endpoint, router_config
+
+
+def test_two_sessions_through_a_router():
+    ep = free_tcp_endpoint()
+    with zenoh.open(router_config(ep)):
+        with zenoh.open(client_config(ep)) as a, zenoh.open(client_config(ep)) as b:
+            got, done = [], threading.Event()
+
+            def on_sample(sample):
+                got.append(decode(sample.payload.to_bytes(), MasterCommand))
+                if len(got) == 20:
+                    done.set()
+
+            sub = b.declare_subscriber(keys.master_commands("ztest"), on_sample)
+            alive = []
+            tok_sub = b.liveliness().declare_subscriber(
+                keys.alive_all("ztest"), lambda s: alive.append((str(s.key_expr), "PUT" if s.kind == zenoh.SampleKind.PUT else "DELETE")), history=True
+            )
+            token = a.liveliness().declare_token(keys.alive("ztest", "master", "master"))
+            pub = a.declare_publisher(keys.master_command("ztest"), express=True)
+            time.sleep(0.3)  # let the subscription propagate through the router
+            for i in range(20):
+                pub.put(encode(MasterCommand(station="master", epoch=1, seq=i, send_ns=time.time_ns(),
+                                             state_m=[[0.0] * 3] * 3, n_operators=2)))
+            assert done.wait(5.0), f"only {len(got)} of 20 messages arrived"
+            assert [m.seq for m in got] == list(range(20))
+            token.undeclare()
+            time.sleep(0.3)
+            assert (keys.alive("ztest", "master", "master"), "PUT") in alive
+            assert (keys.alive("ztest", "master", "master"), "DELETE") in alive
+            sub.undeclare()
+            tok_sub.undeclare()
+
+
+def test_session_configs():
+    c = client_config("tcp/10.0.0.1:7447")
+    assert c.get_json("mode") == '"client"'
+    assert c.get_json("scouting/multicast/enabled") == "false"
+    assert c.get_json("scouting/gossip/enabled") == "false"
+    assert c.get_json("connect/endpoints") == '["tcp/10.0.0.1:7447"]'
+    r = router_config("tcp/127.0.0.1:7999")
+    assert r.get_json("mode") == '"router"' and r.get_json("listen/endpoints") == '["tcp/127.0.0.1:7999"]'
+    assert r.get_json("scouting/multicast/enabled") == "false"
