@@ -40,7 +40,9 @@ def station_parser(role: str) -> argparse.ArgumentParser:
     p.add_argument("--out", default=os.environ.get("TELEOP_OUT", "runs/latest"), help="run folder")
     p.add_argument("--run-id", default=os.environ.get("TELEOP_RUN_ID", "run"), help="run id (key space, recording id)")
     p.add_argument("--t0-ns", type=int, default=None, help="shared start instant (time.time_ns); else announced")
-    p.add_argument("--duration", type=float, default=None, help="override the scenario's duration_s")
+    dur = os.environ.get("TELEOP_DURATION")
+    p.add_argument("--duration", type=float, default=float(dur) if dur else None,
+                   help="override the scenario's duration_s (env TELEOP_DURATION)")
     p.add_argument("--gui", action="store_true", help="slave only: PyBullet GUI instead of DIRECT")
     p.add_argument("--no-rerun", action="store_true", help="do not write a Rerun recording")
     p.add_argument("--log-level", default=os.environ.get("TELEOP_LOG_LEVEL", "INFO"))

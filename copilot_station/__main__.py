@@ -1,0 +1,35 @@
+"""`python -m copilot_station --scenario F [--router EP] [--out DIR] [--run-id ID] [--t0-ns T]`."""
+
+from __future__ import annotations
+
+import logging
+
+import zenoh
+
+from common.assembly import copilot_operator
+from common.station_main import StationProcess
+from common.zenoh_net import client_config
+from copilot_station.config import CopilotConfig
+from copilot_station.station import CopilotStation
+
+
+def main(argv: list[str] | None = None) -> int:
+    proc = StationProcess.from_argv("copilot", argv)
+    s = proc.scenario
+    if not s.copilot.enabled:
+        logging.getLogger(__name__).info("the scenario disables the co-pilot; nothing to do")
+        return 0
+    station = CopilotStation(
+        CopilotConfig.from_scenario(s),
+        copilot_operator(s),
+        t0_ns=0,
+        epoch=proc.epoch,
+        signals=proc.signals,
+        viz=proc.viz,
+    )
+    with zenoh.open(client_config(proc.args.router)) as session:
+        return proc.run(session, station)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,62 @@
+"""Co-pilot station logic: the co-pilot's commands through its KF → X_cpf, Ẋ_cpf (Remark 1), to the slave."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from common.kalman import FusionKalman, make_preset
+from common.messages import CopilotCommand, Message
+from common.operators import Operator
+from common.rerun_log import RunLog
+from common.signals import SignalLog
+from copilot_station.config import CopilotConfig
+
+Publish = Callable[[str, Message], None]
+
+
+class CopilotStation:
+    """One co-pilot beside the slave robot (several would be fused by the same filter)."""
+
+    role = "copilot"
+
+    def __init__(
+        self,
+        cfg: CopilotConfig,
+        operator: Operator,
+        *,
+        t0_ns: int,
+        epoch: int,
+        signals: SignalLog,
+        viz: RunLog | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.operator = operator
+        self.t0_ns = t0_ns
+        self.epoch = epoch
+        self.signals = signals
+        self.viz = viz
+        self.kf = FusionKalman(make_preset(cfg.kalman_preset, cfg.control_dt_s), 1, cfg.control_dt_s)
+        self.seq = 0
+
+    def receive(self, msg: Message, now_ns: int) -> None:
+        """The co-pilot station subscribes to nothing yet."""
+
+    def step(self, now_ns: int, publish: Publish) -> None:
+        t_s = (now_ns - self.t0_ns) * 1e-9
+        z = np.asarray(self.operator.position_m(t_s), dtype=np.float64)
+        X_cpf = self.kf.step(z[None, :])
+        publish(
+            "command",
+            CopilotCommand(
+                station=self.cfg.station_id, epoch=self.epoch, seq=self.seq, send_ns=0, state_m=X_cpf.tolist()
+            ),
+        )
+        self.seq += 1
+        self.signals.record("copilot_raw", now_ns, z)
+        self.signals.record("copilot_filtered", now_ns, X_cpf)
+        if self.viz is not None:
+            self.viz.set_time_ns(now_ns)
+            self.viz.log_position("copilot_raw", z)
+            self.viz.log_position("copilot_filtered", X_cpf[:, 0])

@@ -1,0 +1,32 @@
+"""`python -m master_station --scenario F [--router EP] [--out DIR] [--run-id ID] [--t0-ns T]`."""
+
+from __future__ import annotations
+
+import zenoh
+
+from common.assembly import master_operators
+from common.station_main import StationProcess
+from common.zenoh_net import client_config
+from master_station.config import MasterConfig
+from master_station.station import MasterStation
+
+
+def main(argv: list[str] | None = None) -> int:
+    proc = StationProcess.from_argv("master", argv)
+    s = proc.scenario
+    station = MasterStation(
+        MasterConfig.from_scenario(s),
+        master_operators(s),
+        t0_ns=0,
+        epoch=proc.epoch,
+        signals=proc.signals,
+        viz=proc.viz,
+    )
+    # Without --t0-ns the master announces t0 once these stations are alive (DESIGN.md §1).
+    required = {"slave", "copilot"} if s.copilot.enabled else {"slave"}
+    with zenoh.open(client_config(proc.args.router)) as session:
+        return proc.run(session, station, required_roles=required)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,26 @@
+"""`python -m slave_station --scenario F [--router EP] [--out DIR] [--run-id ID] [--t0-ns T] [--gui]`."""
+
+from __future__ import annotations
+
+import zenoh
+
+from common.station_main import StationProcess
+from common.zenoh_net import client_config
+from slave_station.build import build_slave
+
+
+def main(argv: list[str] | None = None) -> int:
+    proc = StationProcess.from_argv("slave", argv)
+    try:
+        station = build_slave(proc.scenario, epoch=proc.epoch, signals=proc.signals, viz=proc.viz, gui=proc.args.gui)
+    except ValueError as exc:
+        raise SystemExit(f"slave: {exc}") from None
+    try:
+        with zenoh.open(client_config(proc.args.router)) as session:
+            return proc.run(session, station)
+    finally:
+        station.robot.close()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

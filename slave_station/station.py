@@ -1,0 +1,157 @@
+"""Slave station logic: restore X_d → X_mf, arbitrate with X_cpf (Eq. 13) → X_sc, PID + IK on the iiwa.
+
+Pure step code around an injected robot (the PyBullet iiwa, or any object with the same methods).
+Restoration and arbitration are pluggable strategies chosen in the scenario.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from common.control import (
+    Arbitration,
+    ArbitrationInput,
+    CartesianPid,
+    Restoration,
+    blend,
+    clip_to_box,
+    limit_step,
+)
+from common.messages import CopilotCommand, MasterCommand, Message, SlaveState, state_array
+from common.provenance import sha256_file
+from common.rerun_log import RunLog
+from common.signals import SignalLog
+from common.task import TaskPath
+from slave_station.config import SlaveConfig
+
+Publish = Callable[[str, Message], None]
+
+
+class SlaveStation:
+    role = "slave"
+
+    def __init__(
+        self,
+        cfg: SlaveConfig,
+        robot,  # slave_station.robot.IiwaSim or a stand-in with reset/command/step
+        restoration: Restoration,
+        arbitration: Arbitration,
+        *,
+        task: TaskPath | None,  # the known task target (paper's premise), None when unknown
+        t0_ns: int,
+        epoch: int,
+        signals: SignalLog,
+        viz: RunLog | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.robot = robot
+        self.restoration = restoration
+        self.arbitration = arbitration
+        self.task = task
+        self.t0_ns = t0_ns
+        self.epoch = epoch
+        self.signals = signals
+        self.viz = viz
+        self.pid = CartesianPid(cfg.pid)
+        self.seq = 0
+        self.robot_state = robot.reset()
+        self.home_m = np.asarray(self.robot_state.ee_pos_m, dtype=np.float64).copy()
+        self.latest_master: MasterCommand | None = None
+        self.latest_copilot: CopilotCommand | None = None
+        self._X_mf: np.ndarray | None = None  # last restored master state, for logging
+        self._X_cpf: np.ndarray | None = None
+        urdf = Path(robot.urdf_path)
+        signals.meta["models"] = {urdf.name: sha256_file(urdf)}
+        if viz is not None:
+            viz.log_robot_urdf(robot.urdf_path, robot.JOINT_NAMES)
+
+    def receive(self, msg: Message, now_ns: int) -> None:
+        """A message released by the link at `now_ns` (forward link for masters, LAN for the co-pilot)."""
+        if isinstance(msg, MasterCommand):
+            self.latest_master = msg
+            self.signals.record("forward_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
+        elif isinstance(msg, CopilotCommand):
+            self.latest_copilot = msg
+            self.signals.record("copilot_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
+
+    def _final_command(self, now_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """X_sc and the applied W_m diagonal; hold at home until the first master command."""
+        dt = self.cfg.control_dt_s
+        if self.latest_master is None:
+            hold = np.zeros((3, 3))
+            hold[:, 0] = self.home_m
+            return hold, np.zeros(3)
+        X_d = state_array(self.latest_master)
+        age_s = (now_ns - self.latest_master.send_ns) * 1e-9  # measured message age
+        X_mf = self.restoration.restore(X_d, age_s)
+        self.signals.record("delayed", now_ns, X_d)
+        self.signals.record("delayed_age_s", now_ns, age_s)
+        self.signals.record("restored", now_ns, X_mf)
+        self._X_mf = X_mf
+        if self.latest_copilot is None or not self.cfg.copilot_enabled:
+            return X_mf, np.zeros(3)
+        X_cpf = state_array(self.latest_copilot)
+        x_ref = None
+        if self.task is not None:
+            x_ref = self.task.position_m((now_ns - self.t0_ns) * 1e-9)
+        W_m = np.clip(self.arbitration.weights(ArbitrationInput(X_mf, X_cpf, x_ref, dt)), 0.0, 1.0)
+        self.signals.record("copilot_received", now_ns, X_cpf)
+        self._X_cpf = X_cpf
+        return blend(W_m, X_cpf, X_mf), W_m  # Eq. 13
+
+    def step(self, now_ns: int, publish: Publish) -> None:
+        cfg = self.cfg
+        dt = cfg.control_dt_s
+        X_sc, W_m = self._final_command(now_ns)
+        ee_now = np.asarray(self.robot_state.ee_pos_m)
+        v_cmd = self.pid.step(X_sc[:, 0], X_sc[:, 1], ee_now, dt)
+        x_target = clip_to_box(ee_now + v_cmd * dt, cfg.workspace_min_m, cfg.workspace_max_m)
+        x_target = limit_step(ee_now, x_target, cfg.max_ee_speed_m_s, dt)
+        q_sent = self.robot.command(x_target)
+        self.robot_state = st = self.robot.step()
+        publish(
+            "state",
+            SlaveState(
+                station=cfg.station_id,
+                epoch=self.epoch,
+                seq=self.seq,
+                send_ns=0,  # stamped by the transport at publish time
+                ee_pos_m=np.asarray(st.ee_pos_m).tolist(),
+                ee_vel_m_s=np.asarray(st.ee_vel_m_s).tolist(),
+                force_n=np.asarray(st.force_n).tolist(),
+                joint_pos_rad=np.asarray(st.joint_pos_rad).tolist(),
+            ),
+        )
+        self.seq += 1
+
+        rec = self.signals.record
+        rec("final", now_ns, X_sc)
+        rec("weight", now_ns, W_m)
+        rec("ee_target", now_ns, x_target)
+        rec("joint_target", now_ns, q_sent)
+        # The robot state read after this tick's physics belongs to the end of the tick.
+        t_after = now_ns + int(round(dt * 1e9))
+        rec("ee", t_after, st.ee_pos_m)
+        rec("force_measured", t_after, st.force_n)
+        rec("joints", t_after, st.joint_pos_rad)
+        if self.viz is not None:
+            v = self.viz
+            v.set_time_ns(now_ns)
+            if self.task is not None:
+                v.log_position("target", self.task.position_m((now_ns - self.t0_ns) * 1e-9))
+            if self.latest_master is not None:
+                v.log_position("delayed", state_array(self.latest_master)[:, 0])
+            if self._X_mf is not None:
+                v.log_position("restored", self._X_mf[:, 0])
+            if self._X_cpf is not None:
+                v.log_position("copilot", self._X_cpf[:, 0])
+            v.log_position("final", X_sc[:, 0])
+            v.log_vector("weights/copilot", W_m, ("x", "y", "z"))
+            v.set_time_ns(t_after)
+            v.log_joint_positions(st.joint_pos_rad)
+            v.log_position("ee", st.ee_pos_m)
+            v.log_path_point("ee", st.ee_pos_m)
+            v.log_vector("force/measured", st.force_n, ("x", "y", "z"))

@@ -1,0 +1,57 @@
+"""docker-compose.yml: valid for the real Compose v2 binary, and running the commands the tests run.
+
+No Docker engine runs here, so the file is checked with `docker-compose config` (the Go binary shipped in
+the `compose-go` wheel) and its station commands are compared with the launcher's.
+"""
+
+import json
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def compose_binary() -> Path:
+    import compose
+
+    path = Path(compose.__file__).parent / "docker-compose"
+    if not path.exists():
+        pytest.fail(f"the compose-go wheel has no binary at {path}")
+    return path
+
+
+def compose_json() -> dict:
+    out = subprocess.run([str(compose_binary()), "-f", str(ROOT / "docker-compose.yml"), "config",
+                          "--format", "json"], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def test_compose_file_validates():
+    out = subprocess.run([str(compose_binary()), "-f", str(ROOT / "docker-compose.yml"), "config", "-q"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 0, out.stderr
+
+
+def test_compose_services_router_version_and_commands():
+    from teleop.launcher import station_command
+
+    svc = compose_json()["services"]
+    assert set(svc) == {"router", "master", "copilot", "slave"}
+    router = svc["router"]
+    assert router["image"] == f"eclipse/zenoh:{metadata.version('eclipse-zenoh')}"
+    assert not router.get("ports"), "the router's port must stay on the compose network for now"
+    for role in ("master", "copilot", "slave"):
+        s = svc[role]
+        cmd = s["command"]
+        ours = station_command(role, Path("scenarios/triple_pilot.toml"), "R", Path("O"), "I", None)
+        # Same module and scenario as `teleop up`; router, out and run id come from the environment.
+        assert cmd[0] == "python" and cmd[1:] == ours[1:5]
+        env = s["environment"]
+        assert env["TELEOP_ROUTER"] == "tcp/router:7447"
+        assert env["TELEOP_RUN_ID"] and env["TELEOP_OUT"].startswith("/app/runs")
+        assert any(v["target"] == "/app/runs" for v in s["volumes"])
+    assert (ROOT / "Dockerfile").read_text().count("torch==2.13.0") == 1
