@@ -89,14 +89,25 @@ def station_inputs(role: str, s: Scenario, run_id: str, signals) -> list[tuple[s
     from common.messages import CopilotCommand, MasterCommand, SlaveState
 
     if role == "master":
-        return [(keys.slave_states(run_id), Inbox("slave_state", SlaveState, backward_link(s), signals, {"slave"}))]
+        return [
+            (
+                keys.slave_states(run_id),
+                Inbox("slave_state", SlaveState, backward_link(s), signals, {"slave"}),
+            )
+        ]
     if role == "slave":
         inputs = [
-            (keys.master_commands(run_id), Inbox("master", MasterCommand, forward_link(s), signals, {"master"}))
+            (
+                keys.master_commands(run_id),
+                Inbox("master", MasterCommand, forward_link(s), signals, {"master"}),
+            )
         ]
         if s.copilot.enabled:
             inputs.append(
-                (keys.copilot_commands(run_id), Inbox("copilot", CopilotCommand, lan_link(s), signals, {"copilot"}))
+                (
+                    keys.copilot_commands(run_id),
+                    Inbox("copilot", CopilotCommand, lan_link(s), signals, {"copilot"}),
+                )
             )
         return inputs
     if role == "copilot":

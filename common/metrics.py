@@ -51,7 +51,13 @@ def oracle_weights(m: np.ndarray, c: np.ndarray, r: np.ndarray, lo: float, hi: f
 
 
 def oracle_blend(
-    t_ns: np.ndarray, m: np.ndarray, c: np.ndarray, r: np.ndarray, lo: float, hi: float, window_s: float | None
+    t_ns: np.ndarray,
+    m: np.ndarray,
+    c: np.ndarray,
+    r: np.ndarray,
+    lo: float,
+    hi: float,
+    window_s: float | None,
 ) -> np.ndarray:
     """The blend with oracle weights held over `window_s` windows (None: per step), 1-D signals."""
     if window_s is None:
@@ -103,7 +109,6 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
         if role not in stations:
             raise ValueError(f"the run has no {role} signals; stations present: {sorted(stations)}")
     slave, master = stations["slave"], stations["master"]
-    copilot = stations.get("copilot")
     s: Scenario = scenario_from_dict(slave.meta["scenario"])
     t0 = int(slave.meta["t0_ns"])
     ticks, final_flat = slave.get("final")

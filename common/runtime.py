@@ -88,7 +88,10 @@ class StationRuntime:
             self._subs.append(session.declare_subscriber(key_expr, self._make_callback(idx)))
         self._pubs = {
             ch: session.declare_publisher(
-                key, express=True, priority=zenoh.Priority.REAL_TIME, congestion_control=zenoh.CongestionControl.DROP
+                key,
+                express=True,
+                priority=zenoh.Priority.REAL_TIME,
+                congestion_control=zenoh.CongestionControl.DROP,
             )
             for ch, key in outputs.items()
         }
@@ -149,7 +152,9 @@ class StationRuntime:
                 else:
                     alive.discard(role)
 
-        sub = self.session.liveliness().declare_subscriber(keys.alive_all(self.run_id), on_token, history=True)
+        sub = self.session.liveliness().declare_subscriber(
+            keys.alive_all(self.run_id), on_token, history=True
+        )
         log.info("waiting for stations %s to be alive", sorted(self.required_roles or ()))
         try:
             while not self.stop.is_set():

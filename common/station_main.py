@@ -36,13 +36,23 @@ def setup_logging(prefix: str, level: str = "INFO") -> None:
 def station_parser(role: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"python -m {role}_station", description=f"The {role} station process.")
     p.add_argument("--scenario", default=os.environ.get("TELEOP_SCENARIO"), help="scenario TOML file")
-    p.add_argument("--router", default=os.environ.get("TELEOP_ROUTER", DEFAULT_ROUTER), help="Zenoh router endpoint")
+    p.add_argument(
+        "--router", default=os.environ.get("TELEOP_ROUTER", DEFAULT_ROUTER), help="Zenoh router endpoint"
+    )
     p.add_argument("--out", default=os.environ.get("TELEOP_OUT", "runs/latest"), help="run folder")
-    p.add_argument("--run-id", default=os.environ.get("TELEOP_RUN_ID", "run"), help="run id (key space, recording id)")
-    p.add_argument("--t0-ns", type=int, default=None, help="shared start instant (time.time_ns); else announced")
+    p.add_argument(
+        "--run-id", default=os.environ.get("TELEOP_RUN_ID", "run"), help="run id (key space, recording id)"
+    )
+    p.add_argument(
+        "--t0-ns", type=int, default=None, help="shared start instant (time.time_ns); else announced"
+    )
     dur = os.environ.get("TELEOP_DURATION")
-    p.add_argument("--duration", type=float, default=float(dur) if dur else None,
-                   help="override the scenario's duration_s (env TELEOP_DURATION)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=float(dur) if dur else None,
+        help="override the scenario's duration_s (env TELEOP_DURATION)",
+    )
     p.add_argument("--gui", action="store_true", help="slave only: PyBullet GUI instead of DIRECT")
     p.add_argument("--no-rerun", action="store_true", help="do not write a Rerun recording")
     p.add_argument("--log-level", default=os.environ.get("TELEOP_LOG_LEVEL", "INFO"))
@@ -70,7 +80,9 @@ class StationProcess:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.run_id = args.run_id
         self.epoch = time.time_ns()  # boot epoch: new at every process start
-        self.signals = SignalLog(self.station_id, meta=run_meta(self.scenario, role, self.run_id, "distributed"))
+        self.signals = SignalLog(
+            self.station_id, meta=run_meta(self.scenario, role, self.run_id, "distributed")
+        )
         self.signals.meta["epoch"] = self.epoch
         path = None if args.no_rerun else self.run_dir / "rerun" / f"{self.station_id}.rrd"
         self.viz = RunLog(self.run_id, self.station_id, path)

@@ -12,7 +12,9 @@ from slave_station.build import build_slave
 def main(argv: list[str] | None = None) -> int:
     proc = StationProcess.from_argv("slave", argv)
     try:
-        station = build_slave(proc.scenario, epoch=proc.epoch, signals=proc.signals, viz=proc.viz, gui=proc.args.gui)
+        station = build_slave(
+            proc.scenario, epoch=proc.epoch, signals=proc.signals, viz=proc.viz, gui=proc.args.gui
+        )
     except ValueError as exc:
         raise SystemExit(f"slave: {exc}") from None
     try:

@@ -23,7 +23,11 @@ class SlaveConfig:
     arbitration: str = "fixed"  # "fixed" | "master_only" | "copilot_only"
     fixed_copilot_weight: float = 0.5
     copilot_enabled: bool = True
-    workspace_min_m: tuple[float, float, float] = (0.25, -0.40, 0.18)  # workspace box the target is clipped to
+    workspace_min_m: tuple[float, float, float] = (
+        0.25,
+        -0.40,
+        0.18,
+    )  # workspace box the target is clipped to
     workspace_max_m: tuple[float, float, float] = (0.85, 0.40, 0.70)
     max_ee_speed_m_s: float = 0.25  # ISO 10218-1 reduced speed
     pid: PidGains = field(default_factory=PidGains)

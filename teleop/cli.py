@@ -52,22 +52,32 @@ def summary(m: dict) -> str:
     def f(v, scale=1e3, unit="mm"):
         return "   n/a" if v is None else f"{v * scale:7.2f} {unit}"
 
-    rows = [f"run {m['scenario']} ({m['mode']}, {m['duration_s']:.1f} s, {m['steps']} slave ticks)",
-            f"  {'RMSE':<28}{'x':>10}{'3-D':>12}"]
+    rows = [
+        f"run {m['scenario']} ({m['mode']}, {m['duration_s']:.1f} s, {m['steps']} slave ticks)",
+        f"  {'RMSE':<28}{'x':>10}{'3-D':>12}",
+    ]
     for k in rx:
         rows.append(f"  {k:<28}{f(rx[k]):>10}{f(r3[k]):>12}")
-    rows.append(f"  {'baseline final_vs_ref_x':<28}"
-                + ", ".join(f"{k} {f(v).strip()}" for k, v in m["baselines"]["final_vs_ref_x"].items()))
-    rows.append(f"  delay forward  configured {d['configured_forward_s']:.3f} s, measured p50 "
-                f"{f(d['measured_forward_s_p50'], 1e3, 'ms')} p99 {f(d['measured_forward_s_p99'], 1e3, 'ms')}")
-    rows.append(f"  delay backward configured {d['configured_backward_s']:.3f} s, measured p50 "
-                f"{f(d['measured_backward_s_p50'], 1e3, 'ms')} p99 {f(d['measured_backward_s_p99'], 1e3, 'ms')}")
+    rows.append(
+        f"  {'baseline final_vs_ref_x':<28}"
+        + ", ".join(f"{k} {f(v).strip()}" for k, v in m["baselines"]["final_vs_ref_x"].items())
+    )
+    rows.append(
+        f"  delay forward  configured {d['configured_forward_s']:.3f} s, measured p50 "
+        f"{f(d['measured_forward_s_p50'], 1e3, 'ms')} p99 {f(d['measured_forward_s_p99'], 1e3, 'ms')}"
+    )
+    rows.append(
+        f"  delay backward configured {d['configured_backward_s']:.3f} s, measured p50 "
+        f"{f(d['measured_backward_s_p50'], 1e3, 'ms')} p99 {f(d['measured_backward_s_p99'], 1e3, 'ms')}"
+    )
     fz = m["force"]
     rows.append(f"  force ({fz['source']}) RMSE {f(fz['rmse_n'], 1, 'N')}")
     for name, lp in m["loop"].items():
         if lp:
-            rows.append(f"  loop {name:<8} {lp['rate_hz']:7.1f} Hz, overrun {lp['overrun_ratio']:.3f}, "
-                        f"step p50 {lp['step_us_p50']:.0f} us p99 {lp['step_us_p99']:.0f} us")
+            rows.append(
+                f"  loop {name:<8} {lp['rate_hz']:7.1f} Hz, overrun {lp['overrun_ratio']:.3f}, "
+                f"step p50 {lp['step_us_p50']:.0f} us p99 {lp['step_us_p99']:.0f} us"
+            )
     if m["rejected"]:
         rows.append(f"  rejected {m['rejected']}")
     return "\n".join(rows)
@@ -97,8 +107,15 @@ def cmd_up(args) -> int:
         start_viewer()
     t = time.monotonic()
     try:
-        launch(scen_copy, out, router=args.router or DEFAULT_ROUTER, run_id=run_id, duration_s=duration,
-               copilot_enabled=s.copilot.enabled, extra_env=env)
+        launch(
+            scen_copy,
+            out,
+            router=args.router or DEFAULT_ROUTER,
+            run_id=run_id,
+            duration_s=duration,
+            copilot_enabled=s.copilot.enabled,
+            extra_env=env,
+        )
     except LaunchError as exc:
         return _fail(str(exc), 1)
     except KeyboardInterrupt:
@@ -132,8 +149,10 @@ def cmd_experiment(args) -> int:
     rec = finish_recording(out) if not args.no_rerun else None
     m = write_metrics(out)
     print(summary(m))
-    print(f"  offline: {facts['simulated_s']:.1f} s simulated in {facts['wall_s']:.2f} s "
-          f"({facts['realtime_factor']:.0f}x real time)")
+    print(
+        f"  offline: {facts['simulated_s']:.1f} s simulated in {facts['wall_s']:.2f} s "
+        f"({facts['realtime_factor']:.0f}x real time)"
+    )
     if rec:
         print(f"  recording {rec}")
     print(f"  metrics   {out / 'metrics.json'}")
@@ -182,8 +201,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=getattr(logging, args.log_level.upper(), logging.INFO),
-                        format="%(asctime)s [teleop] %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, args.log_level.upper(), logging.INFO),
+        format="%(asctime)s [teleop] %(levelname)s %(name)s: %(message)s",
+    )
     return args.func(args)
 
 

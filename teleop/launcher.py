@@ -27,11 +27,29 @@ class LaunchError(RuntimeError):
     """A station or the router failed; the message says which and how."""
 
 
-def station_command(role: str, scenario: Path, router: str, out: Path, run_id: str, t0_ns: int | None,
-                    duration_s: float | None = None) -> list[str]:
+def station_command(
+    role: str,
+    scenario: Path,
+    router: str,
+    out: Path,
+    run_id: str,
+    t0_ns: int | None,
+    duration_s: float | None = None,
+) -> list[str]:
     """The command line of one station process (the same one docker-compose.yml runs)."""
-    cmd = [sys.executable, "-m", f"{role}_station", "--scenario", str(scenario), "--router", router,
-           "--out", str(out), "--run-id", run_id]
+    cmd = [
+        sys.executable,
+        "-m",
+        f"{role}_station",
+        "--scenario",
+        str(scenario),
+        "--router",
+        router,
+        "--out",
+        str(out),
+        "--run-id",
+        run_id,
+    ]
     if t0_ns is not None:
         cmd += ["--t0-ns", str(t0_ns)]
     if duration_s is not None:
@@ -46,8 +64,15 @@ def _stream(prefix: str, pipe) -> None:
 
 
 def _spawn(name: str, cmd: list[str], env: dict) -> subprocess.Popen:
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                            bufsize=1, start_new_session=True)
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        bufsize=1,
+        start_new_session=True,
+    )
     threading.Thread(target=_stream, args=(f"[{name}]", proc.stdout), daemon=True).start()
     return proc
 
@@ -65,8 +90,17 @@ def _stop(procs: dict[str, subprocess.Popen], timeout_s: float = 10.0) -> None:
             p.wait()
 
 
-def launch(scenario_path: Path, out: Path, *, router: str, run_id: str, duration_s: float,
-           copilot_enabled: bool, start_router: bool = True, extra_env: dict | None = None) -> None:
+def launch(
+    scenario_path: Path,
+    out: Path,
+    *,
+    router: str,
+    run_id: str,
+    duration_s: float,
+    copilot_enabled: bool,
+    start_router: bool = True,
+    extra_env: dict | None = None,
+) -> None:
     """Run router + stations to the end (or Ctrl-C); raise LaunchError if any process fails."""
     out.mkdir(parents=True, exist_ok=True)
     env = os.environ | {"PYTHONUNBUFFERED": "1"} | (extra_env or {})
@@ -80,12 +114,15 @@ def launch(scenario_path: Path, out: Path, *, router: str, run_id: str, duration
             except TimeoutError as exc:
                 raise LaunchError(f"the Zenoh router did not start on {router}: {exc}") from None
             if router_proc.poll() is not None:
-                raise LaunchError(f"the Zenoh router exited with code {router_proc.returncode} (port in use?)")
+                raise LaunchError(
+                    f"the Zenoh router exited with code {router_proc.returncode} (port in use?)"
+                )
         t0_ns = time.time_ns() + int(STARTUP_MARGIN_S * 1e9)
         roles = ["slave", "copilot", "master"] if copilot_enabled else ["slave", "master"]
         for role in roles:
-            procs[role] = _spawn(role, station_command(role, scenario_path, router, out, run_id, t0_ns,
-                                                       duration_s), env)
+            procs[role] = _spawn(
+                role, station_command(role, scenario_path, router, out, run_id, t0_ns, duration_s), env
+            )
         deadline = t0_ns * 1e-9 + duration_s + 60.0
         while procs:
             for role, p in list(procs.items()):

@@ -47,16 +47,24 @@ def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", re
         viz[role].set_t0_ns(t0)
     stations = {
         "master": MasterStation(
-            MasterConfig.from_scenario(s), master_operators(s), t0_ns=t0, epoch=1,
-            signals=signals["master"], viz=viz["master"],
+            MasterConfig.from_scenario(s),
+            master_operators(s),
+            t0_ns=t0,
+            epoch=1,
+            signals=signals["master"],
+            viz=viz["master"],
         ),
         "slave": build_slave(s, epoch=1, signals=signals["slave"], viz=viz["slave"]),
     }
     stations["slave"].t0_ns = t0
     if s.copilot.enabled:
         stations["copilot"] = CopilotStation(
-            CopilotConfig.from_scenario(s), copilot_operator(s), t0_ns=t0, epoch=1,
-            signals=signals["copilot"], viz=viz["copilot"],
+            CopilotConfig.from_scenario(s),
+            copilot_operator(s),
+            t0_ns=t0,
+            epoch=1,
+            signals=signals["copilot"],
+            viz=viz["copilot"],
         )
     inboxes = {role: station_inputs(role, s, run_id, signals[role]) for role in roles}
     routes = {role: station_outputs(role, run_id) for role in roles}
@@ -65,7 +73,7 @@ def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", re
         def publish(channel: str, msg) -> None:
             key = routes[role][channel]
             payload = stamp_and_encode(msg, now_ns)
-            for dest, subs in inboxes.items():
+            for subs in inboxes.values():
                 for pattern, inbox in subs:
                     if keys.matches(pattern, key):
                         inbox.push_payload(payload, now_ns)
@@ -88,12 +96,21 @@ def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", re
     wall_s = time.perf_counter() - wall0
     stations["slave"].robot.close()
     for role in roles:
-        signals[role].meta["loop"] = {"ticks": n_ticks, "overruns": 0, "missed_ticks": 0, "period_ns": period_ns}
+        signals[role].meta["loop"] = {
+            "ticks": n_ticks,
+            "overruns": 0,
+            "missed_ticks": 0,
+            "period_ns": period_ns,
+        }
         write_signals(signals[role], out)
         viz[role].close()
     facts = {"wall_s": wall_s, "simulated_s": n_ticks * s.control_dt_s, "ticks": n_ticks}
     facts["realtime_factor"] = facts["simulated_s"] / wall_s if wall_s > 0 else None
     (out / "offline.json").write_bytes(msgspec.json.encode(facts))
-    log.info("offline: %.1f s simulated in %.2f s (%.0fx real time)", facts["simulated_s"], wall_s,
-             facts["realtime_factor"] or 0)
+    log.info(
+        "offline: %.1f s simulated in %.2f s (%.0fx real time)",
+        facts["simulated_s"],
+        wall_s,
+        facts["realtime_factor"] or 0,
+    )
     return facts

@@ -24,15 +24,25 @@ def compose_binary() -> Path:
 
 
 def compose_json() -> dict:
-    out = subprocess.run([str(compose_binary()), "-f", str(ROOT / "docker-compose.yml"), "config",
-                          "--format", "json"], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    out = subprocess.run(
+        [str(compose_binary()), "-f", str(ROOT / "docker-compose.yml"), "config", "--format", "json"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)
 
 
 def test_compose_file_validates():
-    out = subprocess.run([str(compose_binary()), "-f", str(ROOT / "docker-compose.yml"), "config", "-q"],
-                         capture_output=True, text=True, cwd=ROOT, timeout=60)
+    out = subprocess.run(
+        [str(compose_binary()), "-f", str(ROOT / "docker-compose.yml"), "config", "-q"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
 
 
@@ -55,3 +65,51 @@ def test_compose_services_router_version_and_commands():
         assert env["TELEOP_RUN_ID"] and env["TELEOP_OUT"].startswith("/app/runs")
         assert any(v["target"] == "/app/runs" for v in s["volumes"])
     assert (ROOT / "Dockerfile").read_text().count("torch==2.13.0") == 1
+
+
+def test_compose_station_commands_run_without_a_launcher(tmp_path):
+    """The compose services' exact commands and environment (no --t0-ns: the master announces t0 once the
+    slave and co-pilot are alive), against a router on a test port instead of the `router` service."""
+    import os
+    import sys
+
+    import zenoh
+
+    from common.zenoh_net import free_tcp_endpoint, router_config
+
+    svc = compose_json()["services"]
+    ep = free_tcp_endpoint()
+    out = tmp_path / "compose"
+    with zenoh.open(router_config(ep)):
+        procs = {}
+        for role in ("slave", "copilot", "master"):
+            env = (
+                os.environ
+                | svc[role]["environment"]
+                | {
+                    "TELEOP_ROUTER": ep,
+                    "TELEOP_OUT": str(out),
+                    "TELEOP_DURATION": "4",
+                    "PYTHONUNBUFFERED": "1",
+                }
+            )
+            cmd = [sys.executable, *svc[role]["command"][1:]]
+            procs[role] = subprocess.Popen(
+                cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+            )
+        logs = {}
+        for role, p in procs.items():
+            logs[role], _ = p.communicate(timeout=120)
+            assert p.returncode == 0, f"{role} failed:\n{logs[role]}"
+    assert "waiting for the master to announce t0" in logs["slave"]
+    res = subprocess.run(
+        [sys.executable, "-m", "teleop.cli", "metrics", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert res.returncode == 0, res.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["mode"] == "distributed" and m["provenance"]["run_id"] == "compose"
+    assert abs(m["delay"]["measured_forward_s_p50"] - 0.5) < 0.01

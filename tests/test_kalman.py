@@ -117,8 +117,15 @@ def test_make_preset() -> None:
     ],
 )
 def test_preset_rejects_bad_input(kwargs: dict) -> None:
-    base = dict(name="x", A=np.eye(3), W=np.zeros((3, 3)), C=np.array([[1.0, 0, 0]]), P0=np.eye(3), R=1.0,
-                model_dt_s=1.0)
+    base = dict(
+        name="x",
+        A=np.eye(3),
+        W=np.zeros((3, 3)),
+        C=np.array([[1.0, 0, 0]]),
+        P0=np.eye(3),
+        R=1.0,
+        model_dt_s=1.0,
+    )
     base.update(kwargs)
     with pytest.raises(ValueError):
         KalmanPreset(**base)
@@ -313,8 +320,9 @@ def _circle_run(preset_name: str, seed: int = 0) -> dict[str, float]:
     t = np.arange(1, n + 1) * CONTROL_DT_S
     r_m, w = 0.1, 2 * np.pi / 10.0
     centre = np.array([0.55, 0.0, 0.198])
-    pos = np.stack([centre[0] + r_m * np.cos(w * t), centre[1] + r_m * np.sin(w * t), np.full(n, centre[2])],
-                   axis=1)
+    pos = np.stack(
+        [centre[0] + r_m * np.cos(w * t), centre[1] + r_m * np.sin(w * t), np.full(n, centre[2])], axis=1
+    )
     vel = np.stack([-r_m * w * np.sin(w * t), r_m * w * np.cos(w * t), np.zeros(n)], 1)
     rng = np.random.default_rng(seed)
     ops = []

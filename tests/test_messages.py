@@ -20,15 +20,29 @@ from common.messages import (
 
 
 def master(seq=0, epoch=5, station="master", **kw):
-    fields = dict(station=station, epoch=epoch, seq=seq, send_ns=1_000, n_operators=2,
-                  state_m=[[0.5, 0.1, 0.0], [0.0, 0.0, 0.0], [0.2, 0.0, 0.0]])
+    fields = dict(
+        station=station,
+        epoch=epoch,
+        seq=seq,
+        send_ns=1_000,
+        n_operators=2,
+        state_m=[[0.5, 0.1, 0.0], [0.0, 0.0, 0.0], [0.2, 0.0, 0.0]],
+    )
     fields.update(kw)
     return MasterCommand(**fields)
 
 
 def slave_state(**kw):
-    fields = dict(station="slave", epoch=1, seq=0, send_ns=10, ee_pos_m=[0.5, 0, 0.2], ee_vel_m_s=[0, 0, 0],
-                  force_n=[0, 0, 1.5], joint_pos_rad=[0.0] * 7)
+    fields = dict(
+        station="slave",
+        epoch=1,
+        seq=0,
+        send_ns=10,
+        ee_pos_m=[0.5, 0, 0.2],
+        ee_vel_m_s=[0, 0, 0],
+        force_n=[0, 0, 1.5],
+        joint_pos_rad=[0.0] * 7,
+    )
     fields.update(kw)
     return SlaveState(**fields)
 
@@ -97,8 +111,12 @@ def test_stream_guard_sequence_epoch_and_station():
     g = StreamGuard({"master"})
     g.check(master(seq=0))
     g.check(master(seq=1))
-    for bad, reason in [(master(seq=1), "duplicate_or_replay"), (master(seq=0), "duplicate_or_replay"),
-                        (master(seq=9, epoch=4), "old_epoch"), (master(station="mallory"), "unknown_station")]:
+    for bad, reason in [
+        (master(seq=1), "duplicate_or_replay"),
+        (master(seq=0), "duplicate_or_replay"),
+        (master(seq=9, epoch=4), "old_epoch"),
+        (master(station="mallory"), "unknown_station"),
+    ]:
         with pytest.raises(Rejected) as exc:
             g.check(bad)
         assert exc.value.reason == reason
@@ -108,8 +126,13 @@ def test_stream_guard_sequence_epoch_and_station():
 
 
 def test_key_expressions_live_under_teleop_and_match():
-    ks = [keys.master_command("r"), keys.copilot_command("r"), keys.slave_state("r"), keys.start("r"),
-          keys.alive("r", "slave", "slave")]
+    ks = [
+        keys.master_command("r"),
+        keys.copilot_command("r"),
+        keys.slave_state("r"),
+        keys.start("r"),
+        keys.alive("r", "slave", "slave"),
+    ]
     assert all(k.startswith("teleop/r/") for k in ks)
     assert keys.matches(keys.master_commands("r"), keys.master_command("r"))
     assert not keys.matches(keys.master_commands("r"), keys.copilot_command("r"))

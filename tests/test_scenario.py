@@ -45,14 +45,21 @@ def test_shipped_scenarios_load(name):
         ({"task": {"shape": "square"}}, "$.task.shape"),
         ({"link": {"loss": 1.0}}, "$.link.loss"),
         ({"control_rate_hz": 0}, "$.control_rate_hz"),
-        ({"masters": [{"errors": [{"start_s": 1, "duration_s": 1, "amplitude_m": 0.1, "axis": "w"}]}]},
-         "$.masters[0].errors[0].axis"),
+        (
+            {"masters": [{"errors": [{"start_s": 1, "duration_s": 1, "amplitude_m": 0.1, "axis": "w"}]}]},
+            "$.masters[0].errors[0].axis",
+        ),
         ({"masters": [{"errors": [{"start_s": 1, "amplitude_m": 0.1}]}]}, "duration_s"),
         ({"arbitration": {"weight_bounds": [0.6, 0.4]}}, "$.arbitration.weight_bounds"),
-        ({"arbitration": {"weight_bounds": [0.0, 0.5], "fixed_copilot_weight": 0.8}},
-         "$.arbitration.fixed_copilot_weight"),
+        (
+            {"arbitration": {"weight_bounds": [0.0, 0.5], "fixed_copilot_weight": 0.8}},
+            "$.arbitration.fixed_copilot_weight",
+        ),
         ({"duration_s": 1.0, "warmup_s": 2.0}, "$.warmup_s"),
-        ({"safety": {"workspace_min_m": [1, 0, 0], "workspace_max_m": [0.5, 1, 1]}}, "$.safety.workspace_min_m"),
+        (
+            {"safety": {"workspace_min_m": [1, 0, 0], "workspace_max_m": [0.5, 1, 1]}},
+            "$.safety.workspace_min_m",
+        ),
     ],
 )
 def test_bad_values_fail_naming_the_key(data, key):

@@ -24,14 +24,28 @@ def test_two_sessions_through_a_router():
             sub = b.declare_subscriber(keys.master_commands("ztest"), on_sample)
             alive = []
             tok_sub = b.liveliness().declare_subscriber(
-                keys.alive_all("ztest"), lambda s: alive.append((str(s.key_expr), "PUT" if s.kind == zenoh.SampleKind.PUT else "DELETE")), history=True
+                keys.alive_all("ztest"),
+                lambda s: alive.append(
+                    (str(s.key_expr), "PUT" if s.kind == zenoh.SampleKind.PUT else "DELETE")
+                ),
+                history=True,
             )
             token = a.liveliness().declare_token(keys.alive("ztest", "master", "master"))
             pub = a.declare_publisher(keys.master_command("ztest"), express=True)
             time.sleep(0.3)  # let the subscription propagate through the router
             for i in range(20):
-                pub.put(encode(MasterCommand(station="master", epoch=1, seq=i, send_ns=time.time_ns(),
-                                             state_m=[[0.0] * 3] * 3, n_operators=2)))
+                pub.put(
+                    encode(
+                        MasterCommand(
+                            station="master",
+                            epoch=1,
+                            seq=i,
+                            send_ns=time.time_ns(),
+                            state_m=[[0.0] * 3] * 3,
+                            n_operators=2,
+                        )
+                    )
+                )
             assert done.wait(5.0), f"only {len(got)} of 20 messages arrived"
             assert [m.seq for m in got] == list(range(20))
             token.undeclare()

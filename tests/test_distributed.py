@@ -1,0 +1,136 @@
+"""The system as real processes: `teleop up` of a short triple-pilot run, and the same run offline.
+
+One distributed run (router + three station processes over Zenoh) is shared by the tests of this module.
+Timing checks are functional with generous bounds; speed goals live in `teleop bench`.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common.zenoh_net import free_tcp_endpoint
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIO = ROOT / "scenarios" / "triple_pilot.toml"
+DURATION_S = 6.0
+
+
+def teleop(*args: str, timeout: float = 180.0) -> subprocess.CompletedProcess:
+    env = os.environ | {"RERUN_ANALYTICS": "false"}
+    return subprocess.run([sys.executable, "-m", "teleop.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=env)
+
+
+@pytest.fixture(scope="module")
+def up_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("up") / "run"
+    res = teleop("up", str(SCENARIO), "--out", str(out), "--duration", str(DURATION_S),
+                 "--router", free_tcp_endpoint(), "--run-id", "itest")
+    assert res.returncode == 0, res.stdout + res.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def offline_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("offline") / "run"
+    res = teleop("experiment", str(SCENARIO), "--out", str(out), "--duration", str(DURATION_S))
+    assert res.returncode == 0, res.stdout + res.stderr
+    return out
+
+
+def metrics(run: Path) -> dict:
+    return json.loads((run / "metrics.json").read_text())
+
+
+def test_up_measures_the_injected_delay(up_run):
+    d = metrics(up_run)["delay"]
+    assert d["configured_forward_s"] == 0.5 and d["configured_backward_s"] == 0.5
+    assert abs(d["measured_forward_s_p50"] - 0.5) <= 0.005, d
+    assert abs(d["measured_backward_s_p50"] - 0.5) <= 0.005, d
+    assert d["measured_forward_s_p99"] < 0.55 and d["measured_backward_s_p99"] < 0.55, d
+
+
+def test_up_end_effector_tracks_the_final_command(up_run):
+    m = metrics(up_run)
+    assert m["mode"] == "distributed"
+    assert m["rmse_3d"]["slave_ee_vs_final"] <= 0.010, m["rmse_3d"]
+    assert m["rmse_x"]["slave_ee_vs_final"] <= 0.010
+
+
+def test_up_every_station_held_its_rate(up_run):
+    loop = metrics(up_run)["loop"]
+    assert set(loop) == {"master", "copilot", "slave"}
+    for name, lp in loop.items():
+        assert 90.0 <= lp["rate_hz"] <= 101.0, (name, lp)
+        assert lp["overrun_ratio"] <= 0.2, (name, lp)  # generous: 4 processes on 2 cores
+
+
+def test_up_metrics_have_the_contract_keys(up_run):
+    m = metrics(up_run)
+    for key in ("scenario", "mode", "duration_s", "steps", "provenance", "delay", "rmse_x", "rmse_3d",
+                "baselines", "force", "weights", "loop", "rejected"):
+        assert key in m
+    for k in ("master_1_vs_ref", "master_2_vs_ref", "master_fused_vs_ref", "copilot_vs_ref",
+              "delayed_vs_master_fused", "restored_vs_master_fused", "final_vs_ref", "slave_ee_vs_final"):
+        assert isinstance(m["rmse_x"][k], float) and isinstance(m["rmse_3d"][k], float), k
+    b = m["baselines"]
+    assert set(b["final_vs_ref_x"]) == {"fixed_half", "master_only", "copilot_only", "oracle", "oracle_per_step"}
+    assert b["final_vs_ref_x"]["oracle_per_step"] <= b["final_vs_ref_x"]["oracle"] + 1e-12
+    assert set(b["restored_vs_master_fused_x"]) == {"none", "linear_extrapolation", "quadratic_extrapolation"}
+    assert m["force"]["source"] == "direct_reflection"
+    assert m["provenance"]["kalman_preset"] == "paper" and m["provenance"]["models"]
+    assert m["rejected"] == {}
+    # the link delays what the slave sees: restoring from it must beat using it raw
+    assert m["rmse_x"]["restored_vs_master_fused"] < m["rmse_x"]["delayed_vs_master_fused"]
+
+
+def test_up_recording_verifies(up_run):
+    from common.rerun_log import verify_recording
+
+    rec = up_run / "recording.rrd"
+    assert rec.exists() and rec.stat().st_size > 10_000
+    verify_recording(rec)
+
+
+def test_metrics_command_reproduces_metrics_json(up_run, tmp_path):
+    before = metrics(up_run)
+    (up_run / "metrics.json").unlink()
+    res = teleop("metrics", str(up_run))
+    assert res.returncode == 0, res.stderr
+    assert metrics(up_run) == before
+
+
+def test_offline_and_distributed_agree(up_run, offline_run):
+    """Same scenario both ways: RMSEs within max(2 mm, 25 %) of each other.
+
+    They differ by the distributed run's real scheduling (operators sampled a few ms off the grid, ticks
+    late or skipped) and the real network's ~0.3 ms; the maths is the same code.
+    """
+    up, off = metrics(up_run), metrics(offline_run)
+    assert off["mode"] == "offline"
+    assert off["delay"]["measured_forward_s_p50"] == pytest.approx(0.5, abs=1e-9)
+    for key in ("master_fused_vs_ref", "copilot_vs_ref", "delayed_vs_master_fused", "restored_vs_master_fused",
+                "final_vs_ref"):
+        a, b = up["rmse_x"][key], off["rmse_x"][key]
+        assert abs(a - b) <= max(0.002, 0.25 * b), (key, a, b)
+    assert up["steps"] >= 0.9 * off["steps"]
+
+
+def test_offline_is_deterministic(offline_run, tmp_path):
+    res = teleop("experiment", str(SCENARIO), "--out", str(tmp_path / "again"), "--duration", str(DURATION_S),
+                 "--no-rerun")
+    assert res.returncode == 0, res.stderr
+    a, b = metrics(offline_run), metrics(tmp_path / "again")
+    assert a["rmse_x"] == b["rmse_x"] and a["rmse_3d"] == b["rmse_3d"] and a["baselines"] == b["baselines"]
+
+
+def test_bad_scenario_fails_with_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[link]\nforward_delay_s = -1\n")
+    res = teleop("up", str(bad), "--out", str(tmp_path / "x"))
+    assert res.returncode != 0
+    assert "forward_delay_s" in res.stderr and len(res.stderr.strip().splitlines()) == 1
