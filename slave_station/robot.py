@@ -1,0 +1,398 @@
+"""The simulated slave robot: a KUKA LBR iiwa 14 R820 in PyBullet holding a pen over a contact surface.
+
+This is the only PyBullet code in the project. The station gives it a Cartesian tool-tip target each control
+tick (the output of its PID stage, §II-B end); the wrapper solves the inverse kinematics with the tool
+pointing down and the 7th degree of freedom held near a rest posture in the null space (DESIGN.md §9),
+clips the joint targets to the robot's position and speed limits, and drives the joints with PyBullet's
+position control within the effort limits. The flange force/torque sensor (the fixed `tool_joint`) gives
+F_se, the force the environment exerts on the pen.
+
+Every instance owns two private physics clients (never PyBullet's default one): the simulated world, and a
+never-stepped kinematic twin used only for IK and forward kinematics, so solving IK never disturbs the
+simulated state. Both run in DIRECT mode unless `gui` is set, and the simulation is deterministic.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet as pb
+
+from common.materials import get_material
+
+logger = logging.getLogger(__name__)
+
+GRAVITY_M_S2 = 9.81
+
+TOOL_DOWN_QUAT_XYZW = (0.0, 1.0, 0.0, 0.0)
+"""Tool orientation target: a half turn about world y, so the tool z axis points to −world z (pen down)."""
+
+_SURFACE_THICKNESS_M = 0.05
+_POSITION_GAIN = 0.1
+"""PyBullet motor position gain per physics substep (motor speed target = feed-forward + gain · error / dt).
+Within a tick the joint targets are interpolated linearly with a matching feed-forward speed, so the motion is
+smooth and the pen's own inertia hardly shows in the force sensor."""
+_IK_ITERATIONS = 15
+_IK_RESIDUAL_M = 1e-5
+_IK_OUTER_ITERATIONS = 4
+"""PyBullet's null-space IK settles a fraction of a millimetre off target (the rest-pose pull is not fully
+projected out); re-aiming at target + residual a few times removes that bias."""
+_IK_MAX_AIM_OFFSET_M = 0.005
+"""Largest re-aim offset (the bias is below 1 mm where the target is reachable)."""
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Settings of the simulated slave robot and its surface."""
+
+    control_dt_s: float = 0.01
+    """One control tick (the paper's 100 Hz)."""
+    substeps: int = 4
+    """Physics steps per control tick."""
+    gui: bool = False
+    """Open PyBullet's GUI instead of DIRECT (only one GUI per process)."""
+    surface: str = "soft_silicon"
+    """Material name from common.materials; "none" places no surface."""
+    surface_top_z_m: float = 0.20
+    """World z of the surface's top face (the robot base stands at the origin)."""
+    surface_center_m: tuple[float, float] = (0.55, 0.0)
+    """World (x, y) of the surface's centre."""
+    surface_size_m: tuple[float, float] = (0.5, 0.5)
+    """Surface extent along world x and y."""
+    rest_posture_rad: tuple[float, ...] = (0.0, 0.5730, 0.0, -1.6317, 0.0, 0.9369, 0.0)
+    """Elbow-up pose in the x–z plane with the pen pointing down, its tip at about (0.55, 0, 0.25): the start
+    pose and the IK null-space rest pose."""
+
+    def __post_init__(self) -> None:
+        if not self.control_dt_s > 0.0:
+            raise ValueError(f"control_dt_s must be > 0, got {self.control_dt_s!r}")
+        if self.substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {self.substeps!r}")
+        if len(self.rest_posture_rad) != 7:
+            raise ValueError(f"rest_posture_rad needs 7 values, got {len(self.rest_posture_rad)}")
+        if len(self.surface_center_m) != 2 or len(self.surface_size_m) != 2:
+            raise ValueError("surface_center_m and surface_size_m need two values each (x, y)")
+        if min(self.surface_size_m) <= 0.0:
+            raise ValueError(f"surface_size_m must be positive, got {self.surface_size_m!r}")
+        get_material(self.surface)  # raises ValueError naming the valid materials
+
+    @property
+    def physics_dt_s(self) -> float:
+        """One physics step."""
+        return self.control_dt_s / self.substeps
+
+
+@dataclass
+class RobotState:
+    """What the slave's sensors report after a tick, all in the world frame (robot base at the origin)."""
+
+    ee_pos_m: np.ndarray
+    """(3,) tool-tip position X_s."""
+    ee_vel_m_s: np.ndarray
+    """(3,) tool-tip velocity."""
+    joint_pos_rad: np.ndarray
+    """(7,) joint positions A1..A7."""
+    joint_vel_rad_s: np.ndarray
+    """(7,) joint velocities."""
+    force_n: np.ndarray
+    """(3,) F_se: force the environment exerts on the pen, from the flange F/T sensor with the pen's weight
+    removed (≈ 0 in free air; +z when pressing down on the surface)."""
+
+
+class IiwaSim:
+    """A simulated iiwa 14 R820 with a pen, driven by Cartesian tool-tip targets."""
+
+    JOINT_NAMES: tuple[str, ...] = tuple(f"iiwa_joint_{i}" for i in range(1, 8))
+    TOOL_JOINT_NAME = "tool_joint"
+    TOOL_TIP_LINK_NAME = "tool_tip"
+    URDF_PATH: Path = Path(__file__).resolve().parent / "urdf" / "iiwa14_r820.urdf"
+
+    def __init__(self, cfg: RobotConfig) -> None:
+        self.cfg = cfg
+        self.material = get_material(cfg.surface)
+        self.urdf_path: Path = self.URDF_PATH
+        self._client = pb.connect(pb.GUI if cfg.gui else pb.DIRECT)
+        self._ik_client = pb.connect(pb.DIRECT)
+        logger.debug(
+            "IiwaSim: physics client %d, IK client %d, surface %s", self._client, self._ik_client, cfg.surface
+        )
+        try:
+            self._setup()
+        except Exception:
+            self.close()
+            raise
+        self.reset()
+
+    # --- construction ---------------------------------------------------------------------------------
+
+    def _setup(self) -> None:
+        c = self._client
+        pb.resetSimulation(physicsClientId=c)
+        pb.setPhysicsEngineParameter(
+            fixedTimeStep=self.cfg.physics_dt_s, deterministicOverlappingPairs=1, physicsClientId=c
+        )
+        pb.setGravity(0.0, 0.0, -GRAVITY_M_S2, physicsClientId=c)
+        flags = pb.URDF_USE_INERTIA_FROM_FILE | pb.URDF_USE_IMPLICIT_CYLINDER
+        self._robot = pb.loadURDF(str(self.urdf_path), useFixedBase=True, flags=flags, physicsClientId=c)
+        self._twin = pb.loadURDF(
+            str(self.urdf_path), useFixedBase=True, flags=flags, physicsClientId=self._ik_client
+        )
+
+        by_name = {}
+        for j in range(pb.getNumJoints(self._robot, physicsClientId=c)):
+            info = pb.getJointInfo(self._robot, j, physicsClientId=c)
+            by_name[info[1].decode()] = info
+        missing = [n for n in (*self.JOINT_NAMES, self.TOOL_JOINT_NAME) if n not in by_name]
+        if missing:
+            raise ValueError(f"{self.urdf_path.name} lacks joints {missing}")
+        arm = [by_name[n] for n in self.JOINT_NAMES]
+        self._joint_ids = [int(info[0]) for info in arm]
+        self.lower_rad = np.array([info[8] for info in arm])
+        self.upper_rad = np.array([info[9] for info in arm])
+        self.effort_limit_n_m = np.array([info[10] for info in arm])
+        self.velocity_limit_rad_s = np.array([info[11] for info in arm])
+        self._tool_link = int(by_name[self.TOOL_JOINT_NAME][0])
+        tips = [int(i[0]) for i in by_name.values() if i[12].decode() == self.TOOL_TIP_LINK_NAME]
+        if not tips:
+            raise ValueError(f"{self.urdf_path.name} lacks link {self.TOOL_TIP_LINK_NAME!r}")
+        self._tip_link = tips[0]
+
+        rest = np.asarray(self.cfg.rest_posture_rad, dtype=float)
+        if np.any(rest < self.lower_rad) or np.any(rest > self.upper_rad):
+            raise ValueError(f"rest_posture_rad {tuple(rest)} lies outside the joint limits")
+        self._rest = rest
+
+        # F/T sensor at the flange; the pen (and the massless tip frame) hang below it.
+        pb.enableJointForceTorqueSensor(self._robot, self._tool_link, True, physicsClientId=c)
+        self._tool_mass_kg = sum(
+            pb.getDynamicsInfo(self._robot, link, physicsClientId=c)[0]
+            for link in (self._tool_link, self._tip_link)
+        )
+        # Bullet multiplies the two bodies' friction coefficients: a pen coefficient of 1 makes the
+        # material's value the contact's. The pen itself stays rigid (Bullet's default stiffness).
+        pb.changeDynamics(self._robot, self._tool_link, lateralFriction=1.0, physicsClientId=c)
+        pb.changeDynamics(self._robot, self._tip_link, lateralFriction=1.0, physicsClientId=c)
+
+        self.surface_id: int | None = None
+        if self.material.has_surface:
+            self.surface_id = self._make_surface()
+
+    def _make_surface(self) -> int:
+        """A static box whose top face is at surface_top_z_m, with the material's contact law."""
+        c, cfg, m = self._client, self.cfg, self.material
+        half = [cfg.surface_size_m[0] / 2, cfg.surface_size_m[1] / 2, _SURFACE_THICKNESS_M / 2]
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        rgba = {
+            "hard_silicon": [0.3, 0.5, 0.9, 1],
+            "soft_silicon": [0.5, 0.8, 1.0, 1],
+            "sponge": [0.95, 0.85, 0.3, 1],
+        }
+        vis = pb.createVisualShape(
+            pb.GEOM_BOX, halfExtents=half, rgbaColor=rgba.get(m.name, [0.7, 0.7, 0.7, 1]), physicsClientId=c
+        )
+        pos = [
+            cfg.surface_center_m[0],
+            cfg.surface_center_m[1],
+            cfg.surface_top_z_m - _SURFACE_THICKNESS_M / 2,
+        ]
+        body = pb.createMultiBody(
+            baseMass=0.0,
+            baseCollisionShapeIndex=col,
+            baseVisualShapeIndex=vis,
+            basePosition=pos,
+            physicsClientId=c,
+        )
+        pb.changeDynamics(
+            body,
+            -1,
+            contactStiffness=m.stiffness_n_m,
+            contactDamping=m.damping_n_s_m,
+            lateralFriction=m.lateral_friction,
+            physicsClientId=c,
+        )
+        return body
+
+    # --- public API -----------------------------------------------------------------------------------
+
+    def reset(self) -> RobotState:
+        """Put the joints at the rest posture (pen down, at rest) and hold them for one settling tick."""
+        self._ik_aim_offset_m = np.zeros(3)
+        for j, q in zip(self._joint_ids, self._rest, strict=True):
+            pb.resetJointState(self._robot, j, float(q), 0.0, physicsClientId=self._client)
+        self._q_from, self._q_cmd = self._rest.copy(), self._rest.copy()
+        # One tick of holding gives the F/T sensor a reading of the resting pen; then restore the exact pose.
+        self._advance()
+        for j, q in zip(self._joint_ids, self._rest, strict=True):
+            pb.resetJointState(self._robot, j, float(q), 0.0, physicsClientId=self._client)
+        return self.state()
+
+    def home_tool_pos_m(self) -> np.ndarray:
+        """Tool-tip position at the rest posture (world, m)."""
+        return self._forward_kinematics(self._rest)[0]
+
+    def command(self, x_target_m: np.ndarray) -> np.ndarray:
+        """Aim the tool tip at `x_target_m` (world, m) with the pen down; returns the joint targets sent.
+
+        IK gives the joints (7th DoF resolved toward the rest posture); they are clipped to the position
+        limits and to at most velocity limit × control_dt from the current joints, then sent with
+        POSITION_CONTROL within the effort limits.
+        """
+        x_target = np.asarray(x_target_m, dtype=float)
+        if x_target.shape != (3,) or not np.all(np.isfinite(x_target)):
+            raise ValueError(f"x_target_m must be 3 finite numbers, got {x_target_m!r}")
+        q_now = self._joint_positions()
+        q_ik = self._solve_ik(x_target, q_now)
+        step_max = self.velocity_limit_rad_s * self.cfg.control_dt_s
+        q_cmd = np.clip(q_ik, q_now - step_max, q_now + step_max)
+        q_cmd = np.clip(q_cmd, self.lower_rad, self.upper_rad)
+        self._q_from, self._q_cmd = q_now, q_cmd
+        return q_cmd
+
+    def step(self) -> RobotState:
+        """Advance one control tick (cfg.substeps physics steps) and read the sensors."""
+        self._advance()
+        return self.state()
+
+    def state(self) -> RobotState:
+        """The current sensor readings."""
+        c = self._client
+        joints = pb.getJointStates(self._robot, self._joint_ids, physicsClientId=c)
+        tip = pb.getLinkState(
+            self._robot, self._tip_link, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c
+        )
+        return RobotState(
+            ee_pos_m=np.array(tip[4]),
+            ee_vel_m_s=np.array(tip[6]),
+            joint_pos_rad=np.array([s[0] for s in joints]),
+            joint_vel_rad_s=np.array([s[1] for s in joints]),
+            force_n=self._environment_force_n(),
+        )
+
+    def tool_rotation(self) -> np.ndarray:
+        """(3, 3) world rotation of the tool frame (its z axis runs along the pen, away from the flange)."""
+        tool = pb.getLinkState(
+            self._robot, self._tool_link, computeForwardKinematics=1, physicsClientId=self._client
+        )
+        return np.array(pb.getMatrixFromQuaternion(tool[5])).reshape(3, 3)
+
+    def close(self) -> None:
+        """Disconnect both physics clients (safe to call twice)."""
+        for name in ("_client", "_ik_client"):
+            cid = getattr(self, name, None)
+            if cid is not None and cid >= 0 and pb.isConnected(cid):
+                pb.disconnect(physicsClientId=cid)
+            setattr(self, name, None)
+
+    def __enter__(self) -> IiwaSim:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- internals ------------------------------------------------------------------------------------
+
+    def _advance(self) -> None:
+        """One control tick; the joint targets ramp from the joints at command() to the targets sent."""
+        n = self.cfg.substeps
+        ramp_rad = self._q_cmd - self._q_from
+        qd_ff = ramp_rad / self.cfg.control_dt_s
+        for k in range(n):
+            self._send(self._q_from + ramp_rad * (k + 1) / n, qd_ff)
+            if k == n - 1:
+                pen_vel_before = self._pen_com_velocity()
+            pb.stepSimulation(physicsClientId=self._client)
+        # The pen's acceleration over the last physics step, to remove its inertia from the F/T reading.
+        self._pen_accel_m_s2 = (self._pen_com_velocity() - pen_vel_before) / self.cfg.physics_dt_s
+        self._q_from = self._q_cmd  # a step without a new command holds the last targets
+
+    def _pen_com_velocity(self) -> np.ndarray:
+        link = pb.getLinkState(
+            self._robot, self._tool_link, computeLinkVelocity=1, physicsClientId=self._client
+        )
+        return np.array(link[6])
+
+    def _joint_positions(self) -> np.ndarray:
+        joints = pb.getJointStates(self._robot, self._joint_ids, physicsClientId=self._client)
+        return np.array([s[0] for s in joints])
+
+    def _send(self, q_rad: np.ndarray, qd_rad_s: np.ndarray) -> None:
+        for j, q, qd, effort, vmax in zip(
+            self._joint_ids, q_rad, qd_rad_s, self.effort_limit_n_m, self.velocity_limit_rad_s, strict=True
+        ):
+            pb.setJointMotorControl2(
+                self._robot,
+                j,
+                pb.POSITION_CONTROL,
+                targetPosition=float(q),
+                targetVelocity=float(qd),
+                force=float(effort),
+                maxVelocity=float(vmax),
+                positionGain=_POSITION_GAIN,
+                velocityGain=1.0,
+                physicsClientId=self._client,
+            )
+
+    def _set_twin(self, q: np.ndarray) -> None:
+        for j, qj in zip(self._joint_ids, q, strict=True):
+            pb.resetJointState(self._twin, j, float(qj), 0.0, physicsClientId=self._ik_client)
+
+    def _forward_kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tool-tip position and tool z axis at joints q, on the kinematic twin."""
+        self._set_twin(q)
+        tip = pb.getLinkState(
+            self._twin, self._tip_link, computeForwardKinematics=1, physicsClientId=self._ik_client
+        )
+        rot = np.array(pb.getMatrixFromQuaternion(tip[5])).reshape(3, 3)
+        return np.array(tip[4]), rot[:, 2]
+
+    def _solve_ik(self, x_target: np.ndarray, q_start: np.ndarray) -> np.ndarray:
+        """Null-space IK from q_start, re-aimed by its own residual to remove PyBullet's null-space bias."""
+        ranges = self.upper_rad - self.lower_rad
+        offset = self._ik_aim_offset_m  # the bias varies slowly with the pose: start from the last one
+        best_q, best_err_m, best_offset = q_start, np.inf, np.zeros(3)
+        for _ in range(_IK_OUTER_ITERATIONS):
+            self._set_twin(q_start)
+            q = np.array(
+                pb.calculateInverseKinematics(
+                    self._twin,
+                    self._tip_link,
+                    (x_target + offset).tolist(),
+                    TOOL_DOWN_QUAT_XYZW,
+                    lowerLimits=self.lower_rad.tolist(),
+                    upperLimits=self.upper_rad.tolist(),
+                    jointRanges=ranges.tolist(),
+                    restPoses=self._rest.tolist(),
+                    maxNumIterations=_IK_ITERATIONS,
+                    residualThreshold=_IK_RESIDUAL_M,
+                    physicsClientId=self._ik_client,
+                )
+            )
+            residual = x_target - self._forward_kinematics(q)[0]
+            err_m = float(np.linalg.norm(residual))
+            if err_m < best_err_m:
+                best_q, best_err_m, best_offset = q, err_m, offset
+            if err_m < _IK_RESIDUAL_M:
+                break
+            offset = offset + residual
+            norm = float(np.linalg.norm(offset))
+            if norm > _IK_MAX_AIM_OFFSET_M:  # out of reach: re-aiming would only run away
+                offset = offset * (_IK_MAX_AIM_OFFSET_M / norm)
+        self._ik_aim_offset_m = best_offset if best_err_m < _IK_MAX_AIM_OFFSET_M else np.zeros(3)
+        return best_q
+
+    def _environment_force_n(self) -> np.ndarray:
+        """F_se from the flange sensor with the pen's weight and inertia removed, world frame.
+
+        PyBullet reports the reaction on `tool_joint` in the tool frame as the force the parent (flange)
+        exerts on the child (pen). Newton for the pen, f_flange + m g + F_env = m a, gives
+        F_env = m a − f_flange − m g (checked: pressing down on the surface gives +z). The inertial term
+        matters only in fast free-air moves (≈ 0.2 N at full joint speed without it; mN on the task).
+        """
+        c = self._client
+        reaction = pb.getJointState(self._robot, self._tool_link, physicsClientId=c)[2]
+        f_flange = self.tool_rotation() @ np.asarray(reaction[:3])
+        weight = np.array([0.0, 0.0, -GRAVITY_M_S2 * self._tool_mass_kg])
+        return self._tool_mass_kg * self._pen_accel_m_s2 - f_flange - weight
