@@ -22,11 +22,11 @@ install-dev: $(VENV)/.installed-dev
 
 ## demo: the triple-pilot scenario as real processes over Zenoh; writes $(RUN)/ and prints a summary
 demo: $(VENV)/.installed
-	RERUN_ANALYTICS=false $(BIN)/teleop up scenarios/triple_pilot.toml --out $(RUN)
+	$(BIN)/teleop up scenarios/triple_pilot.toml --out $(RUN)
 
 ## test: every test (unit, Zenoh, multi-process integration, compose validation)
 test: $(VENV)/.installed-dev
-	RERUN_ANALYTICS=false $(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q
 
 lint: $(VENV)/.installed-dev
 	$(BIN)/ruff check .

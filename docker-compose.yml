@@ -20,7 +20,6 @@ x-station: &station
     TELEOP_OUT: /app/runs/compose
     TELEOP_RUN_ID: compose
     TELEOP_SCENARIO: scenarios/triple_pilot.toml
-    RERUN_ANALYTICS: "false"
   restart: "no"
 
 services:

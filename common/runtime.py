@@ -217,6 +217,7 @@ class StationRuntime:
         next_tick = t0
         next_announce = t0
         rec = self.signals.record
+        viz = getattr(self.station, "viz", None)
         while not self.stop.is_set():
             now = time.time_ns()
             if now >= end_ns:
@@ -238,6 +239,10 @@ class StationRuntime:
             self.stats.ticks += 1
             self.stats.overruns += overrun
             rec("loop", next_tick, (step_start - next_tick, step_end - step_start, overrun))
+            if viz is not None:
+                viz.set_time_ns(next_tick)
+                viz.log_scalar(f"loop/{self.station_id}/step_us", (step_end - step_start) * 1e-3)
+                viz.log_scalar(f"loop/{self.station_id}/start_lateness_us", (step_start - next_tick) * 1e-3)
             next_tick += self.period_ns
             if step_end >= next_tick:  # fell more than a tick behind: skip to the grid, count it
                 missed = (step_end - next_tick) // self.period_ns + 1

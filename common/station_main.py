@@ -85,7 +85,17 @@ class StationProcess:
         )
         self.signals.meta["epoch"] = self.epoch
         path = None if args.no_rerun else self.run_dir / "rerun" / f"{self.station_id}.rrd"
-        self.viz = RunLog(self.run_id, self.station_id, path)
+        # `teleop up --viewer` sets TELEOP_VIEWER: spawn (or join) a native viewer when there is a screen,
+        # else the slave serves a web viewer; the file is written either way.
+        live = os.environ.get("TELEOP_VIEWER") == "1"
+        has_screen = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+        self.viz = RunLog(
+            self.run_id,
+            self.station_id,
+            path,
+            spawn_viewer=live and has_screen,
+            serve=live and not has_screen and role == "slave",
+        )
 
     @classmethod
     def from_argv(cls, role: str, argv: list[str] | None = None) -> StationProcess:

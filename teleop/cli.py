@@ -101,10 +101,6 @@ def cmd_up(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     scen_copy.write_text(Path(args.scenario).read_text())
     env = {"TELEOP_VIEWER": "1"} if args.viewer else {}
-    if args.viewer:
-        from common.rerun_log import start_viewer
-
-        start_viewer()
     t = time.monotonic()
     try:
         launch(

@@ -92,7 +92,10 @@ def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", re
         for role in roles:
             c0 = time.perf_counter_ns()
             stations[role].step(t, publisher(role, t))
-            signals[role].record("loop", t, (0, time.perf_counter_ns() - c0, 0))
+            step_ns = time.perf_counter_ns() - c0
+            signals[role].record("loop", t, (0, step_ns, 0))
+            viz[role].set_time_ns(t)
+            viz[role].log_scalar(f"loop/{role}/step_us", step_ns * 1e-3)
     wall_s = time.perf_counter() - wall0
     stations["slave"].robot.close()
     for role in roles:

@@ -5,7 +5,6 @@ Timing checks are functional with generous bounds; speed goals live in `teleop b
 """
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -20,16 +19,26 @@ DURATION_S = 6.0
 
 
 def teleop(*args: str, timeout: float = 180.0) -> subprocess.CompletedProcess:
-    env = os.environ | {"RERUN_ANALYTICS": "false"}
-    return subprocess.run([sys.executable, "-m", "teleop.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "teleop.cli", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
 
 
 @pytest.fixture(scope="module")
 def up_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("up") / "run"
-    res = teleop("up", str(SCENARIO), "--out", str(out), "--duration", str(DURATION_S),
-                 "--router", free_tcp_endpoint(), "--run-id", "itest")
+    res = teleop(
+        "up",
+        str(SCENARIO),
+        "--out",
+        str(out),
+        "--duration",
+        str(DURATION_S),
+        "--router",
+        free_tcp_endpoint(),
+        "--run-id",
+        "itest",
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     return out
 
@@ -71,14 +80,41 @@ def test_up_every_station_held_its_rate(up_run):
 
 def test_up_metrics_have_the_contract_keys(up_run):
     m = metrics(up_run)
-    for key in ("scenario", "mode", "duration_s", "steps", "provenance", "delay", "rmse_x", "rmse_3d",
-                "baselines", "force", "weights", "loop", "rejected"):
+    for key in (
+        "scenario",
+        "mode",
+        "duration_s",
+        "steps",
+        "provenance",
+        "delay",
+        "rmse_x",
+        "rmse_3d",
+        "baselines",
+        "force",
+        "weights",
+        "loop",
+        "rejected",
+    ):
         assert key in m
-    for k in ("master_1_vs_ref", "master_2_vs_ref", "master_fused_vs_ref", "copilot_vs_ref",
-              "delayed_vs_master_fused", "restored_vs_master_fused", "final_vs_ref", "slave_ee_vs_final"):
+    for k in (
+        "master_1_vs_ref",
+        "master_2_vs_ref",
+        "master_fused_vs_ref",
+        "copilot_vs_ref",
+        "delayed_vs_master_fused",
+        "restored_vs_master_fused",
+        "final_vs_ref",
+        "slave_ee_vs_final",
+    ):
         assert isinstance(m["rmse_x"][k], float) and isinstance(m["rmse_3d"][k], float), k
     b = m["baselines"]
-    assert set(b["final_vs_ref_x"]) == {"fixed_half", "master_only", "copilot_only", "oracle", "oracle_per_step"}
+    assert set(b["final_vs_ref_x"]) == {
+        "fixed_half",
+        "master_only",
+        "copilot_only",
+        "oracle",
+        "oracle_per_step",
+    }
     assert b["final_vs_ref_x"]["oracle_per_step"] <= b["final_vs_ref_x"]["oracle"] + 1e-12
     assert set(b["restored_vs_master_fused_x"]) == {"none", "linear_extrapolation", "quadratic_extrapolation"}
     assert m["force"]["source"] == "direct_reflection"
@@ -113,16 +149,28 @@ def test_offline_and_distributed_agree(up_run, offline_run):
     up, off = metrics(up_run), metrics(offline_run)
     assert off["mode"] == "offline"
     assert off["delay"]["measured_forward_s_p50"] == pytest.approx(0.5, abs=1e-9)
-    for key in ("master_fused_vs_ref", "copilot_vs_ref", "delayed_vs_master_fused", "restored_vs_master_fused",
-                "final_vs_ref"):
+    for key in (
+        "master_fused_vs_ref",
+        "copilot_vs_ref",
+        "delayed_vs_master_fused",
+        "restored_vs_master_fused",
+        "final_vs_ref",
+    ):
         a, b = up["rmse_x"][key], off["rmse_x"][key]
         assert abs(a - b) <= max(0.002, 0.25 * b), (key, a, b)
     assert up["steps"] >= 0.9 * off["steps"]
 
 
 def test_offline_is_deterministic(offline_run, tmp_path):
-    res = teleop("experiment", str(SCENARIO), "--out", str(tmp_path / "again"), "--duration", str(DURATION_S),
-                 "--no-rerun")
+    res = teleop(
+        "experiment",
+        str(SCENARIO),
+        "--out",
+        str(tmp_path / "again"),
+        "--duration",
+        str(DURATION_S),
+        "--no-rerun",
+    )
     assert res.returncode == 0, res.stderr
     a, b = metrics(offline_run), metrics(tmp_path / "again")
     assert a["rmse_x"] == b["rmse_x"] and a["rmse_3d"] == b["rmse_3d"] and a["baselines"] == b["baselines"]

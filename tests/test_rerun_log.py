@@ -1,0 +1,410 @@
+"""Tests of common/rerun_log.py: per-station files, merge into one recording, verify, URDF animation."""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import subprocess
+import sys
+import urllib.request
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from common.rerun_log import (
+    JOINT_TRANSFORMS_ENTITY,
+    RunLog,
+    describe_recording,
+    disable_analytics,
+    merge_recordings,
+    verify_recording,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+RUN_ID = "run-test-0001"
+T0_NS = 1_800_000_000_000_000_000  # shared-clock ns since epoch
+DT_NS = 10_000_000  # 100 Hz
+JOINTS = ("joint1", "joint2")
+
+URDF = """<?xml version="1.0"?>
+<robot name="two_link">
+  <link name="base_link"><visual><geometry><box size="0.1 0.1 0.1"/></geometry></visual></link>
+  <link name="link1">
+    <visual><origin xyz="0 0 0.15"/><geometry><cylinder radius="0.03" length="0.3"/></geometry></visual>
+  </link>
+  <link name="link2"><visual><geometry><sphere radius="0.04"/></geometry></visual></link>
+  <link name="tool"/>
+  <joint name="joint1" type="revolute">
+    <parent link="base_link"/><child link="link1"/>
+    <origin xyz="0 0 0.05" rpy="0 0 0"/><axis xyz="0 0 1"/>
+    <limit lower="-2.9" upper="2.9" effort="10" velocity="1"/>
+  </joint>
+  <joint name="joint2" type="revolute">
+    <parent link="link1"/><child link="link2"/>
+    <origin xyz="0.01 0 0.3" rpy="0.2 0.5 -0.3"/><axis xyz="0 1 0"/>
+    <limit lower="-2.0" upper="2.0" effort="10" velocity="1"/>
+  </joint>
+  <joint name="tool_joint" type="fixed">
+    <parent link="link2"/><child link="tool"/><origin xyz="0 0 0.1"/>
+  </joint>
+</robot>
+"""
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One two-station run, recorded once for the tests that read it."""
+    out = tmp_path_factory.mktemp("run")
+    urdf = out / "two_link.urdf"
+    urdf.write_text(URDF)
+    master = RunLog(RUN_ID, "master", out / "rerun" / "master.rrd")
+    slave = RunLog(RUN_ID, "slave", out / "rerun" / "slave.rrd")
+    slave.log_robot_urdf(urdf, JOINTS)
+    for viz in (master, slave):
+        viz.set_t0_ns(T0_NS)
+    for i in range(300):
+        t = T0_NS + i * DT_NS
+        a = 0.02 * i
+        master.set_time_ns(t)
+        master.log_position("master_fused", [0.1 * np.cos(a), 0.1 * np.sin(a), 0.3])
+        master.log_vector("force/rendered", [0.1 * i, 0.0, -1.0], ("x", "y", "z"))
+        master.log_scalar("loop/master/step_us", 100.0 + i)
+        slave.set_time_ns(t)
+        slave.log_scalar("weights/copilot_x", i / 300)
+        slave.log_position("ee", [0.1 * np.cos(a), 0.1 * np.sin(a), 0.3])
+        slave.log_path_point("ee", [0.1 * np.cos(a), 0.1 * np.sin(a), 0.3])
+        slave.log_joint_positions([0.01 * i, -0.005 * i])
+        if i % 100 == 0:
+            master.log_text("log/master", f"tick {i}", "WARNING")
+            slave.log_text("log/slave", f"tick {i}")
+    master.close()
+    slave.close()
+    slave.close()  # twice is fine
+    return out
+
+
+def _table(path: Path, entity: str):
+    """All rows of `entity` in the file's first recording, as one pyarrow table sorted by time."""
+    import pyarrow as pa
+    import rerun as rr
+
+    batches = [c.to_record_batch() for c in rr.chunk.RrdReader(path).stream() if c.entity_path == entity]
+    assert batches, f"no chunk for {entity} in {path.name}"
+    table = pa.Table.from_batches([b.select([f.name for f in batches[0].schema]) for b in batches])
+    return table.sort_by("time") if "time" in table.column_names else table
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_import_and_disabled_logger_do_not_load_rerun(tmp_path: Path) -> None:
+    code = (
+        "import sys; from common.rerun_log import RunLog; v = RunLog('r', 's', None); "
+        "v.set_time_ns(1); v.log_scalar('a', 1.0); v.close(); print('rerun' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True, timeout=60
+    )
+    assert out.stdout.strip() == "False"
+
+
+def test_disabled_logger_is_a_no_op(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    viz = RunLog(RUN_ID, "master", None)
+    assert not viz.enabled
+    viz.log_scalar("a", 1.0)  # no time set, no URDF: still nothing happens
+    viz.log_joint_positions([0.0, 1.0, 2.0])
+    viz.set_t0_ns(T0_NS)
+    viz.set_time_ns(T0_NS)
+    viz.log_robot_urdf(tmp_path / "missing.urdf", ["j"])
+    viz.log_position("p", [1.0, 2.0, 3.0])
+    viz.log_path_point("p", [1.0, 2.0, 3.0])
+    viz.log_vector("v", [1.0], ["x"])
+    viz.log_text("log", "hello")
+    viz.flush()
+    viz.close()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_each_station_file_verifies_and_holds_its_own_entities(run_dir: Path) -> None:
+    master, slave = run_dir / "rerun" / "master.rrd", run_dir / "rerun" / "slave.rrd"
+    for path in (master, slave):
+        verify_recording(path)
+    m, s = describe_recording(master), describe_recording(slave)
+    assert m.stores == s.stores == (("teleop", RUN_ID),)
+    assert "/world/master_fused" in m.entity_paths and "/world/ee" not in m.entity_paths
+    assert "/world/ee" in s.entity_paths and "/world/master_fused" not in s.entity_paths
+    assert {"time", "task_time"} <= m.timelines
+
+
+def test_merged_recording_is_one_recording_with_both_stations(run_dir: Path) -> None:
+    merged = merge_recordings(
+        [run_dir / "rerun" / "master.rrd", run_dir / "rerun" / "slave.rrd"], run_dir / "recording.rrd"
+    )
+    assert merged == run_dir / "recording.rrd"
+    verify_recording(merged)
+    summary = describe_recording(merged)
+    assert summary.stores == (("teleop", RUN_ID),)
+    expected = {
+        "/world/master_fused",
+        "/plots/position/x/master_fused",
+        "/force/rendered/z",
+        "/loop/master/step_us",
+        "/log/master",
+        "/world/ee",
+        "/world/ee_path",
+        "/weights/copilot_x",
+        "/log/slave",
+        "/tf_static",
+        f"/{JOINT_TRANSFORMS_ENTITY}/joint1",
+        f"/{JOINT_TRANSFORMS_ENTITY}/joint2",
+    }
+    assert expected <= summary.entity_paths
+    assert {"time", "task_time"} <= summary.timelines
+    t = _table(merged, "/loop/master/step_us")
+    assert t.num_rows == 300  # nothing lost or duplicated by the merge
+    plain = merge_recordings(
+        [run_dir / "rerun" / "master.rrd", run_dir / "rerun" / "slave.rrd"],
+        run_dir / "recording_plain.rrd",
+        compact=False,
+    )
+    verify_recording(plain)
+    assert describe_recording(plain) == summary
+    assert _table(plain, "/loop/master/step_us").num_rows == 300
+
+
+def test_file_only_logging_sends_full_batches(run_dir: Path) -> None:
+    """300 ticks with the default flush_ticks=200: two chunks per entity, not one per tick."""
+    import rerun as rr
+
+    chunks = [
+        c
+        for c in rr.chunk.RrdReader(run_dir / "rerun" / "master.rrd").stream()
+        if c.entity_path == "/loop/master/step_us"
+    ]
+    assert sorted(c.num_rows for c in chunks) == [100, 200]
+
+
+def test_scalars_round_trip_with_both_timelines(run_dir: Path) -> None:
+    t = _table(run_dir / "rerun" / "master.rrd", "/force/rendered/x")
+    time_ns = t.column("time").cast("int64").to_numpy()
+    task_ns = t.column("task_time").cast("int64").to_numpy()
+    values = np.array([v[0] for v in t.column("Scalars:scalars").to_pylist()])
+    np.testing.assert_array_equal(time_ns, T0_NS + np.arange(300) * DT_NS)
+    np.testing.assert_array_equal(task_ns, np.arange(300) * DT_NS)
+    np.testing.assert_allclose(values, 0.1 * np.arange(300))
+    field = t.schema.field("Scalars:scalars")
+    assert field.metadata[b"rerun:archetype"] == b"rerun.archetypes.Scalars"
+    assert field.metadata[b"rerun:component_type"] == b"rerun.components.Scalar"
+    pts = _table(run_dir / "rerun" / "master.rrd", "/world/master_fused")
+    np.testing.assert_allclose(
+        pts.column("Points3D:positions").to_pylist()[7][0],
+        [0.1 * np.cos(0.14), 0.1 * np.sin(0.14), 0.3],
+        atol=1e-7,
+    )
+
+
+def test_samples_before_t0_have_only_the_time_timeline(tmp_path: Path) -> None:
+    path = tmp_path / "a.rrd"
+    with RunLog(RUN_ID, "master", path) as viz:
+        viz.set_time_ns(T0_NS - DT_NS)
+        viz.log_scalar("early", 1.0)
+        viz.set_t0_ns(T0_NS)
+        viz.set_time_ns(T0_NS + DT_NS)
+        viz.log_scalar("late", 2.0)
+    assert "task_time" not in _table(path, "/early").column_names
+    assert _table(path, "/late").column("task_time").cast("int64").to_pylist() == [DT_NS]
+
+
+def _urdf_joints(path: Path) -> dict[str, dict]:
+    """The URDF's joints parsed independently of Rerun (xml.etree)."""
+
+    def floats(elem: ET.Element | None, key: str, default: str) -> list[float]:
+        return [float(v) for v in (elem.get(key, default) if elem is not None else default).split()]
+
+    out = {}
+    for j in ET.parse(path).getroot().iter("joint"):
+        origin = j.find("origin")
+        out[j.attrib["name"]] = {
+            "parent": j.find("parent").attrib["link"],
+            "child": j.find("child").attrib["link"],
+            "xyz": floats(origin, "xyz", "0 0 0"),
+            "rpy": floats(origin, "rpy", "0 0 0"),
+            "axis": floats(j.find("axis"), "xyz", "1 0 0"),
+        }
+    return out
+
+
+def test_joint_transforms_drive_the_frames_the_urdf_loader_created(run_dir: Path) -> None:
+    slave = run_dir / "rerun" / "slave.rrd"
+    urdf = _urdf_joints(run_dir / "two_link.urdf")
+    # Frames the built-in URDF importer logged for the joint origins.
+    tf_static = _table(slave, "/tf_static")
+    loader_frames = {
+        (p[0], c[0])
+        for p, c in zip(
+            tf_static.column("Transform3D:parent_frame").to_pylist(),
+            tf_static.column("Transform3D:child_frame").to_pylist(),
+            strict=True,
+        )
+    }
+    assert {(j["parent"], j["child"]) for j in urdf.values()} == loader_frames
+    # The importer's geometry sits under world/robot/<robot name>/.
+    entities = describe_recording(slave).entity_paths
+    assert "/world/robot/two_link/visual_geometries/link1/visual_0" in entities
+    for k, name in enumerate(JOINTS):
+        t = _table(slave, f"/{JOINT_TRANSFORMS_ENTITY}/{name}")
+        assert t.num_rows == 300
+        parents = {p[0] for p in t.column("Transform3D:parent_frame").to_pylist()}
+        children = {c[0] for c in t.column("Transform3D:child_frame").to_pylist()}
+        assert (parents, children) == ({urdf[name]["parent"]}, {urdf[name]["child"]})
+        # Value at tick 123: joint origin, then the rotation q about the joint axis (URDF semantics).
+        i = 123
+        q = (0.01, -0.005)[k] * i
+        assert t.column("time").cast("int64").to_pylist()[i] == T0_NS + i * DT_NS
+        expected = Rotation.from_euler("xyz", urdf[name]["rpy"]) * Rotation.from_rotvec(
+            q * np.asarray(urdf[name]["axis"])
+        )
+        quat = np.asarray(t.column("Transform3D:quaternion").to_pylist()[i][0])
+        assert abs(np.dot(quat, expected.as_quat())) == pytest.approx(1.0, abs=1e-6)
+        trans = t.column("Transform3D:translation").to_pylist()[i][0]
+        np.testing.assert_allclose(trans, urdf[name]["xyz"], atol=1e-7)
+
+
+def test_path_is_a_bounded_throttled_line_strip(tmp_path: Path) -> None:
+    path = tmp_path / "p.rrd"
+    with RunLog(RUN_ID, "slave", path, path_max_points=50, path_every=5, path_min_step_m=1e-3) as viz:
+        for i in range(200):
+            viz.set_time_ns(T0_NS + i * DT_NS)
+            viz.log_path_point("ee", [0.002 * i, 0.0, 0.0])  # 2 mm apart: every point kept
+            viz.log_path_point("ee", [0.002 * i + 1e-4, 0.0, 0.0])  # 0.1 mm on: dropped
+    t = _table(path, "/world/ee_path")
+    strips = [row[0] for row in t.column("LineStrips3D:strips").to_pylist()]
+    assert len(strips) == 1 + 200 // 5  # first pair, then every 5th new point
+    assert max(len(s) for s in strips) == 50
+    np.testing.assert_allclose(strips[-1][-1], [0.002 * 199, 0.0, 0.0], atol=1e-7)
+    np.testing.assert_allclose(strips[-1][0], [0.002 * 150, 0.0, 0.0], atol=1e-7)
+
+
+def test_verify_raises_on_corrupt_or_truncated_files(tmp_path: Path, run_dir: Path) -> None:
+    junk = tmp_path / "junk.rrd"
+    junk.write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(RuntimeError, match="rerun rrd verify"):
+        verify_recording(junk)
+    good = (run_dir / "rerun" / "master.rrd").read_bytes()
+    cut = tmp_path / "cut.rrd"
+    cut.write_bytes(good[: len(good) // 2])  # a station that died mid-run: no footer
+    with pytest.raises(RuntimeError, match="footer"):
+        verify_recording(cut)
+    with pytest.raises(FileNotFoundError):
+        verify_recording(tmp_path / "missing.rrd")
+    # ...but a cut file still merges, so the rest of the run stays viewable.
+    merged = merge_recordings([run_dir / "rerun" / "slave.rrd", cut], tmp_path / "merged.rrd")
+    verify_recording(merged)
+    for compact in (True, False):
+        with pytest.raises(RuntimeError, match="rerun rrd"):
+            merge_recordings([junk], tmp_path / "bad.rrd", compact=compact)
+
+
+def test_bad_input_raises(tmp_path: Path, run_dir: Path) -> None:
+    with pytest.raises(ValueError):
+        merge_recordings([], tmp_path / "x.rrd")
+    with pytest.raises(FileNotFoundError):
+        merge_recordings([tmp_path / "none.rrd"], tmp_path / "x.rrd")
+    with pytest.raises(ValueError):
+        RunLog("", "master", None)
+    with RunLog(RUN_ID, "slave", tmp_path / "v.rrd") as viz:
+        with pytest.raises(RuntimeError, match="set_time_ns"):
+            viz.log_scalar("a", 1.0)
+        viz.set_time_ns(T0_NS)
+        with pytest.raises(RuntimeError, match="log_robot_urdf"):
+            viz.log_joint_positions([0.0, 0.0])
+        with pytest.raises(ValueError):
+            viz.log_robot_urdf(run_dir / "two_link.urdf", ["joint1", "nope"])
+        with pytest.raises(ValueError, match="fixed"):
+            viz.log_robot_urdf(run_dir / "two_link.urdf", ["joint1", "tool_joint"])
+        viz.log_robot_urdf(run_dir / "two_link.urdf", JOINTS)
+        with pytest.raises(ValueError):
+            viz.log_joint_positions([0.0])
+        with pytest.raises(ValueError):
+            viz.log_vector("v", [1.0, 2.0], ["x"])
+        with pytest.raises(ValueError):
+            viz.log_position("p", [1.0, 2.0])
+        with pytest.raises(ValueError):
+            viz.log_text("log", "x", level="LOUD")
+
+
+def test_analytics_opt_out_reaches_the_cli(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, run_dir: Path
+) -> None:
+    monkeypatch.delenv("CI", raising=False)
+    monkeypatch.delenv("FORCE_RERUN_ANALYTICS", raising=False)
+    monkeypatch.delenv("XDG_CONFIG_HOME", raising=False)
+    monkeypatch.delenv("XDG_DATA_HOME", raising=False)
+    home = tmp_path / "home"
+    home.mkdir()
+    monkeypatch.setenv("HOME", str(home))
+    disable_analytics()
+    assert os.environ["CI"] == "1"
+    verify_recording(run_dir / "rerun" / "master.rrd")
+    # Without the opt-out the CLI writes ~/.config/rerun/analytics.json on its first run.
+    assert list(home.rglob("*")) == []
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="display detection is for Linux")
+def test_no_display_spawn_warns_and_keeps_saving(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    path = tmp_path / "s.rrd"
+    with caplog.at_level(logging.WARNING, logger="common.rerun_log"):
+        with RunLog(RUN_ID, "master", path, spawn_viewer=True) as viz:
+            viz.set_time_ns(T0_NS)
+            viz.log_scalar("a", 1.0)
+    assert "viewer not spawned" in caplog.text
+    verify_recording(path)
+    assert _table(path, "/a").num_rows == 1
+
+
+def test_serve_streams_over_grpc_and_web_while_saving(tmp_path: Path) -> None:
+    grpc_port, web_port = _free_port(), _free_port()
+    path = tmp_path / "served.rrd"
+    viz = RunLog(
+        RUN_ID, "slave", path, serve=True, grpc_port=grpc_port, web_port=web_port, bind_ip="127.0.0.1"
+    )
+    try:
+        assert viz.grpc_url == f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+        with socket.create_connection(("127.0.0.1", grpc_port), timeout=2.0):
+            pass
+        with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=5.0) as page:
+            assert page.status == 200 and b"<html" in page.read().lower()
+        viz.set_time_ns(T0_NS)
+        viz.log_scalar("a", 1.0)
+    finally:
+        viz.close()
+    verify_recording(path)
+    assert _table(path, "/a").num_rows == 1
+
+
+def test_size_of_2000_ticks_of_20_scalars(tmp_path: Path) -> None:
+    """A 1 kHz-like load: 2000 ticks of 20 scalars stays a small file (~1.4 MB, ~34 B a sample)."""
+    path = tmp_path / "bench.rrd"
+    values = np.random.default_rng(0).normal(size=(2000, 20))
+    labels = [f"s{k}" for k in range(20)]
+    with RunLog(RUN_ID, "bench", path) as viz:
+        viz.set_t0_ns(T0_NS)
+        for i in range(2000):
+            viz.set_time_ns(T0_NS + i * 1_000_000)
+            viz.log_vector("sig", values[i], labels)
+    verify_recording(path)
+    size = path.stat().st_size
+    assert 0.5e6 < size < 2.5e6
+    assert _table(path, "/sig/s7").num_rows == 2000

@@ -1,0 +1,197 @@
+"""Station step code driven with plain lists (no Zenoh, no clock): what goes in, what comes out."""
+
+from dataclasses import dataclass, field
+
+import msgspec
+import numpy as np
+import pytest
+
+from common.assembly import copilot_operator, master_operators, station_inputs
+from common.control import FixedArbitration, LinearExtrapolation
+from common.inbox import Inbox, stamp_and_encode
+from common.link import LinkConfig
+from common.messages import CopilotCommand, MasterCommand, SlaveState, encode
+from common.scenario import scenario_from_dict
+from common.signals import SignalLog
+from copilot_station.config import CopilotConfig
+from copilot_station.station import CopilotStation
+from master_station.config import MasterConfig
+from master_station.station import MasterStation
+from slave_station.config import SlaveConfig, make_arbitration, make_restoration
+from slave_station.station import SlaveStation
+
+T0 = 1_000_000_000_000
+DT_NS = 10_000_000
+
+
+def collect():
+    out = []
+    return out, lambda channel, msg: out.append((channel, msg))
+
+
+def test_master_publishes_fused_state_and_reflects_received_force():
+    s = scenario_from_dict({"kalman": {"preset": "consistent"}})
+    sig = SignalLog("master")
+    st = MasterStation(MasterConfig.from_scenario(s), master_operators(s), t0_ns=T0, epoch=7, signals=sig)
+    out, pub = collect()
+    for k in range(200):
+        st.step(T0 + k * DT_NS, pub)
+    assert [c for c, _ in out] == ["command"] * 200
+    msgs = [m for _, m in out]
+    assert [m.seq for m in msgs] == list(range(200)) and all(m.epoch == 7 for m in msgs)
+    last = np.asarray(msgs[-1].state_m)
+    x_ops = np.mean([op.position_m(199 * 0.01) for op in master_operators(s)], axis=0)
+    assert np.allclose(last[:, 0], x_ops, atol=1e-3)  # the fused position follows the operators
+    assert np.all(sig.signals["force_rendered"].values[-1] == [0.0, 0.0, 0.0])  # nothing received yet
+    st.receive(
+        SlaveState(
+            station="slave",
+            epoch=1,
+            seq=0,
+            send_ns=T0,
+            ee_pos_m=[0.5, 0, 0.2],
+            ee_vel_m_s=[0, 0, 0],
+            force_n=[0, 0, 3.0],
+            joint_pos_rad=[0.0] * 7,
+        ),
+        T0 + 5 * DT_NS,
+    )
+    st.step(T0 + 200 * DT_NS, pub)
+    assert sig.signals["force_rendered"].values[-1] == [0.0, 0.0, 3.0]
+    assert sig.signals["backward_delay_s"].values[-1] == [pytest.approx(0.05)]
+
+
+def test_copilot_publishes_its_filtered_state():
+    s = scenario_from_dict({})
+    sig = SignalLog("copilot")
+    st = CopilotStation(CopilotConfig.from_scenario(s), copilot_operator(s), t0_ns=T0, epoch=1, signals=sig)
+    out, pub = collect()
+    for k in range(100):
+        st.step(T0 + k * DT_NS, pub)
+    assert len(out) == 100 and isinstance(out[0][1], CopilotCommand)
+    assert np.asarray(out[-1][1].state_m).shape == (3, 3)
+
+
+@dataclass
+class FakeState:
+    ee_pos_m: np.ndarray
+    ee_vel_m_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    force_n: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    joint_pos_rad: np.ndarray = field(default_factory=lambda: np.zeros(7))
+
+
+class FakeRobot:
+    """A perfect Cartesian plant: the tool goes wherever it is commanded."""
+
+    JOINT_NAMES = tuple(f"j{i}" for i in range(7))
+    urdf_path = __file__
+
+    def __init__(self):
+        self.x = np.array([0.55, 0.0, 0.25])
+        self.commanded = []
+
+    def reset(self):
+        return FakeState(self.x.copy())
+
+    def command(self, x_target_m):
+        self.commanded.append(np.array(x_target_m))
+        self.x = np.array(x_target_m)
+        return np.zeros(7)
+
+    def step(self):
+        return FakeState(self.x.copy())
+
+
+def command(seq, x, v=0.0, send_ns=T0, station="master", cls=MasterCommand):
+    state = [[x, v, 0.0], [0.0, 0.0, 0.0], [0.2, 0.0, 0.0]]
+    extra = {"n_operators": 2} if cls is MasterCommand else {}
+    return cls(station=station, epoch=1, seq=seq, send_ns=send_ns, state_m=state, **extra)
+
+
+def slave(restoration=None, arbitration=None):
+    cfg = SlaveConfig()
+    return SlaveStation(
+        cfg,
+        FakeRobot(),
+        restoration or LinearExtrapolation(),
+        arbitration or FixedArbitration(0.5),
+        task=None,
+        t0_ns=T0,
+        epoch=1,
+        signals=SignalLog("slave"),
+    )
+
+
+def test_slave_holds_home_until_the_first_master_command():
+    st = slave()
+    out, pub = collect()
+    for k in range(10):
+        st.step(T0 + k * DT_NS, pub)
+    assert np.allclose(st.robot.x, [0.55, 0.0, 0.25])
+    assert all(isinstance(m, SlaveState) for _, m in out) and len(out) == 10
+
+
+def test_slave_restores_blends_and_tracks():
+    st = slave()
+    out, pub = collect()
+    now = T0 + 100 * DT_NS
+    st.receive(command(0, 0.50, v=0.1, send_ns=now - 500_000_000), now)  # sent 0.5 s ago
+    st.receive(command(0, 0.60, station="copilot", cls=CopilotCommand, send_ns=now), now)
+    for k in range(300):
+        st.step(now + k * DT_NS, pub)
+    final = st.signals.signals["final"].values[0]
+    # linear extrapolation: 0.50 + 0.1·0.5 = 0.55; Eq. 13 with w = 0.5: 0.5·0.60 + 0.5·0.55
+    assert final[0] == pytest.approx(0.575)
+    assert st.signals.signals["weight"].values[0] == [0.5, 0.5, 0.5]
+    assert st.signals.signals["forward_delay_s"].values[0] == [pytest.approx(0.5)]
+
+
+def test_slave_limits_speed_and_workspace():
+    st = slave(arbitration=FixedArbitration(0.0))
+    out, pub = collect()
+    st.receive(command(0, 2.0, send_ns=T0), T0)  # far outside the box
+    for k in range(1, 400):
+        st.step(T0 + k * DT_NS, pub)
+    steps = np.diff(np.asarray(st.robot.commanded), axis=0)
+    assert np.max(np.linalg.norm(steps, axis=1)) <= 0.25 * 0.01 + 1e-12
+    assert st.robot.x[0] == pytest.approx(SlaveConfig().workspace_max_m[0])
+
+
+def test_strategy_factories():
+    for mode in ("none", "linear_extrapolation"):
+        assert make_restoration(SlaveConfig(restoration=mode)).name == mode
+    for mode, w in (("fixed", 0.5), ("master_only", 0.0), ("copilot_only", 1.0)):
+        a = make_arbitration(SlaveConfig(arbitration=mode))
+        assert a.name == mode and np.allclose(a.weights(None), w)
+    with pytest.raises(ValueError, match="not available"):
+        make_restoration(SlaveConfig(restoration="ddpg"))
+
+
+def test_control_logic_cannot_see_the_configured_delay():
+    """Station configs built from scenarios that differ only in the link are identical."""
+    a = scenario_from_dict({"link": {"forward_delay_s": 0.1, "backward_delay_s": 0.1}})
+    b = scenario_from_dict({"link": {"forward_delay_s": 0.9, "backward_delay_s": 0.7, "jitter_s": 0.05}})
+    for cfg in (MasterConfig, CopilotConfig, SlaveConfig):
+        assert cfg.from_scenario(a) == cfg.from_scenario(b)
+        assert not any("delay" in f or "jitter" in f for f in cfg.__dataclass_fields__)
+
+
+def test_inbox_decodes_delays_orders_and_counts_rejections():
+    sig = SignalLog("slave")
+    inbox = Inbox("master", MasterCommand, LinkConfig(delay_s=0.5), sig, allowed_stations={"master"})
+    for seq in range(3):
+        inbox.push_payload(stamp_and_encode(command(seq, 0.5), T0 + seq * DT_NS), T0 + seq * DT_NS)
+    inbox.push_payload(b"junk", T0)
+    inbox.push_payload(encode(command(0, 0.5, station="mallory")), T0)
+    inbox.push_payload(encode(command(1, 0.5)), T0 + 3 * DT_NS)  # a replay of seq 1
+    assert inbox.pop_ready(T0 + 499_999_999) == []
+    got = inbox.pop_ready(T0 + 600_000_000)
+    assert [m.seq for m in got] == [0, 1, 2]
+    assert dict(sig.rejected) == {"malformed": 1, "unknown_station": 1, "duplicate_or_replay": 1}
+
+
+def test_slave_inputs_follow_the_scenario():
+    s = scenario_from_dict({"copilot": {"enabled": False}})
+    assert [i.name for _, i in station_inputs("slave", s, "r", SignalLog("slave"))] == ["master"]
+    s2 = msgspec.structs.replace(s, copilot=msgspec.structs.replace(s.copilot, enabled=True))
+    assert len(station_inputs("slave", s2, "r", SignalLog("slave"))) == 2
