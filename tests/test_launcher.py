@@ -1,0 +1,103 @@
+"""`teleop up` supervision: a dying station fails the run with its name; Ctrl-C stops everything cleanly."""
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from common.zenoh_net import free_tcp_endpoint
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIO = ROOT / "scenarios" / "triple_pilot.toml"
+
+
+class Up:
+    """`teleop up` in the background, its merged output collected line by line."""
+
+    def __init__(self, out: Path, run_id: str) -> None:
+        self.run_id = run_id
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "teleop.cli",
+                "up",
+                str(SCENARIO),
+                "--out",
+                str(out),
+                "--duration",
+                "60",
+                "--router",
+                free_tcp_endpoint(),
+                "--run-id",
+                run_id,
+            ],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        self.lines: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    def wait_for(self, text: str, count: int = 1, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while sum(text in line for line in self.lines) < count:
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                pytest.fail(f"never saw {text!r} x{count}:\n" + "".join(self.lines))
+            time.sleep(0.1)
+
+    def station_pids(self) -> dict[str, int]:
+        out = subprocess.run(
+            ["pgrep", "-af", "--", f"--run-id {self.run_id}"], capture_output=True, text=True
+        ).stdout
+        pids = {}
+        for line in out.splitlines():
+            pid, cmd = line.split(" ", 1)
+            for role in ("master", "copilot", "slave"):
+                if f"-m {role}_station" in cmd:
+                    pids[role] = int(pid)
+        return pids
+
+
+def alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_a_dying_station_fails_the_run_and_stops_the_others(tmp_path):
+    up = Up(tmp_path / "run", "dies")
+    up.wait_for("running 60.0 s", count=3)
+    pids = up.station_pids()
+    assert set(pids) == {"master", "copilot", "slave"}, pids
+    subprocess.run(["kill", "-KILL", str(pids["slave"])], check=True)
+    code = up.proc.wait(timeout=30)
+    output = "".join(up.lines)
+    assert code == 1, output
+    assert "station slave exited with code -9" in output
+    time.sleep(0.5)
+    assert not any(alive(p) for p in pids.values()), "stations left running"
+
+
+def test_ctrl_c_stops_all_stations_cleanly(tmp_path):
+    up = Up(tmp_path / "run", "ctrlc")
+    up.wait_for("running 60.0 s", count=3)
+    pids = up.station_pids()
+    time.sleep(1.0)
+    up.proc.send_signal(signal.SIGINT)
+    code = up.proc.wait(timeout=30)
+    assert code == 130, "".join(up.lines)
+    for role in ("master", "copilot", "slave"):  # each station wrote its signals on the way out
+        assert (tmp_path / "run" / "signals" / f"{role}.json").exists(), role
+    assert not any(alive(p) for p in pids.values())
