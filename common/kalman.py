@@ -240,13 +240,25 @@ class FusionKalman:
     An all-NaN step is a pure prediction.
     """
 
-    def __init__(self, preset: KalmanPreset, n_obs: int, control_dt_s: float, n_axes: int = 3) -> None:
+    def __init__(
+        self,
+        preset: KalmanPreset,
+        n_obs: int,
+        control_dt_s: float,
+        n_axes: int = 3,
+        backend: str = "numpy",
+    ) -> None:
         if n_obs < 1:
             raise ValueError(f"n_obs must be at least 1, got {n_obs}")
         if n_axes < 1:
             raise ValueError(f"n_axes must be at least 1, got {n_axes}")
         if not (np.isfinite(control_dt_s) and control_dt_s > 0.0):
             raise ValueError(f"control_dt_s must be positive, got {control_dt_s}")
+        if backend not in ("numpy", "filterpy"):
+            raise ValueError(f"backend must be 'numpy' or 'filterpy', got {backend!r}")
+        self.backend = backend
+        """"numpy": all axes at once in stacked arrays (~10x faster); "filterpy": one filterpy call per axis
+        and observation, the reference the numpy path is tested against."""
         self.preset = preset
         self.n_obs = int(n_obs)
         self.n_axes = int(n_axes)
@@ -254,6 +266,9 @@ class FusionKalman:
         self.time_scale = preset.model_dt_s / self.control_dt_s
         """s = model_dt_s / control_dt_s: ẋ_SI = ẋ_model · s, ẍ_SI = ẍ_model · s²."""
         self._si_scale = np.array([1.0, self.time_scale, self.time_scale**2])
+        self._A = np.asarray(preset.A, dtype=np.float64)
+        self._c = np.asarray(preset.C, dtype=np.float64).reshape(-1)
+        self._I = np.eye(DIM_X)
         if preset.name == "paper" and not np.isclose(self.time_scale, 1.0):
             logger.info(
                 "Kalman preset 'paper' assumes a %.3g s step, control at %.3g s: output rescaled by %.3g",
@@ -265,8 +280,8 @@ class FusionKalman:
 
     def reset(self) -> None:
         """Back to X̂ = 0, P = P0 on every axis."""
-        self._x = [np.zeros(DIM_X) for _ in range(self.n_axes)]
-        self._P = [np.array(self.preset.P0) for _ in range(self.n_axes)]
+        self._x = np.zeros((self.n_axes, DIM_X))
+        self._P = np.repeat(np.array(self.preset.P0)[None], self.n_axes, axis=0)
 
     def step(self, z_m: np.ndarray) -> np.ndarray:
         """One predict and up to n_obs scalar updates per axis.
@@ -280,14 +295,33 @@ class FusionKalman:
         if np.any(np.isinf(z_m)):
             raise ValueError("z_m must be finite or NaN (missing)")
         p = self.preset
-        # Same maths as `predict` / `update_scalar`, called on filterpy directly: the inputs are already
-        # checked float64, and the wrappers' checks cost ~10 % of a step.
-        for k in range(self.n_axes):
-            x, P = _fp_predict(self._x[k], self._P[k], F=p.A, Q=p.W)  # Eq. 3, Eq. 6 outer part
-            for z in z_m[:, k]:
-                if not np.isnan(z):
-                    x, P = _fp_update(x, P, float(z), p.R, p.C)  # Eq. 4–5, Eq. 6 inner part (Joseph)
-            self._x[k], self._P[k] = x, P
+        if self.backend == "filterpy":
+            # Same maths as `predict` / `update_scalar`, called on filterpy directly: the inputs are already
+            # checked float64, and the wrappers' checks cost ~10 % of a step.
+            for k in range(self.n_axes):
+                x, P = _fp_predict(self._x[k], self._P[k], F=p.A, Q=p.W)  # Eq. 3, Eq. 6 outer part
+                for z in z_m[:, k]:
+                    if not np.isnan(z):
+                        x, P = _fp_update(x, P, float(z), p.R, p.C)  # Eq. 4–5, Eq. 6 inner part (Joseph)
+                self._x[k], self._P[k] = x, P
+            return self.state_si
+        # All axes at once (they share A, W, C, R): stacked (n_axes, 3) states and (n_axes, 3, 3) covariances.
+        A, c = self._A, self._c
+        x = self._x @ A.T  # Eq. 3: X* = A X̂
+        P = A @ self._P @ A.T + p.W  # Eq. 6, outer part: A P Aᵀ + W
+        for z in z_m:  # one scalar observation row per operator, sequentially
+            has = ~np.isnan(z)
+            if not has.any():
+                continue
+            PCt = P @ c  # (n_axes, 3)
+            S = PCt @ c + p.R  # C P Cᵀ + R, one scalar per axis
+            K = PCt / S[:, None]  # Eq. 5
+            innov = np.where(has, z - x @ c, 0.0)
+            x = x + K * innov[:, None]  # Eq. 4
+            IKC = self._I - K[:, :, None] * c[None, None, :]
+            P_new = IKC @ P @ IKC.transpose(0, 2, 1) + p.R * (K[:, :, None] * K[:, None, :])  # Joseph form
+            P = np.where(has[:, None, None], P_new, P)
+        self._x, self._P = x, P
         return self.state_si
 
     @property

@@ -278,7 +278,7 @@ def test_P0_1e15_float64_transient() -> None:
     for name in ("consistent", "paper"):
         p = make_preset(name, CONTROL_DT_S)
         exact = _exact_fusion(p, zs)
-        kf = FusionKalman(p, 2, CONTROL_DT_S, n_axes=1)
+        kf = FusionKalman(p, 2, CONTROL_DT_S, n_axes=1, backend="filterpy")
         min_eig = []
         for i in range(n):
             kf.step(zs[i][:, None])
@@ -389,9 +389,10 @@ def test_time_scale() -> None:
 
 @pytest.mark.parametrize("preset_name", ["paper", "consistent"])
 def test_fusion_matches_filterpy_kalmanfilter(preset_name: str) -> None:
+    """The filterpy backend is filterpy itself, call for call."""
     p = make_preset(preset_name, CONTROL_DT_S)
     n_axes, n_obs = 3, 2
-    fk = FusionKalman(p, n_obs, CONTROL_DT_S, n_axes)
+    fk = FusionKalman(p, n_obs, CONTROL_DT_S, n_axes, backend="filterpy")
     kfs = []
     for _ in range(n_axes):
         kf = KalmanFilter(dim_x=3, dim_z=1)
@@ -452,3 +453,39 @@ def test_fusion_rejects_bad_input_and_resets() -> None:
     kf.reset()
     np.testing.assert_array_equal(kf.state_si, np.zeros((3, 3)))
     np.testing.assert_array_equal(kf.P, np.broadcast_to(paper_preset().P0, (3, 3, 3)))
+
+
+@pytest.mark.parametrize(
+    "preset, rtol",
+    [
+        (consistent_preset(CONTROL_DT_S, P0_scale=1e6), 1e-10),  # well-conditioned: equal to round-off
+        (paper_preset(), 1e-9),  # P0 = 1e15, model units stay well scaled
+    ],
+)
+def test_numpy_backend_equals_filterpy(preset, rtol) -> None:
+    """The vectorised backend (all axes at once) gives filterpy's numbers, NaN rows included."""
+    n_axes, n_obs = 3, 2
+    fast = FusionKalman(preset, n_obs, CONTROL_DT_S, n_axes, backend="numpy")
+    ref = FusionKalman(preset, n_obs, CONTROL_DT_S, n_axes, backend="filterpy")
+    rng = np.random.default_rng(9)
+    for i in range(300):
+        z = 0.2 + 0.05 * np.sin(0.03 * i) + 1e-4 * rng.standard_normal((n_obs, n_axes))
+        if i % 7 == 3:
+            z[0, 1] = np.nan  # one operator missing on one axis
+        if i % 11 == 5:
+            z[:] = np.nan  # a pure prediction
+        np.testing.assert_allclose(fast.step(z), ref.step(z), rtol=rtol, atol=1e-12)
+    np.testing.assert_allclose(fast.P, ref.P, rtol=1e-6, atol=1e-18)
+
+
+def test_numpy_backend_converges_to_filterpy_with_P0_1e15() -> None:
+    """consistent preset, P0 = 1e15: the first steps are float64 round-off in both (see the transient test);
+    after it has died out the two backends agree."""
+    p = consistent_preset(CONTROL_DT_S)
+    fast = FusionKalman(p, 2, CONTROL_DT_S, backend="numpy")
+    ref = FusionKalman(p, 2, CONTROL_DT_S, backend="filterpy")
+    rng = np.random.default_rng(4)
+    for i in range(400):
+        z = 0.3 + 0.02 * np.sin(0.05 * i) + 1e-4 * rng.standard_normal((2, 3))
+        a, b = fast.step(z), ref.step(z)
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
