@@ -100,7 +100,18 @@ def loop_stats(st: StationSignals) -> dict | None:
         "step_us_p50": _pct(step_ns / 1e3, 50),
         "step_us_p99": _pct(step_ns / 1e3, 99),
         "start_lateness_us_p99": _pct(lateness_ns / 1e3, 99),
+        "max_consecutive_overruns": longest_run(overrun > 0),
+        "missed_ticks": int(st.meta.get("loop", {}).get("missed_ticks", 0)),
     }
+
+
+def longest_run(flags: np.ndarray) -> int:
+    """Length of the longest run of consecutive True values."""
+    best = run = 0
+    for f in flags:
+        run = run + 1 if f else 0
+        best = max(best, run)
+    return best
 
 
 def compute_metrics(stations: dict[str, StationSignals]) -> dict:

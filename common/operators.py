@@ -162,6 +162,10 @@ class SyntheticOperator:
         self._drift_f_hz = rng.uniform(*DRIFT_BAND_HZ, size=shape)
         self._drift_phase = rng.uniform(0.0, 2.0 * np.pi, size=shape)
         self._drift_amp = np.full(shape, spec.drift_m / DRIFT_COMPONENTS)
+        # Tremor and drift stacked for the scalar fast path: Σ amp·sin(ω t + φ) per axis.
+        self._osc_amp = np.concatenate([self._tremor_amp, self._drift_amp], axis=1)
+        self._osc_w = 2.0 * np.pi * np.concatenate([self._tremor_f_hz, self._drift_f_hz], axis=1)
+        self._osc_phase = np.concatenate([self._tremor_phase, self._drift_phase], axis=1)
 
     # --- components, each (3,) for a scalar time or (N, 3) for N times ---
 
@@ -211,8 +215,30 @@ class SyntheticOperator:
         return path + self.tremor_m(t) + self.drift_m(t) + self.error_offset_m(t)
 
     def position_m(self, t_s: float) -> np.ndarray:
-        """Commanded position (3,) at task time t_s."""
-        return self.positions_m(np.array([float(t_s)]))[0]
+        """Commanded position (3,) at task time t_s.
+
+        The same sum as `positions_m` (a test holds them equal) on a scalar fast path: this runs every
+        tick of a station loop, where numpy's per-call overhead on (1, 3, k) arrays dominates.
+        """
+        t = float(t_s)
+        out = self.task.position_m(max(t - self.spec.lag_s, 0.0))
+        osc = self._osc_amp * np.sin(self._osc_w * t + self._osc_phase)  # tremor and drift, (3, k)
+        out = out + osc.sum(axis=1)
+        if self.spec.errors:
+            keep = 1.0  # 1 − suppression(t), scalar form
+            for w in self.attentive_to:
+                if w.start_s < t < w.end_s:
+                    ramp_s = min(ATTENTION_RAMP_S, w.duration_s / 4.0)
+                    up = 0.5 * (1.0 - math.cos(math.pi * min((t - w.start_s) / ramp_s, 1.0)))
+                    down = 0.5 * (1.0 - math.cos(math.pi * min((w.end_s - t) / ramp_s, 1.0)))
+                    keep *= 1.0 - up * down
+            for e in self.spec.errors:
+                if e.start_s < t < e.start_s + e.duration_s and keep > 0.0:
+                    phase = (t - e.start_s) / e.duration_s
+                    out[AXES.index(e.axis)] += (
+                        keep * e.amplitude_m * 0.5 * (1.0 - math.cos(2.0 * math.pi * phase))
+                    )
+        return out
 
 
 class ReplayOperator:

@@ -10,6 +10,7 @@ callbacks only enqueue payloads with their arrival time; one loop thread owns th
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import signal
@@ -68,6 +69,7 @@ class StationRuntime:
         required_roles: set[str] | None = None,
         stop: threading.Event | None = None,
         on_start: Callable[[int], object] | None = None,
+        spin_us: float = 150.0,
     ) -> None:
         self.session = session
         self.station = station
@@ -81,6 +83,7 @@ class StationRuntime:
         self.stop = stop or threading.Event()
         self.on_start = on_start
         self.stats = LoopStats()
+        self.spin_ns = int(spin_us * 1e3)
         self._arrivals: queue.SimpleQueue[tuple[int, bytes, int]] = queue.SimpleQueue()
         self._inboxes = [inbox for _, inbox in inputs]
         self._subs = []
@@ -183,11 +186,30 @@ class StationRuntime:
 
     # ------------------------------------------------------------ loop
 
-    def _drain(self, timeout_s: float) -> None:
-        try:
-            item = self._arrivals.get(timeout=timeout_s) if timeout_s > 0 else self._arrivals.get_nowait()
-        except queue.Empty:
+    def _wait_until(self, wake_ns: int) -> None:
+        """Sleep, then spin, until `wake_ns` or the next arrival, whichever comes first.
+
+        Sleep-then-spin: a timed wait wakes up ~0.1 ms late on a loaded Linux box, so the loop blocks on
+        the arrival queue until `spin_ns` before the deadline and polls for the rest (at most `spin_ns` of
+        CPU per wake-up). An arrival ends the wait at once, since it may be due for release now.
+        """
+        q = self._arrivals
+        while True:
+            remaining = wake_ns - time.time_ns()
+            try:
+                if remaining > self.spin_ns:
+                    item = q.get(timeout=(remaining - self.spin_ns) * 1e-9)
+                else:
+                    item = q.get_nowait()
+            except queue.Empty:
+                if remaining <= 0:
+                    return
+                continue
+            self._accept(item)
             return
+
+    def _accept(self, item: tuple[int, bytes, int]) -> None:
+        """Feed an arrival, and any others already queued, into the inboxes."""
         while True:
             idx, payload, arrival_ns = item
             self._inboxes[idx].push_payload(payload, arrival_ns)
@@ -216,6 +238,10 @@ class StationRuntime:
         log.info("t0 = %d; running %.1f s at %.0f Hz", t0, self.duration_ns * 1e-9, 1e9 / self.period_ns)
         next_tick = t0
         next_announce = t0
+        # Everything allocated so far (imports, models, the robot) is long-lived: freeze it out of the
+        # collector's generations so a collection during the loop only walks what the loop allocates.
+        gc.collect()
+        gc.freeze()
         rec = self.signals.record
         viz = getattr(self.station, "viz", None)
         while not self.stop.is_set():
@@ -227,7 +253,7 @@ class StationRuntime:
                 r = inbox.next_release_ns()
                 if r is not None and r < wake:
                     wake = r
-            self._drain((wake - now) * 1e-9)
+            self._wait_until(wake)
             self._release()
             now = time.time_ns()
             if now < next_tick:
@@ -244,8 +270,8 @@ class StationRuntime:
                 viz.log_scalar(f"loop/{self.station_id}/step_us", (step_end - step_start) * 1e-3)
                 viz.log_scalar(f"loop/{self.station_id}/start_lateness_us", (step_start - next_tick) * 1e-3)
             next_tick += self.period_ns
-            if step_end >= next_tick:  # fell more than a tick behind: skip to the grid, count it
-                missed = (step_end - next_tick) // self.period_ns + 1
+            if step_end >= next_tick + self.period_ns:  # a whole period passed: skip to the grid, count it
+                missed = (step_end - next_tick) // self.period_ns
                 self.stats.missed_ticks += missed
                 next_tick += missed * self.period_ns
             if step_start >= next_announce:
