@@ -23,7 +23,7 @@ class Signal:
     """One named signal: sample times (ns, shared clock) and a fixed-length vector per sample."""
 
     t_ns: list[int] = field(default_factory=list)
-    values: list[list[float]] = field(default_factory=list)
+    values: list[np.ndarray] = field(default_factory=list)
 
     def array(self) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(self.t_ns, dtype=np.int64), np.asarray(self.values, dtype=np.float64)
@@ -43,10 +43,8 @@ class SignalLog:
         if sig is None:
             sig = self.signals[name] = Signal()
         sig.t_ns.append(int(t_ns))
-        if np.isscalar(values):
-            sig.values.append([float(values)])
-        else:
-            sig.values.append([float(v) for v in np.ravel(values)])
+        # Keep a float64 copy as it is; converting to lists happens once, when the file is written.
+        sig.values.append(np.array(values, dtype=np.float64).reshape(-1))
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] += 1
@@ -54,7 +52,10 @@ class SignalLog:
     def to_builtins(self) -> dict:
         return {
             "meta": {"station": self.station, **self.meta},
-            "signals": {k: {"t_ns": s.t_ns, "values": s.values} for k, s in self.signals.items()},
+            "signals": {
+                k: {"t_ns": s.t_ns, "values": np.asarray(s.values, dtype=np.float64).tolist()}
+                for k, s in self.signals.items()
+            },
             "rejected": dict(self.rejected),
         }
 

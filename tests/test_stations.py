@@ -57,8 +57,8 @@ def test_master_publishes_fused_state_and_reflects_received_force():
         T0 + 5 * DT_NS,
     )
     st.step(T0 + 200 * DT_NS, pub)
-    assert sig.signals["force_rendered"].values[-1] == [0.0, 0.0, 3.0]
-    assert sig.signals["backward_delay_s"].values[-1] == [pytest.approx(0.05)]
+    assert sig.signals["force_rendered"].values[-1].tolist() == [0.0, 0.0, 3.0]
+    assert sig.signals["backward_delay_s"].values[-1].tolist() == [pytest.approx(0.05)]
 
 
 def test_copilot_publishes_its_filtered_state():
@@ -142,8 +142,8 @@ def test_slave_restores_blends_and_tracks():
     final = st.signals.signals["final"].values[0]
     # linear extrapolation: 0.50 + 0.1·0.5 = 0.55; Eq. 13 with w = 0.5: 0.5·0.60 + 0.5·0.55
     assert final[0] == pytest.approx(0.575)
-    assert st.signals.signals["weight"].values[0] == [0.5, 0.5, 0.5]
-    assert st.signals.signals["forward_delay_s"].values[0] == [pytest.approx(0.5)]
+    assert st.signals.signals["weight"].values[0].tolist() == [0.5, 0.5, 0.5]
+    assert st.signals.signals["forward_delay_s"].values[0].tolist() == [pytest.approx(0.5)]
 
 
 def test_slave_limits_speed_and_workspace():
