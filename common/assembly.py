@@ -43,12 +43,19 @@ def master_operators(s: Scenario) -> list[Operator]:
     return [make_operator(m, task, s.master_seed(k)) for k, m in enumerate(s.masters)]
 
 
-def copilot_operator(s: Scenario) -> Operator:
-    """The co-pilot; an attentive one knows the masters' error windows (paper §III-A)."""
+def copilot_operator(s: Scenario, k: int = 0) -> Operator:
+    """Co-pilot k (from 0); an attentive one knows the masters' error windows (paper §III-A).
+
+    Several co-pilots (`[copilot] n_operators`) share the settings and differ by seed (own seed + k).
+    """
     watch: tuple[SubjectiveError, ...] = ()
     if s.copilot.attentive:
         watch = tuple(e for m in s.masters for e in _errors(m))
-    return make_operator(s.copilot, task_path(s), s.copilot_seed(), attentive_to=watch)
+    return make_operator(s.copilot, task_path(s), s.copilot_seed() + k, attentive_to=watch)
+
+
+def copilot_operators(s: Scenario) -> list[Operator]:
+    return [copilot_operator(s, k) for k in range(s.copilot.n_operators)]
 
 
 def forward_link(s: Scenario) -> LinkConfig:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import gc
 import logging
 import queue
+import resource
 import signal
 import threading
 import time
@@ -283,6 +284,7 @@ class StationRuntime:
             "missed_ticks": self.stats.missed_ticks,
             "period_ns": self.period_ns,
         }
+        self.signals.meta["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         return self.stats
 
     def close(self) -> None:

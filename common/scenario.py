@@ -61,6 +61,7 @@ class CopilotConfig(OperatorConfig, frozen=True, kw_only=True):
 
     enabled: bool = True
     attentive: bool = False  # suppresses its own errors while a master is in error
+    n_operators: Annotated[int, Meta(ge=1, le=64)] = 1  # co-pilots at the slave side, fused by one KF
 
 
 class TaskConfig(_Base):

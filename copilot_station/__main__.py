@@ -6,7 +6,7 @@ import logging
 
 import zenoh
 
-from common.assembly import copilot_operator
+from common.assembly import copilot_operators
 from common.station_main import StationProcess
 from common.zenoh_net import client_config
 from copilot_station.config import CopilotConfig
@@ -21,7 +21,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     station = CopilotStation(
         CopilotConfig.from_scenario(s),
-        copilot_operator(s),
+        copilot_operators(s),
         t0_ns=0,
         epoch=proc.epoch,
         signals=proc.signals,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -17,14 +17,14 @@ Publish = Callable[[str, Message], None]
 
 
 class CopilotStation:
-    """One co-pilot beside the slave robot (several would be fused by the same filter)."""
+    """The co-pilot(s) beside the slave robot; several are fused by one filter, as the masters are."""
 
     role = "copilot"
 
     def __init__(
         self,
         cfg: CopilotConfig,
-        operator: Operator,
+        operators: Sequence[Operator],
         *,
         t0_ns: int,
         epoch: int,
@@ -32,12 +32,15 @@ class CopilotStation:
         viz: RunLog | None = None,
     ) -> None:
         self.cfg = cfg
-        self.operator = operator
+        if not operators:
+            raise ValueError("at least one co-pilot operator is needed")
+        self.operators = list(operators)
         self.t0_ns = t0_ns
         self.epoch = epoch
         self.signals = signals
         self.viz = viz
-        self.kf = FusionKalman(make_preset(cfg.kalman_preset, cfg.control_dt_s), 1, cfg.control_dt_s)
+        preset = make_preset(cfg.kalman_preset, cfg.control_dt_s)
+        self.kf = FusionKalman(preset, len(self.operators), cfg.control_dt_s)
         self.seq = 0
 
     def receive(self, msg: Message, now_ns: int) -> None:
@@ -45,8 +48,8 @@ class CopilotStation:
 
     def step(self, now_ns: int, publish: Publish) -> None:
         t_s = (now_ns - self.t0_ns) * 1e-9
-        z = np.asarray(self.operator.position_m(t_s), dtype=np.float64)
-        X_cpf = self.kf.step(z[None, :])
+        z = np.stack([op.position_m(t_s) for op in self.operators])  # (n_copilots, 3)
+        X_cpf = self.kf.step(z)  # Remark 1: the co-pilot side KF
         publish(
             "command",
             CopilotCommand(
@@ -54,9 +57,11 @@ class CopilotStation:
             ),
         )
         self.seq += 1
-        self.signals.record("copilot_raw", now_ns, z)
+        for k, zk in enumerate(z, start=1):
+            self.signals.record(f"copilot_{k}", now_ns, zk)
         self.signals.record("copilot_filtered", now_ns, X_cpf)
         if self.viz is not None:
             self.viz.set_time_ns(now_ns)
-            self.viz.log_position("copilot_raw", z)
+            for k, zk in enumerate(z, start=1):
+                self.viz.log_position(f"copilot_{k}", zk)
             self.viz.log_position("copilot_filtered", X_cpf[:, 0])

@@ -15,7 +15,7 @@ from pathlib import Path
 import msgspec
 
 from common import keys
-from common.assembly import copilot_operator, master_operators, station_inputs, station_outputs
+from common.assembly import copilot_operators, master_operators, station_inputs, station_outputs
 from common.inbox import stamp_and_encode
 from common.rerun_log import RunLog
 from common.scenario import Scenario
@@ -60,7 +60,7 @@ def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", re
     if s.copilot.enabled:
         stations["copilot"] = CopilotStation(
             CopilotConfig.from_scenario(s),
-            copilot_operator(s),
+            copilot_operators(s),
             t0_ns=t0,
             epoch=1,
             signals=signals["copilot"],

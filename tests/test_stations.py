@@ -6,7 +6,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from common.assembly import copilot_operator, master_operators, station_inputs
+from common.assembly import copilot_operators, master_operators, station_inputs
 from common.control import FixedArbitration, LinearExtrapolation
 from common.inbox import Inbox, stamp_and_encode
 from common.link import LinkConfig
@@ -62,14 +62,18 @@ def test_master_publishes_fused_state_and_reflects_received_force():
 
 
 def test_copilot_publishes_its_filtered_state():
-    s = scenario_from_dict({})
+    s = scenario_from_dict({"copilot": {"n_operators": 3}, "kalman": {"preset": "consistent"}})
     sig = SignalLog("copilot")
-    st = CopilotStation(CopilotConfig.from_scenario(s), copilot_operator(s), t0_ns=T0, epoch=1, signals=sig)
+    ops = copilot_operators(s)
+    st = CopilotStation(CopilotConfig.from_scenario(s), ops, t0_ns=T0, epoch=1, signals=sig)
     out, pub = collect()
     for k in range(100):
         st.step(T0 + k * DT_NS, pub)
     assert len(out) == 100 and isinstance(out[0][1], CopilotCommand)
     assert np.asarray(out[-1][1].state_m).shape == (3, 3)
+    assert {"copilot_1", "copilot_2", "copilot_3"} <= set(sig.signals)
+    mean = np.mean([op.position_m(0.99) for op in ops], axis=0)  # three co-pilots fused by one KF
+    assert np.allclose(np.asarray(out[-1][1].state_m)[:, 0], mean, atol=1e-3)
 
 
 @dataclass
