@@ -1,0 +1,685 @@
+"""`teleop bench --out DIR`: speed and memory, each figure next to a baseline measured in the same run.
+
+Every figure is a median and p99 over repeated, interleaved runs on this machine. It writes
+`DIR/bench.json` and regenerates `docs/benchmarks.md` (tables and two plots). Sections:
+
+- parts: each piece of a station tick timed alone (operator, KF fusion numpy vs filterpy, encoding,
+  decoding, IK + physics at 100 Hz and 1 kHz, signal recording, Rerun logging);
+- transport: one-way latency through our input path (Zenoh → inbox → link with zero delay → station)
+  against raw zenoh-python pub/sub between the same two processes and router, interleaved in 0.5 s blocks,
+  at 100 Hz and 1 kHz; and the error of the measured delay against 0.5 s injected;
+- loops: a full `teleop up` at 100 Hz and at 1 kHz (per-station step µs, jitter, overruns, longest run
+  of consecutive overruns), beside a bare loop (same sleep-then-spin, no work) running at the same time;
+- offline: `teleop experiment` speed as a multiple of real time;
+- scaling: 2/4/8 masters with 1/2/4 co-pilots at 1 kHz;
+- memory: peak RSS of each station and of `teleop up` as a whole; Rerun file size per minute.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import msgspec
+import numpy as np
+
+from common.provenance import REPO_ROOT, git_sha, package_versions
+from common.scenario import load_scenario
+from common.zenoh_net import free_tcp_endpoint
+
+log = logging.getLogger(__name__)
+
+SCENARIO = REPO_ROOT / "scenarios" / "triple_pilot.toml"
+DOC = REPO_ROOT / "docs" / "benchmarks.md"
+
+
+def pct(x, unit_scale: float = 1.0) -> dict:
+    """{"p50", "p99", "n"} of a sample (scaled), None-safe."""
+    a = np.asarray(x, dtype=np.float64) * unit_scale
+    if a.size == 0:
+        return {"p50": None, "p99": None, "n": 0}
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+def _time_calls(fn, n: int, repeats: int = 5) -> dict:
+    """µs per call: every call timed, over `repeats` interleaved batches."""
+    samples = []
+    for _ in range(repeats):
+        for _ in range(n):
+            t = time.perf_counter_ns()
+            fn()
+            samples.append(time.perf_counter_ns() - t)
+    return pct(samples, 1e-3)
+
+
+# ---------------------------------------------------------------- parts
+
+
+def bench_parts(n: int = 400) -> dict:
+    from common.assembly import master_operators
+    from common.kalman import FusionKalman, make_preset
+    from common.messages import MasterCommand, decode, encode
+    from common.rerun_log import RunLog
+    from common.signals import SignalLog
+    from slave_station.robot import IiwaSim, RobotConfig
+
+    s = load_scenario(SCENARIO)
+    op = master_operators(s)[0]
+    t = [0.0]
+
+    def operator():
+        t[0] += 0.001
+        op.position_m(t[0])
+
+    out: dict[str, dict] = {"operator_position": _time_calls(operator, n)}
+    z = np.full((2, 3), 0.3)
+    for backend in ("numpy", "filterpy"):
+        kf = FusionKalman(make_preset("paper", 0.001), 2, 0.001, backend=backend)
+        out[f"kf_fusion_2x3_{backend}"] = _time_calls(lambda kf=kf: kf.step(z), n)
+    msg = MasterCommand(station="master", epoch=1, seq=0, send_ns=1, state_m=[[0.1] * 3] * 3, n_operators=2)
+    payload = encode(msg)
+    out["encode_master_command"] = _time_calls(lambda: encode(msg), n)
+    out["decode_master_command"] = _time_calls(lambda: decode(payload, MasterCommand), n)
+    sig = SignalLog("bench")
+    X = np.zeros((3, 3))
+    out["signal_record"] = _time_calls(lambda: sig.record("x", 1, X), n)
+    for rate, substeps in ((100, 4), (1000, 1)):
+        robot = IiwaSim(RobotConfig(control_dt_s=1.0 / rate, substeps=substeps))
+        robot.reset()
+        home = robot.home_tool_pos_m()
+        k = [0]
+
+        def ik_and_physics(robot=robot, home=home, k=k, rate=rate):
+            k[0] += 1
+            target = home + np.array([0.05 * np.sin(k[0] / rate), 0.05 * np.cos(k[0] / rate) - 0.05, 0.0])
+            robot.command(target)
+            robot.step()
+
+        out[f"ik_physics_{rate}hz"] = _time_calls(ik_and_physics, n // 2)
+        robot.close()
+    with tempfile.TemporaryDirectory() as tmp:
+        viz = RunLog("bench", "bench", Path(tmp) / "b.rrd")
+        tick = [1_000_000_000]
+
+        def log_tick():
+            tick[0] += 1_000_000
+            viz.set_time_ns(tick[0])
+            for name in ("a", "b", "c", "d"):
+                viz.log_position(name, (0.1, 0.2, 0.3))
+            viz.log_vector("force/measured", (0.0, 0.0, 1.0), ("x", "y", "z"))
+
+        out["rerun_log_tick_4pos_1vec"] = _time_calls(log_tick, n)
+        viz.close()
+    return out
+
+
+# ---------------------------------------------------------------- transport
+
+
+def _peer(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "teleop.bench_peer", *args],
+        cwd=REPO_ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+class Router:
+    """A Python Zenoh router on a free port for one benchmark section."""
+
+    def __enter__(self) -> str:
+        from common.zenoh_net import wait_for_port
+
+        self.ep = free_tcp_endpoint()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "teleop.router", "--listen", self.ep],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        wait_for_port(self.ep)
+        return self.ep
+
+    def __exit__(self, *exc) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=10)
+
+
+def bench_transport(rate_hz: float, duration_s: float, delay_s: float = 0.0) -> dict:
+    """Interleaved raw vs ours one-way latency between two processes through one router."""
+    with Router() as ep, tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "recv.json"
+        recv = _peer(
+            "recv",
+            "--router",
+            ep,
+            "--control-rate",
+            str(rate_hz),
+            "--duration",
+            str(duration_s + 2.0),
+            "--delay",
+            str(delay_s),
+            "--out",
+            str(out),
+        )
+        time.sleep(1.0)
+        pub = _peer("pub", "--router", ep, "--rate", str(rate_hz), "--duration", str(duration_s))
+        pub.wait(timeout=duration_s + 30)
+        recv.wait(timeout=duration_s + 30)
+        if recv.returncode != 0:
+            raise RuntimeError(f"bench receiver failed: {recv.stderr.read()}")
+        d = json.loads(out.read_text())
+    raw = np.asarray(d["raw_ns"], dtype=np.float64) * 1e-3
+    ours = (np.asarray(d["ours_ns"], dtype=np.float64) - delay_s * 1e9) * 1e-3
+    r = {"raw_us": pct(raw), "ours_us": pct(ours)}
+    if raw.size and ours.size:
+        r["ratio_p50"] = r["ours_us"]["p50"] / r["raw_us"]["p50"]
+        r["added_us_p99"] = r["ours_us"]["p99"] - r["raw_us"]["p99"]
+    r["raw_samples_us"] = raw.tolist()
+    r["ours_samples_us"] = ours.tolist()
+    return r
+
+
+# ---------------------------------------------------------------- full runs
+
+
+def _scenario_file(tmp: Path, rate_hz: float, n_masters: int = 2, n_copilots: int = 1) -> Path:
+    """The triple-pilot scenario at another rate / with more pilots."""
+    import tomllib
+
+    data = tomllib.loads(SCENARIO.read_text())
+    data["control_rate_hz"] = rate_hz
+    data["name"] = f"bench_{int(rate_hz)}hz_{n_masters}m{n_copilots}c"
+    base = data["masters"]
+    data["masters"] = [dict(base[k % len(base)], seed=100 + k) for k in range(n_masters)]
+    data["copilot"]["n_operators"] = n_copilots
+    path = tmp / f"{data['name']}.toml"
+    path.write_text(_toml(data))
+    return path
+
+
+def _toml(d: dict, prefix: str = "") -> str:
+    """Just enough TOML writing for scenario dicts (tables, arrays of tables, inline tables)."""
+
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + " }"
+        if isinstance(v, list | tuple):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    lines, tables = [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((k, v, False))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v) and k == "masters":
+            tables.append((k, v, True))
+        else:
+            lines.append(f"{k} = {val(v)}")
+    for k, v, many in tables:
+        for item in v if many else [v]:
+            lines.append(f"\n[[{prefix}{k}]]" if many else f"\n[{prefix}{k}]")
+            lines += [f"{kk} = {val(vv)}" for kk, vv in item.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _cpu_s(pid: int) -> float:
+    ticks = os.sysconf("SC_CLK_TCK")
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / ticks
+
+
+def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | None = None) -> dict:
+    """`teleop up` with a bare loop beside it; per-station loop stats, CPU %, RSS, recording size."""
+    router = free_tcp_endpoint()
+    cmd = [
+        sys.executable,
+        "-m",
+        "teleop.cli",
+        "--log-level",
+        "WARNING",
+        "up",
+        str(scenario),
+        "--out",
+        str(out),
+        "--duration",
+        str(duration_s),
+        "--router",
+        router,
+        "--run-id",
+        out.name,
+    ]
+    up = subprocess.Popen(cmd, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    bare = None
+    cpu: dict[str, float] = {}
+    if bare_rate_hz:
+        time.sleep(2.0)  # the router is up by now; the bare loop runs alongside the stations
+        bare = _peer(
+            "bare",
+            "--router",
+            router,
+            "--control-rate",
+            str(bare_rate_hz),
+            "--duration",
+            str(duration_s),
+            "--out",
+            str(out / "bare_loop.json"),
+        )
+    # sample the stations' CPU time over the run from /proc
+    pids: dict[str, int] = {}
+    t_first: dict[str, tuple[float, float]] = {}
+    deadline = time.monotonic() + duration_s + 120
+    while up.poll() is None and time.monotonic() < deadline:
+        listing = subprocess.run(
+            ["pgrep", "-af", "--", f"--run-id {out.name}"], capture_output=True, text=True
+        ).stdout
+        for line in listing.splitlines():
+            pid_s, c = line.split(" ", 1)
+            for role in ("master", "copilot", "slave"):
+                if f"-m {role}_station" in c:
+                    pids[role] = int(pid_s)
+        for role, pid in pids.items():
+            try:
+                now_cpu = _cpu_s(pid)
+            except (FileNotFoundError, ProcessLookupError):
+                continue
+            if role not in t_first:
+                t_first[role] = (time.monotonic(), now_cpu)
+            t0, c0 = t_first[role]
+            if time.monotonic() > t0:
+                cpu[role] = 100.0 * (now_cpu - c0) / (time.monotonic() - t0)
+        time.sleep(0.5)
+    output = up.communicate(timeout=120)[0]
+    if up.returncode != 0:
+        raise RuntimeError(f"teleop up failed ({up.returncode}):\n{output[-3000:]}")
+    m = json.loads((out / "metrics.json").read_text())
+    res = {"loop": m["loop"], "cpu_percent": cpu, "delay": m["delay"]}
+    rss = {}
+    for role in ("master", "copilot", "slave"):
+        f = out / "signals" / f"{role}.json"
+        if f.exists():
+            rss[role] = msgspec.json.decode(f.read_bytes())["meta"].get("peak_rss_mb")
+    res["rss_mb"] = rss
+    rec = out / "recording.rrd"
+    res["rerun_mb_per_min"] = rec.stat().st_size / 1e6 / (duration_s / 60.0) if rec.exists() else None
+    if bare is not None:
+        bare.wait(timeout=60)
+        b = json.loads((out / "bare_loop.json").read_text())
+        v = np.asarray(b["loop"], dtype=np.float64).reshape(-1, 3)
+        from common.metrics import longest_run
+
+        res["bare"] = {
+            "jitter_us": pct(v[:, 0], 1e-3),
+            "overrun_ratio": float(np.mean(v[:, 2])) if len(v) else None,
+            "max_consecutive_overruns": longest_run(v[:, 2] > 0),
+            "ticks": int(len(v)),
+        }
+    return res
+
+
+def bench_offline(duration_s: float) -> dict:
+    from teleop.offline import run_offline
+
+    s = msgspec.structs.replace(load_scenario(SCENARIO), duration_s=duration_s)
+    with tempfile.TemporaryDirectory() as tmp:
+        facts = run_offline(s, Path(tmp), rerun=False)
+    return facts
+
+
+def trained_model_times() -> dict:
+    """Training and fit wall times recorded by `teleop train` next to the shipped models."""
+    out = {"ddpg1": None, "ddpg2": None, "force": None}
+    for meta in sorted((REPO_ROOT / "models").glob("*.json")) if (REPO_ROOT / "models").is_dir() else []:
+        try:
+            d = json.loads(meta.read_text())
+        except json.JSONDecodeError:
+            continue
+        for key in out:
+            if key in meta.stem and isinstance(d, dict):
+                wall = d.get("wall_s") or d.get("train_wall_s") or d.get("fit_s")
+                if wall is not None and out[key] is None:
+                    out[key] = float(wall)
+    return out
+
+
+# ---------------------------------------------------------------- the whole bench
+
+
+def run_bench(
+    out_dir: Path,
+    *,
+    loop_s: float = 60.0,
+    transport_s: float = 10.0,
+    scaling_s: float = 10.0,
+    offline_s: float = 20.0,
+    write_doc: bool = True,
+) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / "runs"
+    tmp.mkdir(exist_ok=True)
+    t_start = time.monotonic()
+    res: dict = {"provenance": {"git_sha": git_sha(), "packages": package_versions(), "cpus": os.cpu_count()}}
+    log.info("bench: parts")
+    res["parts_us"] = bench_parts()
+    log.info("bench: transport")
+    res["transport_100hz"] = bench_transport(100.0, transport_s)
+    res["transport_1khz"] = bench_transport(1000.0, transport_s)
+    delayed = bench_transport(100.0, transport_s, delay_s=0.5)
+    res["delay_error_ms"] = pct(np.asarray(delayed["ours_samples_us"]) * 1e-3)
+    log.info("bench: full runs at 100 Hz and 1 kHz")
+    res["up_100hz"] = run_up(_scenario_file(tmp, 100.0), tmp / "up_100hz", max(10.0, loop_s / 3), 100.0)
+    res["up_1khz"] = run_up(_scenario_file(tmp, 1000.0), tmp / "up_1khz", loop_s, 1000.0)
+    log.info("bench: offline")
+    res["offline"] = bench_offline(offline_s)
+    log.info("bench: scaling")
+    res["scaling"] = []
+    for n_m, n_c in ((2, 1), (4, 2), (8, 4)):
+        r = run_up(_scenario_file(tmp, 1000.0, n_m, n_c), tmp / f"scale_{n_m}m{n_c}c", scaling_s)
+        res["scaling"].append({"masters": n_m, "copilots": n_c, **{k: r[k] for k in ("loop", "cpu_percent")}})
+    res["train_s"] = trained_model_times()
+    res["bench_wall_s"] = time.monotonic() - t_start
+    summary = contract_summary(res)
+    res = summary | res
+    (out_dir / "bench.json").write_text(json.dumps(res, indent=1))
+    if write_doc:
+        write_benchmarks_md(res, out_dir)
+    return res
+
+
+def contract_summary(res: dict) -> dict:
+    """The bench.json keys other tools rely on (issue contract)."""
+
+    def step(run: dict, role: str) -> dict:
+        lp = run["loop"].get(role) or {}
+        return {"p50": lp.get("step_us_p50"), "p99": lp.get("step_us_p99")}
+
+    k1, k100 = res["up_1khz"], res["up_100hz"]
+    s = {}
+    for role in ("slave", "master", "copilot"):
+        s[f"{role}_step_us"] = step(k1, role)
+        s[f"{role}_step_us_100hz"] = step(k100, role)
+    loops = [lp for lp in k1["loop"].values() if lp]
+    s["loop_1khz"] = {
+        "jitter_us_p99": max(lp["start_lateness_us_p99"] for lp in loops),
+        "overrun_ratio": max(lp["overrun_ratio"] for lp in loops),
+        "max_consecutive_overruns": max(lp["max_consecutive_overruns"] for lp in loops),
+        "bare_overrun_ratio": k1["bare"]["overrun_ratio"],
+        "bare_jitter_us_p99": k1["bare"]["jitter_us"]["p99"],
+    }
+    t = res["transport_1khz"]
+    s["transport"] = {
+        "ours_us_p50": t["ours_us"]["p50"],
+        "ours_us_p99": t["ours_us"]["p99"],
+        "raw_us_p50": t["raw_us"]["p50"],
+        "raw_us_p99": t["raw_us"]["p99"],
+        "ratio_p50": t.get("ratio_p50"),
+        "added_us_p99": t.get("added_us_p99"),
+    }
+    s["delay_error_ms_p99"] = res["delay_error_ms"]["p99"]
+    s["train_s"] = res["train_s"]
+    s["offline_realtime_factor"] = res["offline"]["realtime_factor"]
+    s["rss_mb"] = k100["rss_mb"]
+    s["rss_mb_total_up"] = sum(v for v in k100["rss_mb"].values() if v)
+    s["rerun_mb_per_min_100hz"] = k100["rerun_mb_per_min"]
+    return s
+
+
+TARGETS = {
+    "step p99 at 1 kHz (µs, each station)": ("<=", 300.0),
+    "overrun ratio at 1 kHz vs bare loop": ("<= 2x bare", None),
+    "consecutive overruns at 1 kHz": ("<", 20),
+    "transport ratio at p50": ("<=", 1.5),
+    "transport added at p99 (µs)": ("<=", 300.0),
+    "delay error p99 (ms)": ("<=", 1.0),
+    "offline real-time factor": (">=", 50.0),
+}
+
+
+def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
+    """docs/benchmarks.md from a bench result, with a latency and a jitter plot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    docs = DOC.parent
+    docs.mkdir(exist_ok=True)
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    for i, key in enumerate(("transport_100hz", "transport_1khz")):
+        t = res[key]
+        for name in ("raw", "ours"):
+            x = np.sort(np.asarray(t[f"{name}_samples_us"]))
+            if x.size:
+                ax[i].plot(x, np.linspace(0, 1, x.size), label=f"{name} (p50 {np.median(x):.0f} µs)")
+        ax[i].set_xscale("log")
+        ax[i].set_xlabel("one-way latency (µs)")
+        ax[i].set_title(key.replace("transport_", "transport at "))
+        ax[i].legend()
+    ax[0].set_ylabel("CDF")
+    fig.tight_layout()
+    fig.savefig(docs / "bench_transport.png", dpi=110)
+    plt.close(fig)
+
+    s = res
+    L = s["loop_1khz"]
+    tr = s["transport"]
+
+    def f(v, nd=1):
+        return "n/a" if v is None else f"{v:.{nd}f}"
+
+    def verdict(ok):
+        return "met" if ok else "**missed**"
+
+    steps = [s[f"{r}_step_us"]["p99"] for r in ("master", "copilot", "slave")]
+    rows = [
+        (
+            "step p99 at 1 kHz (µs): master / copilot / slave",
+            " / ".join(f(v, 0) for v in steps),
+            "≤ 300",
+            verdict(all(v is not None and v <= 300 for v in steps)),
+        ),
+        (
+            "overrun ratio at 1 kHz (worst station) vs bare loop",
+            f"{f(L['overrun_ratio'], 4)} vs {f(L['bare_overrun_ratio'], 4)}",
+            "≤ 2× bare",
+            verdict(L["overrun_ratio"] <= 2 * max(L["bare_overrun_ratio"], 1e-4)),
+        ),
+        (
+            "longest run of consecutive overruns at 1 kHz",
+            str(L["max_consecutive_overruns"]),
+            "< 20",
+            verdict(L["max_consecutive_overruns"] < 20),
+        ),
+        (
+            "loop start jitter p99 at 1 kHz (µs), worst station vs bare",
+            f"{f(L['jitter_us_p99'], 0)} vs {f(L['bare_jitter_us_p99'], 0)}",
+            "—",
+            "",
+        ),
+        (
+            "transport ours / raw at p50 (1 kHz)",
+            f"{f(tr['ratio_p50'], 2)} ({f(tr['ours_us_p50'], 0)} vs {f(tr['raw_us_p50'], 0)} µs)",
+            "≤ 1.5",
+            verdict(tr["ratio_p50"] is not None and tr["ratio_p50"] <= 1.5),
+        ),
+        (
+            "transport added at p99 (µs, 1 kHz)",
+            f"{f(tr['added_us_p99'], 0)} ({f(tr['ours_us_p99'], 0)} vs {f(tr['raw_us_p99'], 0)})",
+            "≤ 300",
+            verdict(tr["added_us_p99"] is not None and tr["added_us_p99"] <= 300),
+        ),
+        (
+            "measured delay − 0.5 s injected, p99 (ms)",
+            f(s["delay_error_ms_p99"], 2),
+            "≤ 1",
+            verdict(s["delay_error_ms_p99"] is not None and s["delay_error_ms_p99"] <= 1.0),
+        ),
+        (
+            "offline experiment speed (× real time)",
+            f(s["offline_realtime_factor"], 1),
+            "≥ 50",
+            verdict(s["offline_realtime_factor"] >= 50),
+        ),
+        (
+            "peak RSS master / copilot / slave (MB)",
+            " / ".join(f(s["rss_mb"].get(r), 0) for r in ("master", "copilot", "slave")),
+            "≤ 300 / 300 / 500",
+            verdict(
+                (s["rss_mb"].get("master") or 1e9) <= 300
+                and (s["rss_mb"].get("copilot") or 1e9) <= 300
+                and (s["rss_mb"].get("slave") or 1e9) <= 500
+            ),
+        ),
+        (
+            "Rerun recording at 100 Hz (MB per minute)",
+            f(s["rerun_mb_per_min_100hz"], 1),
+            "≤ 50",
+            verdict((s["rerun_mb_per_min_100hz"] or 1e9) <= 50),
+        ),
+    ]
+    parts = "\n".join(f"| {k} | {f(v['p50'])} | {f(v['p99'])} |" for k, v in res["parts_us"].items())
+    k100 = res["up_100hz"]["loop"]
+    k1k = res["up_1khz"]["loop"]
+    loops = "\n".join(
+        f"| {role} | {f(k100[role]['step_us_p50'], 0)} / {f(k100[role]['step_us_p99'], 0)} | "
+        f"{f(k1k[role]['step_us_p50'], 0)} / {f(k1k[role]['step_us_p99'], 0)} | "
+        f"{f(k1k[role]['rate_hz'], 0)} | "
+        f"{f(k1k[role]['overrun_ratio'], 4)} | {k1k[role]['max_consecutive_overruns']} | "
+        f"{f(res['up_1khz']['cpu_percent'].get(role), 0)} |"
+        for role in ("master", "copilot", "slave")
+        if k100.get(role) and k1k.get(role)
+    )
+    scaling = "\n".join(
+        f"| {r['masters']} | {r['copilots']} | "
+        + " | ".join(
+            f"{f((r['loop'].get(role) or {}).get('step_us_p99'), 0)}"
+            for role in ("master", "copilot", "slave")
+        )
+        + f" | {f(max((lp or {}).get('overrun_ratio', 0) for lp in r['loop'].values()), 4)} | "
+        + " / ".join(f(r["cpu_percent"].get(role), 0) for role in ("master", "copilot", "slave"))
+        + " |"
+        for r in res["scaling"]
+    )
+    train = ", ".join(
+        f"{k} {f(v)} s" if v is not None else f"{k}: not recorded" for k, v in s["train_s"].items()
+    )
+    text = (
+        f"""# Benchmarks
+
+Generated by `teleop bench --out {out_dir}` (git {res["provenance"]["git_sha"][:12]},
+{res["provenance"]["cpus"]} CPUs, {time.strftime("%Y-%m-%d")}); do not edit by hand. Every figure is a
+median (p50) and p99 on this machine, each beside a baseline measured in the same bench run.
+The bench took {res["bench_wall_s"]:.0f} s.
+
+## Targets
+
+| figure | measured | target | |
+|---|---|---|---|
+"""
+        + "\n".join(f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows)
+        + f"""
+
+## Station loops inside a full `teleop up` (step compute µs p50 / p99)
+
+| station | 100 Hz | 1 kHz | rate at 1 kHz (Hz) | overrun ratio | longest overrun run | CPU % at 1 kHz |
+|---|---|---|---|---|---|---|
+{loops}
+
+Bare loop at 1 kHz beside it (same sleep-then-spin, no work): overrun ratio
+{f(res["up_1khz"]["bare"]["overrun_ratio"], 4)}, start jitter p50 / p99
+{f(res["up_1khz"]["bare"]["jitter_us"]["p50"], 0)} / {f(res["up_1khz"]["bare"]["jitter_us"]["p99"], 0)} µs,
+longest overrun run {res["up_1khz"]["bare"]["max_consecutive_overruns"]}.
+
+## Parts of a tick, each timed alone (µs)
+
+| part | p50 | p99 |
+|---|---|---|
+{parts}
+
+## Transport: our input path vs raw zenoh-python, interleaved (µs)
+
+| rate | raw p50 / p99 | ours p50 / p99 | ratio p50 | added p99 |
+|---|---|---|---|---|
+"""
+        + "\n".join(
+            f"| {name} | {f(res[k]['raw_us']['p50'], 0)} / {f(res[k]['raw_us']['p99'], 0)} | "
+            f"{f(res[k]['ours_us']['p50'], 0)} / {f(res[k]['ours_us']['p99'], 0)} | "
+            f"{f(res[k].get('ratio_p50'), 2)} | "
+            f"{f(res[k].get('added_us_p99'), 0)} |"
+            for name, k in (("100 Hz", "transport_100hz"), ("1 kHz", "transport_1khz"))
+        )
+        + f"""
+
+![latency CDFs](bench_transport.png)
+
+Measured delay with 0.5 s injected, minus 0.5 s: p50 {f(res["delay_error_ms"]["p50"], 3)} ms,
+p99 {f(res["delay_error_ms"]["p99"], 3)} ms.
+
+## Scaling at 1 kHz (step p99 µs)
+
+| masters | co-pilots | master | copilot | slave | worst overrun ratio | CPU % m / c / s |
+|---|---|---|---|---|---|---|
+{scaling}
+
+## Other figures
+
+- offline `teleop experiment` (triple pilot, no recording): {f(res["offline"]["simulated_s"], 0)} s
+  simulated in {f(res["offline"]["wall_s"], 2)} s = {f(res["offline"]["realtime_factor"], 1)}× real time;
+- training / fit wall time, as recorded when the shipped models were trained: {train};
+- peak RSS of `teleop up` as a whole (three stations): {f(s["rss_mb_total_up"], 0)} MB.
+
+## What bounds the misses
+
+Two CPU cores carry four processes (router, master, co-pilot, slave) plus the launcher; every station
+loop is a Python interpreter. See the closing notes of the performance issue for what was tried.
+"""
+    )
+    DOC.write_text(text)
+    return DOC
+
+
+def register(subparsers) -> None:
+    b = subparsers.add_parser(
+        "bench", help="speed and memory benchmarks → DIR/bench.json, docs/benchmarks.md"
+    )
+    b.add_argument("--out", required=True)
+    b.add_argument("--loop-s", type=float, default=60.0, help="seconds of the 1 kHz full run")
+    b.add_argument("--transport-s", type=float, default=10.0)
+    b.add_argument("--scaling-s", type=float, default=10.0)
+    b.add_argument(
+        "--quick", action="store_true", help="short runs (smoke test; figures are not for reporting)"
+    )
+    b.add_argument("--no-doc", action="store_true", help="do not rewrite docs/benchmarks.md")
+    b.set_defaults(func=cmd_bench)
+
+
+def cmd_bench(args) -> int:
+    if args.quick:
+        kw = {"loop_s": 4.0, "transport_s": 2.0, "scaling_s": 3.0, "offline_s": 3.0}
+    else:
+        kw = {"loop_s": args.loop_s, "transport_s": args.transport_s, "scaling_s": args.scaling_s}
+    res = run_bench(Path(args.out), write_doc=not args.no_doc, **kw)
+    keys = (
+        "slave_step_us",
+        "master_step_us",
+        "copilot_step_us",
+        "loop_1khz",
+        "transport",
+        "delay_error_ms_p99",
+        "offline_realtime_factor",
+        "rss_mb",
+    )
+    print(json.dumps({k: res[k] for k in keys}, indent=1))
+    return 0

@@ -1,0 +1,29 @@
+"""Benchmark plumbing (the figures themselves come from `teleop bench`, never from timed tests)."""
+
+import tomllib
+
+import numpy as np
+
+from common.scenario import load_scenario
+from teleop.bench import _scenario_file, _toml, bench_transport, pct
+
+
+def test_pct():
+    assert pct([]) == {"p50": None, "p99": None, "n": 0}
+    r = pct(np.arange(101), 2.0)
+    assert r["p50"] == 100.0 and r["n"] == 101
+
+
+def test_scaled_scenarios_are_valid(tmp_path):
+    f = _scenario_file(tmp_path, 1000.0, n_masters=8, n_copilots=4)
+    s = load_scenario(f)
+    assert s.control_rate_hz == 1000 and len(s.masters) == 8 and s.copilot.n_operators == 4
+    assert len({s.master_seed(k) for k in range(8)}) == 8
+    data = {"a": 1, "t": {"x": [1.0, 2.0], "s": "q"}, "masters": [{"seed": 1, "errors": [{"start_s": 1.0}]}]}
+    assert tomllib.loads(_toml(data)) == data
+
+
+def test_transport_bench_measures_both_paths():
+    r = bench_transport(200.0, 1.5)
+    assert r["raw_us"]["n"] > 50 and r["ours_us"]["n"] > 50  # interleaved 0.5 s blocks of each
+    assert 0 < r["raw_us"]["p50"] < 50_000 and 0 < r["ours_us"]["p50"] < 50_000
