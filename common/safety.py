@@ -1,0 +1,154 @@
+"""Safety logic of the slave: command freshness, authority fail-over, hold and re-acquisition. Pure code.
+
+Anchors: MoveIt Servo (command timeout → smooth halt), ros2_controllers' joint trajectory controller (hold on
+timeout), ISO 10218-1 (250 mm/s reduced speed).
+
+Freshness is judged by the message's own timestamp *and* by its arrival, never by arrival alone:
+- a command is **stale** when its age (now − send_ns) exceeds `stale_after_s`. On our link every command is
+  at least the link delay old, so a Servo-style 0.1 s threshold would hold forever; `stale_after_s` must
+  exceed the link's delay plus jitter. It is an operator's setting (like a safety bound), not knowledge the
+  control logic uses: `derive_stale_after_s` computes a value from *measured* message ages with a margin.
+- the **watchdog** trips when no fresh command has been consumed for `watchdog_timeout_ms`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+
+class Authority(Enum):
+    """Who drives the robot right now."""
+
+    BLEND = "blend"  # masters and co-pilot, arbitrated (Eq. 13)
+    MASTER_ONLY = "master_only"  # the co-pilot is gone or stale
+    COPILOT_ONLY = "copilot_only"  # the masters are gone or stale, and the scenario allows a take-over
+    HOLD = "hold"  # nobody fresh: decelerate and keep position
+    ESTOP = "estop"  # latched emergency stop: hold until an explicit reset
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Configured limits, units in the names."""
+
+    stale_after_s: float = 1.0  # a command older than this is not executed (must exceed delay + jitter)
+    watchdog_timeout_ms: float = 200.0  # no fresh command for this long → hold
+    copilot_takeover: bool = True  # masters gone → the co-pilot alone may drive
+    max_ee_speed_m_s: float = 0.25  # reduced speed, ISO 10218-1
+    hold_decel_m_s2: float = 2.0  # deceleration to standstill when holding
+    reacquire_speed_m_s: float = 0.05  # approach speed back onto the command after a hold
+    max_force_n: float = 30.0  # contact force above which the tool stops pressing further
+
+    def __post_init__(self) -> None:
+        for name in (
+            "stale_after_s",
+            "watchdog_timeout_ms",
+            "max_ee_speed_m_s",
+            "hold_decel_m_s2",
+            "reacquire_speed_m_s",
+            "max_force_n",
+        ):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: must be a positive number, got {v!r}")
+
+
+def derive_stale_after_s(measured_ages_s: np.ndarray, margin_s: float = 0.25, floor_s: float = 0.1) -> float:
+    """A staleness threshold from *measured* message ages: their p99 plus a margin (never below `floor_s`)."""
+    ages = np.asarray(measured_ages_s, dtype=np.float64)
+    if ages.size == 0:
+        raise ValueError("need at least one measured message age")
+    return max(floor_s, float(np.percentile(ages, 99)) + margin_s)
+
+
+class SourceMonitor:
+    """Freshness of one command source (the masters' stream, or the co-pilot's)."""
+
+    def __init__(self, limits: SafetyLimits) -> None:
+        self.limits = limits
+        self.last_fresh_ns: int | None = None  # when the last fresh command was consumed
+        self.last_send_ns: int | None = None
+        self.present = True  # liveliness: is the station alive at all
+
+    def consumed(self, send_ns: int, now_ns: int) -> bool:
+        """A command consumed at `now_ns`; returns whether it is fresh (and so may be executed)."""
+        age_s = (now_ns - send_ns) * 1e-9
+        if age_s > self.limits.stale_after_s:
+            return False
+        self.last_fresh_ns = now_ns
+        self.last_send_ns = send_ns
+        return True
+
+    def fresh(self, now_ns: int) -> bool:
+        """Alive, a fresh command within the watchdog timeout, and the latest one not stale by now."""
+        if not self.present or self.last_fresh_ns is None or self.last_send_ns is None:
+            return False
+        if (now_ns - self.last_fresh_ns) * 1e-6 > self.limits.watchdog_timeout_ms:
+            return False
+        return (now_ns - self.last_send_ns) * 1e-9 <= self.limits.stale_after_s
+
+
+def choose_authority(
+    master_fresh: bool, copilot_fresh: bool, *, copilot_enabled: bool, takeover: bool, estop: bool
+) -> Authority:
+    """Fail-over: both → blend; co-pilot gone → masters; masters gone → co-pilot if allowed; else hold."""
+    if estop:
+        return Authority.ESTOP
+    if master_fresh and copilot_fresh and copilot_enabled:
+        return Authority.BLEND
+    if master_fresh:
+        return Authority.MASTER_ONLY
+    if copilot_fresh and copilot_enabled and takeover:
+        return Authority.COPILOT_ONLY
+    return Authority.HOLD
+
+
+class MotionGovernor:
+    """Turns the wanted Cartesian target into the one that is safe to send this tick.
+
+    - running: the target, at most `max_ee_speed_m_s` away per second;
+    - holding (hold or e-stop): decelerate at `hold_decel_m_s2` to zero velocity, then keep that position;
+    - after a hold: re-acquire the command at `reacquire_speed_m_s` (no jump), then run normally;
+    - contact: while the measured normal force exceeds `max_force_n`, no further motion into the surface.
+    """
+
+    def __init__(self, limits: SafetyLimits) -> None:
+        self.limits = limits
+        self.v_m_s = np.zeros(3)  # the governor's own commanded velocity
+        self.x_m: np.ndarray | None = None  # last safe target
+        self.reacquiring = False
+
+    def reset(self, x_m: np.ndarray) -> None:
+        self.x_m = np.asarray(x_m, dtype=np.float64).copy()
+        self.v_m_s = np.zeros(3)
+        self.reacquiring = False
+
+    def step(
+        self, x_wanted_m: np.ndarray | None, hold: bool, dt_s: float, force_n: np.ndarray | None = None
+    ) -> np.ndarray:
+        if self.x_m is None:
+            raise RuntimeError("MotionGovernor.reset(x) first")
+        lim = self.limits
+        if hold or x_wanted_m is None:
+            speed = float(np.linalg.norm(self.v_m_s))
+            new_speed = max(0.0, speed - lim.hold_decel_m_s2 * dt_s)
+            self.v_m_s = self.v_m_s * (new_speed / speed) if speed > 0 else np.zeros(3)
+            self.reacquiring = True
+        else:
+            cap = lim.reacquire_speed_m_s if self.reacquiring else lim.max_ee_speed_m_s
+            d = np.asarray(x_wanted_m, dtype=np.float64) - self.x_m
+            dist = float(np.linalg.norm(d))
+            v = d / dt_s
+            speed = dist / dt_s
+            if speed > cap:
+                v = v * (cap / speed)
+            elif self.reacquiring:
+                self.reacquiring = False  # caught up with the command: normal speed from now on
+            self.v_m_s = v
+        if force_n is not None and float(force_n[2]) > lim.max_force_n and self.v_m_s[2] < 0.0:
+            self.v_m_s = self.v_m_s * np.array([1.0, 1.0, 0.0])  # do not press further
+        self.x_m = self.x_m + self.v_m_s * dt_s
+        return self.x_m.copy()

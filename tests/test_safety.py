@@ -1,0 +1,112 @@
+"""Slave safety logic: staleness by timestamp and arrival, fail-over table, hold, re-acquisition, force."""
+
+import numpy as np
+import pytest
+
+from common.safety import (
+    Authority,
+    MotionGovernor,
+    SafetyLimits,
+    SourceMonitor,
+    choose_authority,
+    derive_stale_after_s,
+)
+
+S = 1_000_000_000
+T0 = 100 * S
+
+
+def test_staleness_is_judged_by_timestamp_not_arrival():
+    lim = SafetyLimits(stale_after_s=0.8, watchdog_timeout_ms=200)
+    m = SourceMonitor(lim)
+    assert not m.fresh(T0)  # nothing yet
+    assert m.consumed(send_ns=T0 - int(0.5 * S), now_ns=T0)  # 0.5 s old on a 0.5 s link: fresh
+    assert m.fresh(T0 + int(0.1 * S))
+    # a replayed / long-held command arrives now but was sent 2 s ago: stale, not executed
+    assert not m.consumed(send_ns=T0 - 2 * S, now_ns=T0 + int(0.05 * S))
+    # no fresh command for longer than the watchdog: not fresh any more
+    assert not m.fresh(T0 + int(0.25 * S))
+
+
+def test_a_servo_style_threshold_would_hold_forever_on_our_link():
+    m = SourceMonitor(SafetyLimits(stale_after_s=0.1))
+    assert not m.consumed(send_ns=T0 - int(0.5 * S), now_ns=T0)
+
+
+def test_liveliness_loss_means_not_fresh():
+    m = SourceMonitor(SafetyLimits())
+    m.consumed(T0, T0)
+    m.present = False
+    assert not m.fresh(T0)
+
+
+def test_derive_stale_after_from_measured_ages():
+    ages = np.full(1000, 0.502)
+    ages[-5:] = 0.56
+    assert derive_stale_after_s(ages) == pytest.approx(0.502 + 0.25, abs=0.06)
+    assert derive_stale_after_s(np.array([0.001]), margin_s=0.0) == 0.1
+    with pytest.raises(ValueError):
+        derive_stale_after_s(np.array([]))
+
+
+@pytest.mark.parametrize(
+    "master, copilot, enabled, takeover, estop, expected",
+    [
+        (True, True, True, True, False, Authority.BLEND),
+        (True, False, True, True, False, Authority.MASTER_ONLY),
+        (True, True, False, True, False, Authority.MASTER_ONLY),
+        (False, True, True, True, False, Authority.COPILOT_ONLY),
+        (False, True, True, False, False, Authority.HOLD),
+        (False, False, True, True, False, Authority.HOLD),
+        (True, True, True, True, True, Authority.ESTOP),
+    ],
+)
+def test_fail_over_table(master, copilot, enabled, takeover, estop, expected):
+    assert (
+        choose_authority(master, copilot, copilot_enabled=enabled, takeover=takeover, estop=estop) == expected
+    )
+
+
+def test_hold_decelerates_to_standstill_and_keeps_position():
+    lim = SafetyLimits(max_ee_speed_m_s=0.25, hold_decel_m_s2=2.0)
+    g = MotionGovernor(lim)
+    g.reset(np.zeros(3))
+    dt = 0.01
+    for k in range(50):  # moving at 0.1 m/s along x
+        g.step(np.array([0.1 * dt * (k + 1), 0, 0]), hold=False, dt_s=dt)
+    assert np.linalg.norm(g.v_m_s) == pytest.approx(0.1, rel=1e-6)
+    xs = [g.step(None, hold=True, dt_s=dt) for _ in range(30)]
+    speeds = np.linalg.norm(np.diff(xs, axis=0), axis=1) / dt
+    assert np.all(np.diff(speeds) <= 1e-12)  # monotone deceleration, no jump
+    assert speeds[-1] == 0.0 and np.allclose(xs[-1], xs[-5])
+    stop_distance = xs[-1][0] - 0.1 * 0.5
+    assert stop_distance == pytest.approx(0.1**2 / (2 * 2.0), abs=2e-3)  # v²/2a
+
+
+def test_reacquisition_is_rate_limited_then_normal():
+    lim = SafetyLimits(reacquire_speed_m_s=0.05, max_ee_speed_m_s=0.25)
+    g = MotionGovernor(lim)
+    g.reset(np.zeros(3))
+    g.step(None, hold=True, dt_s=0.01)
+    target = np.array([0.02, 0.0, 0.0])  # the command moved on during the hold
+    xs = [g.step(target, hold=False, dt_s=0.01) for _ in range(60)]
+    steps = np.linalg.norm(np.diff(np.vstack([np.zeros(3), xs]), axis=0), axis=1)
+    assert np.max(steps) <= 0.05 * 0.01 + 1e-12
+    assert np.allclose(xs[-1], target) and not g.reacquiring
+
+
+def test_speed_limit_and_force_limit():
+    g = MotionGovernor(SafetyLimits(max_ee_speed_m_s=0.25, max_force_n=10.0))
+    g.reset(np.zeros(3))
+    x = g.step(np.array([1.0, 0, 0]), hold=False, dt_s=0.01)
+    assert np.linalg.norm(x) == pytest.approx(0.0025)
+    g.reset(np.zeros(3))
+    x = g.step(np.array([0.001, 0, -0.001]), hold=False, dt_s=0.01, force_n=np.array([0, 0, 12.0]))
+    assert x[2] == 0.0 and x[0] == pytest.approx(0.001)  # slides, does not press further
+    x = g.step(np.array([0.001, 0, 0.002]), hold=False, dt_s=0.01, force_n=np.array([0, 0, 12.0]))
+    assert x[2] > 0.0  # lifting off is allowed
+
+
+def test_limits_validated():
+    with pytest.raises(ValueError, match="stale_after_s"):
+        SafetyLimits(stale_after_s=0.0)
