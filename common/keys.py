@@ -31,6 +31,11 @@ def start(run_id: str) -> str:
     return f"{run_root(run_id)}/t0"
 
 
+def estop(run_id: str) -> str:
+    """Emergency stop (EmergencyStop): any station may raise it; latched until an explicit reset."""
+    return f"{run_root(run_id)}/estop"
+
+
 def alive(run_id: str, role: str, station: str) -> str:
     """Liveliness token of one station process."""
     return f"{run_root(run_id)}/alive/{role}/{station}"

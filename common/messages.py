@@ -98,7 +98,15 @@ class StartAnnouncement(_Msg, tag="start", kw_only=True):
     t0_ns: int
 
 
-Message = MasterCommand | CopilotCommand | SlaveState | StartAnnouncement
+class EmergencyStop(_Msg, tag="estop", kw_only=True):
+    """Any station (or operator) → all, on `teleop/<run>/estop`: `engaged` latches a stop, a message with
+    `engaged = false` is the explicit reset."""
+
+    engaged: bool
+    reason: str = ""
+
+
+Message = MasterCommand | CopilotCommand | SlaveState | StartAnnouncement | EmergencyStop
 
 _encoder = msgspec.msgpack.Encoder()
 _decoder = msgspec.msgpack.Decoder(Message)
@@ -141,6 +149,8 @@ def validate(msg: Message) -> Message:
     for p in positions:
         if any(abs(x) > MAX_ABS_POSITION_M for x in p):
             raise Rejected("out_of_range", f"position beyond {MAX_ABS_POSITION_M} m")
+    if isinstance(msg, EmergencyStop) and len(msg.reason) > 200:
+        raise Rejected("out_of_range", "estop reason longer than 200 characters")
     if msg.seq < 0 or msg.send_ns <= 0:
         raise Rejected("out_of_range", "negative seq or non-positive send_ns")
     return msg

@@ -152,3 +152,20 @@ class MotionGovernor:
             self.v_m_s = self.v_m_s * np.array([1.0, 1.0, 0.0])  # do not press further
         self.x_m = self.x_m + self.v_m_s * dt_s
         return self.x_m.copy()
+
+
+class EstopLatch:
+    """Latched emergency stop: engaged by any station, released only by an explicit reset."""
+
+    def __init__(self) -> None:
+        self.engaged = False
+        self.by: str | None = None
+        self.reason = ""
+
+    def update(self, engaged: bool, station: str, reason: str = "") -> None:
+        if engaged:
+            if not self.engaged:
+                self.by, self.reason = station, reason
+            self.engaged = True
+        else:
+            self.engaged, self.by, self.reason = False, None, ""

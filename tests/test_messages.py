@@ -9,6 +9,7 @@ from common import keys
 from common.messages import (
     MAX_PAYLOAD_BYTES,
     CopilotCommand,
+    EmergencyStop,
     MasterCommand,
     Rejected,
     SlaveState,
@@ -53,6 +54,7 @@ def test_round_trip_every_type():
         CopilotCommand(station="copilot", epoch=1, seq=3, send_ns=9, state_m=[[0.0] * 3] * 3),
         slave_state(),
         StartAnnouncement(station="master", epoch=1, seq=1, send_ns=5, run_id="r", t0_ns=123),
+        EmergencyStop(station="copilot", epoch=1, seq=0, send_ns=7, engaged=True, reason="operator button"),
     ]
     for m in msgs:
         assert decode(encode(m)) == m

@@ -5,6 +5,7 @@ import pytest
 
 from common.safety import (
     Authority,
+    EstopLatch,
     MotionGovernor,
     SafetyLimits,
     SourceMonitor,
@@ -110,3 +111,12 @@ def test_speed_limit_and_force_limit():
 def test_limits_validated():
     with pytest.raises(ValueError, match="stale_after_s"):
         SafetyLimits(stale_after_s=0.0)
+
+
+def test_estop_latches_until_an_explicit_reset():
+    e = EstopLatch()
+    e.update(True, "copilot", "button")
+    e.update(True, "master")
+    assert e.engaged and e.by == "copilot"
+    e.update(False, "master")
+    assert not e.engaged and e.by is None
