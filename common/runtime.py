@@ -19,15 +19,19 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
 from common import keys
 from common.inbox import Inbox, stamp_and_encode
 from common.messages import Message, Rejected, StartAnnouncement, decode
-from common.signals import SignalLog
+from common.signals import SignalLog, write_segment
 
 log = logging.getLogger(__name__)
+
+SEGMENT_S = 1.0
+"""Signals are written as an append-only segment this often, so a killed station loses at most this much."""
 
 START_MARGIN_S = 1.0
 """When the master announces t0 itself (compose), the run starts this long after all stations are alive."""
@@ -71,6 +75,7 @@ class StationRuntime:
         stop: threading.Event | None = None,
         on_start: Callable[[int], object] | None = None,
         spin_us: float = 150.0,
+        run_dir: Path | None = None,
     ) -> None:
         self.session = session
         self.station = station
@@ -85,6 +90,8 @@ class StationRuntime:
         self.on_start = on_start
         self.stats = LoopStats()
         self.spin_ns = int(spin_us * 1e3)
+        self.run_dir = run_dir  # where signal segments go while running (None: only at the end)
+        self._segments: queue.SimpleQueue[dict | None] = queue.SimpleQueue()
         self._arrivals: queue.SimpleQueue[tuple[int, bytes, int]] = queue.SimpleQueue()
         self._inboxes = [inbox for _, inbox in inputs]
         self._subs = []
@@ -239,6 +246,11 @@ class StationRuntime:
         log.info("t0 = %d; running %.1f s at %.0f Hz", t0, self.duration_ns * 1e-9, 1e9 / self.period_ns)
         next_tick = t0
         next_announce = t0
+        next_segment = t0 + int(SEGMENT_S * 1e9)
+        writer = None
+        if self.run_dir is not None:
+            writer = threading.Thread(target=self._write_segments, name="signal-segments", daemon=True)
+            writer.start()
         # Everything allocated so far (imports, models, the robot) is long-lived: freeze it out of the
         # collector's generations so a collection during the loop only walks what the loop allocates.
         gc.collect()
@@ -278,6 +290,9 @@ class StationRuntime:
             if step_start >= next_announce:
                 self._announce()
                 next_announce += 1_000_000_000
+            if self.run_dir is not None and step_end >= next_segment:
+                self._segments.put(self.signals.take_segment())  # slices only; the writer thread encodes
+                next_segment += int(SEGMENT_S * 1e9)
         self.signals.meta["loop"] = {
             "ticks": self.stats.ticks,
             "overruns": self.stats.overruns,
@@ -285,7 +300,20 @@ class StationRuntime:
             "period_ns": self.period_ns,
         }
         self.signals.meta["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        if writer is not None:
+            self._segments.put(None)
+            writer.join(timeout=10)
         return self.stats
+
+    def _write_segments(self) -> None:
+        """Writer thread: one append-only signal segment per second, so a killed station loses ≤ 1 s."""
+        index = 0
+        while (seg := self._segments.get()) is not None:
+            try:
+                write_segment(seg, self.run_dir, index)
+                index += 1
+            except OSError as exc:
+                log.warning("could not write a signal segment: %s", exc)
 
     def close(self) -> None:
         for s in self._subs:

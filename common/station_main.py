@@ -19,7 +19,7 @@ from common.provenance import git_sha, package_versions
 from common.rerun_log import RunLog
 from common.runtime import StationRuntime, install_stop_handlers
 from common.scenario import Scenario, ScenarioError, load_scenario
-from common.signals import SignalLog, write_signals
+from common.signals import SignalLog, remove_segments, write_signals
 from common.zenoh_net import DEFAULT_ROUTER
 
 log = logging.getLogger(__name__)
@@ -122,12 +122,14 @@ class StationProcess:
             required_roles=required_roles,
             stop=stop,
             on_start=self.viz.set_t0_ns,
+            run_dir=self.run_dir,
         )
         try:
             stats = rt.run()
         finally:
             rt.close()
             out = write_signals(self.signals, self.run_dir)
+            remove_segments(self.run_dir, self.station_id)  # the complete file supersedes them
             self.viz.close()
         log.info("done: %d ticks, %d overruns; signals in %s", stats.ticks, stats.overruns, out)
         return 0

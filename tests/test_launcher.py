@@ -81,6 +81,13 @@ def test_a_dying_station_fails_the_run_and_stops_the_others(tmp_path):
     up.wait_for("running 60.0 s", count=3)
     pids = up.station_pids()
     assert set(pids) == {"master", "copilot", "slave"}, pids
+    parts = tmp_path / "run" / "signals" / "slave.parts"
+    deadline = time.monotonic() + 30
+    while not (parts.is_dir() and any(parts.glob("*.json"))):  # the loop has run a second at least
+        assert time.monotonic() < deadline, "the slave never wrote a signal segment"
+        time.sleep(0.1)
+    time.sleep(2.5)
+    kill_ns = time.time_ns()
     subprocess.run(["kill", "-KILL", str(pids["slave"])], check=True)
     code = up.proc.wait(timeout=30)
     output = "".join(up.lines)
@@ -88,6 +95,16 @@ def test_a_dying_station_fails_the_run_and_stops_the_others(tmp_path):
     assert "station slave exited with code -9" in output
     time.sleep(0.5)
     assert not any(alive(p) for p in pids.values()), "stations left running"
+    # what the killed slave recorded up to about a second before the kill still loads
+    from common.rerun_log import verify_recording
+    from common.signals import read_signals
+
+    sig = read_signals(tmp_path / "run")
+    slave = sig["slave"]
+    assert slave.meta.get("recovered_from_segments", 0) >= 1
+    last_tick_ns = slave.get("final")[0][-1]
+    assert kill_ns - last_tick_ns <= 1.5e9, (kill_ns - last_tick_ns) / 1e9
+    verify_recording(tmp_path / "run" / "rerun" / "slave.rrd", check_footers=False)
 
 
 def test_ctrl_c_stops_all_stations_cleanly(tmp_path):
