@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from common.link import LinkConfig
 from common.operators import (
+    Deadman,
     Operator,
     OperatorSpec,
     ReplayOperator,
@@ -16,7 +17,7 @@ from common.task import TaskPath
 
 def task_path(s: Scenario) -> TaskPath:
     t = s.task
-    return TaskPath(shape=t.shape, center_m=tuple(t.center_m), radius_m=t.radius_m, period_s=t.period_s)
+    return TaskPath.from_config(t)
 
 
 def _errors(cfg: OperatorConfig) -> tuple[SubjectiveError, ...]:
@@ -38,6 +39,14 @@ def make_operator(
     return SyntheticOperator(task, spec, attentive_to=attentive_to)
 
 
+def deadman(cfg: OperatorConfig) -> Deadman:
+    return Deadman(tuple((w.start_s, w.duration_s) for w in cfg.disengaged))
+
+
+def master_deadmen(s: Scenario) -> list[Deadman]:
+    return [deadman(m) for m in s.masters]
+
+
 def master_operators(s: Scenario) -> list[Operator]:
     task = task_path(s)
     return [make_operator(m, task, s.master_seed(k)) for k, m in enumerate(s.masters)]
@@ -52,6 +61,10 @@ def copilot_operator(s: Scenario, k: int = 0) -> Operator:
     if s.copilot.attentive:
         watch = tuple(e for m in s.masters for e in _errors(m))
     return make_operator(s.copilot, task_path(s), s.copilot_seed() + k, attentive_to=watch)
+
+
+def copilot_deadmen(s: Scenario) -> list[Deadman]:
+    return [deadman(s.copilot)] * s.copilot.n_operators
 
 
 def copilot_operators(s: Scenario) -> list[Operator]:
@@ -93,14 +106,19 @@ def station_inputs(role: str, s: Scenario, run_id: str, signals) -> list[tuple[s
     """(key expression, Inbox) pairs a station subscribes to, each with its link emulation."""
     from common import keys
     from common.inbox import Inbox
-    from common.messages import CopilotCommand, MasterCommand, SlaveState
+    from common.link import LinkConfig
+    from common.messages import CopilotCommand, EmergencyStop, MasterCommand, SlaveState
 
+    # Every station hears the emergency stop, assumed to travel on its own low-latency safety channel
+    # (no emulated delay); any station may raise it.
+    estop = (keys.estop(run_id), Inbox("estop", EmergencyStop, LinkConfig(), signals, set(ROLES)))
     if role == "master":
         return [
             (
                 keys.slave_states(run_id),
                 Inbox("slave_state", SlaveState, backward_link(s), signals, {"slave"}),
-            )
+            ),
+            estop,
         ]
     if role == "slave":
         inputs = [
@@ -116,9 +134,9 @@ def station_inputs(role: str, s: Scenario, run_id: str, signals) -> list[tuple[s
                     Inbox("copilot", CopilotCommand, lan_link(s), signals, {"copilot"}),
                 )
             )
-        return inputs
+        return [*inputs, estop]
     if role == "copilot":
-        return []
+        return [estop]
     raise ValueError(f"unknown role {role!r}; expected one of {ROLES}")
 
 
@@ -127,7 +145,7 @@ def station_outputs(role: str, run_id: str) -> dict[str, str]:
     from common import keys
 
     return {
-        "master": {"command": keys.master_command(run_id)},
-        "copilot": {"command": keys.copilot_command(run_id)},
-        "slave": {"state": keys.slave_state(run_id)},
+        "master": {"command": keys.master_command(run_id), "estop": keys.estop(run_id)},
+        "copilot": {"command": keys.copilot_command(run_id), "estop": keys.estop(run_id)},
+        "slave": {"state": keys.slave_state(run_id), "estop": keys.estop(run_id)},
     }[role]

@@ -10,6 +10,8 @@ from typing import Protocol
 
 import numpy as np
 
+from common.ddpg import ActorParams, actor_forward, arbitration_obs, restoration_obs, weight_from_action
+
 # ---------------------------------------------------------------- restoration: X_d → X_mf
 
 
@@ -57,6 +59,23 @@ def extrapolate(X: np.ndarray, age_s: float | np.ndarray, order: int) -> np.ndar
     return out
 
 
+class LearnedRestoration:
+    """DDPG1 (Eq. 7–11): x_mf = x_d + a per axis, a from the trained actor; `ddpg` sees (ẋ_d, ẍ_d), `ddpg_age`
+    also the measured message age (common/ddpg.py). Numpy inference, weights shared across axes."""
+
+    def __init__(self, actor: ActorParams, mode: str, model_path: str | None = None) -> None:
+        restoration_obs(mode, np.zeros((1, 3)), 0.0)  # validates the mode
+        self.actor = actor
+        self.name = mode
+        self.model_path = model_path
+
+    def restore(self, X_d: np.ndarray, age_s: float) -> np.ndarray:
+        X_mf = np.array(X_d, dtype=np.float64)
+        a = actor_forward(self.actor, restoration_obs(self.name, X_mf, age_s))[:, 0]
+        X_mf[:, 0] += a  # Eq. 11
+        return X_mf
+
+
 # ---------------------------------------------------------------- arbitration: W_m
 
 
@@ -89,6 +108,78 @@ class FixedArbitration:
 
     def weights(self, inp: ArbitrationInput) -> np.ndarray:
         return np.full(3, self.copilot_weight)
+
+
+class LearnedArbitration:
+    """DDPG2: the actor's tanh output → absolute co-pilot weight in `weight_bounds` (Remark 3), applied from
+    `initial_copilot_weight` through a rate limiter. Needs the task target (the paper's premise)."""
+
+    name = "ddpg"
+
+    def __init__(
+        self,
+        actor: ActorParams,
+        weight_bounds: tuple[float, float],
+        initial_copilot_weight: float,
+        max_weight_rate_per_s: float,
+        model_path: str | None = None,
+    ) -> None:
+        weight_from_action(0.0, weight_bounds)  # validates the bounds
+        self.actor = actor
+        self.weight_bounds = weight_bounds
+        self.limiter = RateLimiter(np.full(3, initial_copilot_weight), max_weight_rate_per_s)
+        self.model_path = model_path
+
+    def weights(self, inp: ArbitrationInput) -> np.ndarray:
+        if inp.x_ref_m is None:
+            raise ValueError("arbitration 'ddpg' needs the task target; use 'unknown_target' without one")
+        obs = arbitration_obs(inp.X_mf[:, 0], inp.X_cpf[:, 0], np.asarray(inp.x_ref_m))
+        target = weight_from_action(actor_forward(self.actor, obs)[:, 0], self.weight_bounds)
+        return self.limiter.step(target, inp.dt_s)
+
+
+class UnknownTargetArbitration:
+    """Arbitration that never reads X_ref: trust the smoother source (our extension, DESIGN.md §3).
+
+    A human drawing a task moves smoothly; a subjective error is an extra excursion, which adds acceleration
+    (a 6 cm excursion over 2.5 s peaks near 0.19 m/s², against 0.04 m/s² on a 0.1 m / 10 s circle). Per axis,
+    each source's acceleration energy E_s = EMA_τ(ẍ_s²) (from its Kalman state, τ = `window_s`) sets the
+    co-pilot weight w = E_m^p / (E_m^p + E_c^p): ½ when both are alike, toward the co-pilot when the master
+    is the rougher, mapped into `weight_bounds` and applied through the rate limiter from
+    `initial_copilot_weight`. `floor_m_s2` keeps the ratio defined when both are at rest.
+    """
+
+    name = "unknown_target"
+
+    def __init__(
+        self,
+        weight_bounds: tuple[float, float],
+        initial_copilot_weight: float,
+        max_weight_rate_per_s: float,
+        window_s: float = 0.25,
+        power: float = 2.0,
+        floor_m_s2: float = 0.02,
+    ) -> None:
+        weight_from_action(0.0, weight_bounds)
+        if window_s <= 0 or power <= 0 or floor_m_s2 <= 0:
+            raise ValueError("window_s, power and floor_m_s2 must be positive")
+        self.weight_bounds = weight_bounds
+        self.window_s = window_s
+        self.power = power
+        self.floor_m_s2 = floor_m_s2
+        self.limiter = RateLimiter(np.full(3, initial_copilot_weight), max_weight_rate_per_s)
+        self._E: np.ndarray | None = None  # (2, 3): master, co-pilot
+
+    def weights(self, inp: ArbitrationInput) -> np.ndarray:
+        acc2 = np.stack([inp.X_mf[:, 2], inp.X_cpf[:, 2]]) ** 2
+        if self._E is None:
+            self._E = acc2
+        alpha = min(inp.dt_s / self.window_s, 1.0)
+        self._E = self._E + alpha * (acc2 - self._E)
+        E = (self._E + self.floor_m_s2**2) ** (self.power / 2.0)
+        share = E[0] / (E[0] + E[1])  # the master's share of the roughness → the co-pilot's weight
+        lo, hi = self.weight_bounds
+        return self.limiter.step(lo + (hi - lo) * share, inp.dt_s)
 
 
 def blend(W_m: np.ndarray, X_cpf: np.ndarray, X_mf: np.ndarray) -> np.ndarray:

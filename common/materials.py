@@ -7,8 +7,11 @@ a = 2.5 mm pressed into an elastic half-space, k = 2 a E / (1 − ν²) (Boussin
 - soft silicon: Shore ~10A, E ≈ 0.375 MPa, ν ≈ 0.5 → k ≈ 2.5e3 N/m (5 N at 2 mm, the default task)
 - sponge: open-cell foam, E ≈ 0.1 MPa, ν ≈ 0.3    → k ≈ 5.5e2 N/m (~1 N at 2 mm)
 
-Damping is set by a relaxation time τ = c / k: silicone rubbers recover in a few milliseconds
-(τ ≈ 5 ms hard, 20 ms soft), a sponge slowly (τ ≈ 0.2 s), so the sponge is by far the most damped.
+Damping is set by a relaxation time τ = c / k of a Kelvin–Voigt element, whose loss factor at frequency f is
+tan δ = 2π f τ: silicone rubbers recover in a few milliseconds (τ ≈ 5 ms hard, 20 ms soft: tan δ ≈ 0.03 and
+0.13 at 1 Hz), an open-cell polyurethane sponge more slowly (τ = 0.1 s: tan δ ≈ 0.6 at 1 Hz, at the lossy end
+of what such foams show), so the sponge is by far the most damped, relative to its stiffness and in absolute
+terms. (An earlier τ = 0.2 s meant tan δ ≈ 1.3 at 1 Hz, more than foams show.)
 Friction is the pen's coefficient on each surface (silicone is grippy, foam less so).
 The values are fed to the simulator as a contact spring–damper (PyBullet's contactStiffness/contactDamping).
 """
@@ -45,7 +48,7 @@ class Material:
 MATERIALS: dict[str, Material] = {
     "hard_silicon": Material("hard_silicon", stiffness_n_m=1.0e4, damping_n_s_m=50.0, lateral_friction=0.8),
     "soft_silicon": Material("soft_silicon", stiffness_n_m=2.5e3, damping_n_s_m=50.0, lateral_friction=1.0),
-    "sponge": Material("sponge", stiffness_n_m=5.5e2, damping_n_s_m=110.0, lateral_friction=0.6),
+    "sponge": Material("sponge", stiffness_n_m=5.5e2, damping_n_s_m=55.0, lateral_friction=0.6),
     "none": Material("none", stiffness_n_m=0.0, damping_n_s_m=0.0, lateral_friction=0.0),
 }
 """Every material a scenario may name; `none` means no surface (free air)."""

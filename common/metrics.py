@@ -130,7 +130,7 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
     if len(at) == 0:
         raise ValueError("no slave ticks after the warm-up; the run is too short")
 
-    task = TaskPath(s.task.shape, tuple(s.task.center_m), s.task.radius_m, s.task.period_s)
+    task = TaskPath.from_config(s.task)
     ref = task.position_m((at - t0) * 1e-9)
 
     def sampled(st: StationSignals | None, name: str) -> np.ndarray | None:
@@ -230,7 +230,7 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
             "kalman_preset": s.kalman.preset,
             "restoration": s.restoration.mode,
             "arbitration": s.arbitration.mode,
-            "models": slave.meta.get("models", {}),
+            "models": {**master.meta.get("models", {}), **slave.meta.get("models", {})},
             "run_id": slave.meta.get("run_id"),
             "evaluated_ticks": int(len(at)),
         },

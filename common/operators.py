@@ -114,6 +114,20 @@ class OperatorSpec:
         object.__setattr__(self, "errors", errors)  # accept lists, store a tuple
 
 
+@dataclass(frozen=True)
+class Deadman:
+    """An operator's enable (deadman) switch: held except inside the `released` windows (start_s, duration_s).
+
+    A released operator's input drops out of the fusion; with every operator released the station stops
+    commanding, so the slave's watchdog holds the robot.
+    """
+
+    released: tuple[tuple[float, float], ...] = ()
+
+    def engaged(self, t_s: float) -> bool:
+        return not any(start <= t_s < start + duration for start, duration in self.released)
+
+
 @runtime_checkable
 class Operator(Protocol):
     """Anything that commands a position: synthetic, replayed, and later a live device."""

@@ -30,6 +30,9 @@ from common.signals import SignalLog, write_segment
 
 log = logging.getLogger(__name__)
 
+PRESENCE = -1
+"""Arrival-queue index of a liveliness change (not an inbox)."""
+
 SEGMENT_S = 1.0
 """Signals are written as an append-only segment this often, so a killed station loses at most this much."""
 
@@ -107,6 +110,12 @@ class StationRuntime:
             for ch, key in outputs.items()
         }
         self._token = session.liveliness().declare_token(keys.alive(run_id, station.role, station_id))
+        # Presence of the other stations (liveliness), handed to the station in the loop thread.
+        self._presence_sub = None
+        if hasattr(station, "presence"):
+            self._presence_sub = session.liveliness().declare_subscriber(
+                keys.alive_all(run_id), self._on_presence, history=True
+            )
 
     def _make_callback(self, idx: int):
         q = self._arrivals
@@ -216,11 +225,23 @@ class StationRuntime:
             self._accept(item)
             return
 
+    def _on_presence(self, sample) -> None:
+        """Liveliness callback (Zenoh thread): queue (PRESENCE, (role, station, alive), time)."""
+        rest = str(sample.key_expr).split("/alive/", 1)[-1].split("/")
+        if len(rest) >= 2:
+            self._arrivals.put(
+                (PRESENCE, (rest[0], rest[1], sample.kind == zenoh.SampleKind.PUT), time.time_ns())
+            )
+
     def _accept(self, item: tuple[int, bytes, int]) -> None:
-        """Feed an arrival, and any others already queued, into the inboxes."""
+        """Feed an arrival, and any others already queued, into the inboxes (presence to the station)."""
         while True:
             idx, payload, arrival_ns = item
-            self._inboxes[idx].push_payload(payload, arrival_ns)
+            if idx == PRESENCE:
+                role, station_id, present = payload
+                self.station.presence(role, station_id, present, arrival_ns)
+            else:
+                self._inboxes[idx].push_payload(payload, arrival_ns)
             try:
                 item = self._arrivals.get_nowait()
             except queue.Empty:
@@ -316,6 +337,8 @@ class StationRuntime:
                 log.warning("could not write a signal segment: %s", exc)
 
     def close(self) -> None:
+        if self._presence_sub is not None:
+            self._presence_sub.undeclare()
         for s in self._subs:
             s.undeclare()
         for p in self._pubs.values():

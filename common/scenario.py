@@ -45,6 +45,13 @@ class SubjectiveErrorConfig(_Base):
     axis: Literal["x", "y", "z"] = "x"
 
 
+class WindowConfig(_Base):
+    """A time window of the task, seconds from t0."""
+
+    start_s: NonNegFloat
+    duration_s: PosFloat
+
+
 class OperatorConfig(_Base):
     """One synthetic human operator (a master, or the co-pilot)."""
 
@@ -54,6 +61,7 @@ class OperatorConfig(_Base):
     drift_m: NonNegFloat = 0.0  # slow drift amplitude
     errors: tuple[SubjectiveErrorConfig, ...] = ()
     replay_csv: str | None = None  # a recorded trajectory (t_s,x_m,y_m,z_m) instead of the synthetic model
+    disengaged: tuple[WindowConfig, ...] = ()  # windows with the enable (deadman) switch released
 
 
 class CopilotConfig(OperatorConfig, frozen=True, kw_only=True):
@@ -72,6 +80,11 @@ class TaskConfig(_Base):
     radius_m: PosFloat = 0.10
     period_s: PosFloat = 10.0
     surface: Literal["hard_silicon", "soft_silicon", "sponge", "none"] = "soft_silicon"
+    # The pen lifts and presses periodically, z = center_m[2] + lift_m (1 − cos 2πt/lift_period_s) / 2: with
+    # the default centre 2 mm into the surface it presses at most 2 mm and lifts 3 mm clear, in contact
+    # ~43 % of the time, so force feedback has contact to make and break (lift_m = 0: a flat path).
+    lift_m: NonNegFloat = 0.005
+    lift_period_s: PosFloat = 5.0
 
 
 class LinkSettings(_Base):
@@ -93,17 +106,19 @@ class KalmanConfig(_Base):
 class RestorationConfig(_Base):
     """How the slave restores the delayed master command X_d into X_mf."""
 
-    mode: Literal["none", "linear_extrapolation", "ddpg", "ddpg_age"] = "linear_extrapolation"
+    mode: Literal["none", "linear_extrapolation", "ddpg", "ddpg_age"] = "ddpg_age"
+    model: str | None = None  # learned modes: model file (.npz, relative to the repo root); None = shipped
 
 
 class ArbitrationConfig(_Base):
     """How the slave blends co-pilot and restored master commands, Eq. 13."""
 
-    mode: Literal["fixed", "master_only", "copilot_only", "ddpg", "unknown_target"] = "fixed"
+    mode: Literal["fixed", "master_only", "copilot_only", "ddpg", "unknown_target"] = "ddpg"
     weight_bounds: tuple[UnitFloat, UnitFloat] = (0.0, 1.0)
     initial_copilot_weight: UnitFloat = 0.5
     fixed_copilot_weight: UnitFloat = 0.5
     max_weight_rate_per_s: PosFloat = 2.0  # rate limiter on the applied weight
+    model: str | None = None  # mode "ddpg": model file (.npz, relative to the repo root); None = shipped
 
 
 class SafetyConfig(_Base):

@@ -1,7 +1,9 @@
 """What every station process shares: command line, logging, run folder, and the run around the loop.
 
 A station's `__main__` builds its station, opens the Zenoh session and calls `StationProcess.run`.
-Flags may come from the environment (`TELEOP_ROUTER`, `TELEOP_OUT`, `TELEOP_RUN_ID`), which compose uses.
+Flags may come from the environment (`TELEOP_ROUTER`, `TELEOP_OUT`, `TELEOP_RUN_ID`, `TELEOP_SECURE_DIR`),
+which compose uses. `--secure DIR` switches the session to the secure profile (TLS, mutual authentication
+with the station's certificate, usrpwd with its credentials; `common.zenoh_net.secure_client_config`).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from common.rerun_log import RunLog
 from common.runtime import StationRuntime, install_stop_handlers
 from common.scenario import Scenario, ScenarioError, load_scenario
 from common.signals import SignalLog, remove_segments, write_signals
-from common.zenoh_net import DEFAULT_ROUTER
+from common.zenoh_net import DEFAULT_ROUTER, SecurityConfigError, client_config, secure_client_config
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +42,12 @@ def station_parser(role: str) -> argparse.ArgumentParser:
         "--router", default=os.environ.get("TELEOP_ROUTER", DEFAULT_ROUTER), help="Zenoh router endpoint"
     )
     p.add_argument("--out", default=os.environ.get("TELEOP_OUT", "runs/latest"), help="run folder")
+    p.add_argument(
+        "--secure",
+        metavar="DIR",
+        default=os.environ.get("TELEOP_SECURE_DIR") or None,
+        help="secure profile: certs folder from `teleop certs` (env TELEOP_SECURE_DIR); router must be tls/",
+    )
     p.add_argument(
         "--run-id", default=os.environ.get("TELEOP_RUN_ID", "run"), help="run id (key space, recording id)"
     )
@@ -102,6 +110,27 @@ class StationProcess:
         args = station_parser(role).parse_args(argv)
         setup_logging(f"[{role}]", args.log_level)
         return cls(role, args)
+
+    def zenoh_config(self):
+        """The session's config: plain client, or the secure profile with this station's identity."""
+        if not self.args.secure:
+            return client_config(self.args.router)
+        try:
+            return secure_client_config(self.args.secure, self.role, self.args.router)
+        except SecurityConfigError as exc:
+            raise SystemExit(f"{self.role}: {exc}") from None
+
+    def open_session(self):
+        """Open the Zenoh session; exit non-zero with the reason when it cannot be opened."""
+        import zenoh
+
+        conf = self.zenoh_config()
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError as exc:
+            how = f"secure profile {self.args.secure}" if self.args.secure else "plain TCP"
+            msg = f"{self.role}: cannot reach the router {self.args.router} ({how}): {exc}"
+            raise SystemExit(msg) from None
 
     def run(self, session, station, required_roles: set[str] | None = None) -> int:
         """Run the station's loop on an open session; write signals and close the recording."""

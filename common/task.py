@@ -8,6 +8,11 @@ and (cx, cy) the first two entries of `center_m`:
 - ``figure8``: x = cx + r·sin(ωt),  y = cy + r·sin(ωt)·cos(ωt)  (a lemniscate through the centre)
 - ``line``:    x = cx + r·sin(ωt),  y = cy                      (a back-and-forth stroke along x)
 
+On top of the shape, the pen may lift and press periodically (so it makes and breaks contact, which is what
+force feedback must render): z = center_m[2] + lift_m · (1 − cos(2π t / lift_period_s)) / 2, lowest (pressing
+deepest) at t = 0. `lift_m = 0` keeps the path flat; the scenario's `[task]` default lifts it
+(common.scenario.TaskConfig).
+
 Velocity and acceleration are the analytic derivatives. Times are seconds since the shared task start t0.
 """
 
@@ -33,6 +38,10 @@ class TaskPath:
     """Radius r (circle), half-width (figure8, line)."""
     period_s: float = 10.0
     """Time for one full lap."""
+    lift_m: float = 0.0
+    """Peak-to-peak height of the periodic lift above the path's lowest z (0: flat)."""
+    lift_period_s: float = 5.0
+    """Period of the lift-and-press cycle."""
 
     def __post_init__(self) -> None:
         if self.shape not in SHAPES:
@@ -45,6 +54,27 @@ class TaskPath:
             raise ValueError(f"radius_m: must be a finite number > 0, got {self.radius_m!r}")
         if not (math.isfinite(self.period_s) and self.period_s > 0.0):
             raise ValueError(f"period_s: must be a finite number > 0, got {self.period_s!r}")
+        if not (math.isfinite(self.lift_m) and self.lift_m >= 0.0):
+            raise ValueError(f"lift_m: must be a finite number >= 0, got {self.lift_m!r}")
+        if not (math.isfinite(self.lift_period_s) and self.lift_period_s > 0.0):
+            raise ValueError(f"lift_period_s: must be a finite number > 0, got {self.lift_period_s!r}")
+
+    @classmethod
+    def from_config(cls, cfg) -> TaskPath:
+        """The path a scenario's `[task]` table (common.scenario.TaskConfig) describes."""
+        return cls(
+            shape=cfg.shape,
+            center_m=tuple(cfg.center_m),
+            radius_m=cfg.radius_m,
+            period_s=cfg.period_s,
+            lift_m=cfg.lift_m,
+            lift_period_s=cfg.lift_period_s,
+        )
+
+    @property
+    def lift_omega_rad_s(self) -> float:
+        """Angular rate of the lift, 2π / lift_period_s."""
+        return 2.0 * math.pi / self.lift_period_s
 
     @property
     def omega_rad_s(self) -> float:
@@ -64,7 +94,7 @@ class TaskPath:
             out[:, 1] = r * s * c
         else:
             out[:, 1] = 0.0
-        out[:, 2] = 0.0
+        out[:, 2] = 0.5 * self.lift_m * (1.0 - np.cos(self.lift_omega_rad_s * t))
         out += np.asarray(self.center_m)
         return out[0] if scalar else out
 
@@ -78,6 +108,8 @@ class TaskPath:
             out[:, 1] = -r * w * np.sin(w * t)
         elif self.shape == "figure8":
             out[:, 1] = r * w * np.cos(2.0 * w * t)  # d/dt (r/2)·sin(2ωt)
+        wl = self.lift_omega_rad_s
+        out[:, 2] = 0.5 * self.lift_m * wl * np.sin(wl * t)
         return out[0] if scalar else out
 
     def acceleration_m_s2(self, t_s: float | np.ndarray) -> np.ndarray:
@@ -90,6 +122,8 @@ class TaskPath:
             out[:, 1] = -r * w**2 * np.cos(w * t)
         elif self.shape == "figure8":
             out[:, 1] = -2.0 * r * w**2 * np.sin(2.0 * w * t)
+        wl = self.lift_omega_rad_s
+        out[:, 2] = 0.5 * self.lift_m * wl**2 * np.cos(wl * t)
         return out[0] if scalar else out
 
 

@@ -10,10 +10,16 @@ import json
 import logging
 import socket
 import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from common import keys
 
 log = logging.getLogger(__name__)
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+SECURE_ROUTER = "tls/127.0.0.1:7447"
+"""The one-machine router of the secure profile (`teleop up --secure DIR`)."""
 
 
 def _base_config(mode: str):
@@ -52,11 +58,16 @@ def endpoint_host_port(endpoint: str) -> tuple[str, int]:
         raise ValueError(f"endpoint {endpoint!r} is not of the form proto/host:port") from None
 
 
-def wait_for_port(endpoint: str, timeout_s: float = 10.0) -> None:
-    """Block until something accepts TCP connections on the endpoint, or raise TimeoutError."""
+def wait_for_port(endpoint: str, timeout_s: float = 10.0, alive=None) -> None:
+    """Block until something accepts TCP connections on the endpoint, or raise TimeoutError.
+
+    With `alive` (a `subprocess.Popen` of the listening process) stop waiting as soon as it has exited.
+    """
     host, port = endpoint_host_port(endpoint)
     deadline = time.monotonic() + timeout_s
     while True:
+        if alive is not None and alive.poll() is not None:
+            return
         try:
             with socket.create_connection((host, port), timeout=0.2):
                 return
@@ -71,3 +82,244 @@ def free_tcp_endpoint() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+# ---------------------------------------------------------------- secure profile (TLS + usrpwd + ACL)
+#
+# Every deployment beyond one machine: the router listens on `tls/host:port` with mutual TLS (a station must
+# show a certificate of the run's CA), user/password authentication (`transport/auth/usrpwd`), and access
+# control with `default_permission: "deny"`. Each station is a subject matched by both its certificate's
+# common name and its username (= its role), so a stolen password alone or a stolen certificate alone is
+# not enough. `teleop certs` writes the files; the layout is `SecureFiles`.
+
+ACL_MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
+"""The message kinds of Zenoh 1.10's `access_control` rules (what the installed zenoh accepts)."""
+
+STATION_ROLES = ("master", "copilot", "slave")
+
+
+class SecurityConfigError(ValueError):
+    """The secure profile cannot be built (missing or unreadable file, wrong endpoint); says which."""
+
+
+@dataclass(frozen=True)
+class SecureFiles:
+    """Where one identity's files lie in a certs folder (`teleop certs --out ROOT` writes them)."""
+
+    root: Path
+    name: str
+
+    @property
+    def dir(self) -> Path:
+        return Path(self.root) / self.name
+
+    @property
+    def ca(self) -> Path:
+        return self.dir / "ca.pem"
+
+    @property
+    def cert(self) -> Path:
+        return self.dir / "cert.pem"
+
+    @property
+    def key(self) -> Path:
+        return self.dir / "key.pem"
+
+    @property
+    def credentials(self) -> Path:
+        """`user:password` of a station."""
+        return self.dir / "credentials"
+
+    @property
+    def dictionary(self) -> Path:
+        """The router's usrpwd dictionary: one `user:password` a line."""
+        return self.dir / "usrpwd.txt"
+
+
+def read_credentials(path: Path) -> tuple[str, str]:
+    """(user, password) from a one-line `user:password` file."""
+    try:
+        text = Path(path).read_text().strip()
+    except OSError as exc:
+        raise SecurityConfigError(f"cannot read credentials {path}: {exc.strerror}") from None
+    user, sep, password = text.partition(":")
+    if not sep or not user or not password or "\n" in text:
+        raise SecurityConfigError(f"credentials {path} must hold one line `user:password`")
+    return user, password
+
+
+def _require(*paths: Path) -> None:
+    for p in paths:
+        if not Path(p).is_file():
+            raise SecurityConfigError(f"secure profile: {p} is missing (run `teleop certs --out DIR`)")
+
+
+def _tls_endpoint(endpoint: str) -> str:
+    if not endpoint.startswith("tls/"):
+        raise SecurityConfigError(f"the secure profile needs a tls/host:port endpoint, not {endpoint!r}")
+    endpoint_host_port(endpoint)
+    return endpoint
+
+
+def _any_run(key_fn, *args: str) -> str:
+    """A key expression of `common.keys` with the run id chunk replaced by `*` (the ACL holds for any run)."""
+    marker = "RUNID"
+    key = key_fn(marker, *args)
+    prefix = keys.run_root(marker) + "/"
+    if not key.startswith(prefix):
+        raise ValueError(f"{key!r} does not lie under {prefix!r}")
+    return f"{keys.ROOT}/*/{key[len(prefix) :]}"
+
+
+def acl_table() -> dict[str, dict[str, list[str]]]:
+    """Per role: the key expressions it may publish, subscribe to, hold a liveliness token on, and watch.
+
+    A station publishes only its own role's keys (the master also announces t0), declares a liveliness token
+    only for its own identity, and subscribes to what its station reads (`common.assembly.station_inputs`).
+    """
+    alive_all = _any_run(keys.alive_all)
+    estop = _any_run(keys.estop)  # any station may raise and must hear the emergency stop
+    return {
+        "master": {
+            "publish": [_any_run(keys.master_commands), _any_run(keys.start), estop],
+            "subscribe": [_any_run(keys.slave_states), estop],
+            "token": [_any_run(keys.alive, "master", "**")],
+            "watch": [alive_all],
+        },
+        "copilot": {
+            "publish": [_any_run(keys.copilot_commands), estop],
+            "subscribe": [_any_run(keys.start), estop],
+            "token": [_any_run(keys.alive, "copilot", "**")],
+            "watch": [alive_all],
+        },
+        "slave": {
+            "publish": [_any_run(keys.slave_states), estop],
+            "subscribe": [
+                _any_run(keys.master_commands),
+                _any_run(keys.copilot_commands),
+                _any_run(keys.start),
+                estop,
+            ],
+            "token": [_any_run(keys.alive, "slave", "**")],
+            "watch": [alive_all],
+        },
+    }
+
+
+def acl_config() -> dict:
+    """The router's `access_control` section: deny by default, allow per role what `acl_table` lists.
+
+    Rules are checked at the router on both flows: `ingress` (what a station sends to it) and `egress`
+    (what it forwards to a station). A publisher also receives (egress) the declarations of matching
+    subscribers, and a watcher receives (egress) the tokens it watches and the replies to its history query.
+    """
+    rules, subjects, policies = [], [], []
+    for role, allowed in acl_table().items():
+        grants = [
+            ("publish", ["put"], "ingress", allowed["publish"]),
+            ("publish-interest", ["declare_subscriber"], "egress", allowed["publish"]),
+            ("subscribe", ["declare_subscriber"], "ingress", allowed["subscribe"]),
+            ("receive", ["put"], "egress", allowed["subscribe"]),
+            ("token", ["liveliness_token"], "ingress", allowed["token"]),
+            ("watch", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", allowed["watch"]),
+            ("watch-receive", ["liveliness_token", "reply"], "egress", allowed["watch"]),
+        ]
+        ids = []
+        for name, messages, flow, key_exprs in grants:
+            rule_id = f"{role}-{name}"
+            rules.append(
+                {
+                    "id": rule_id,
+                    "permission": "allow",
+                    "flows": [flow],
+                    "messages": messages,
+                    "key_exprs": key_exprs,
+                }
+            )
+            ids.append(rule_id)
+        subjects.append({"id": role, "cert_common_names": [role], "usernames": [role]})
+        policies.append({"id": role, "rules": ids, "subjects": [role]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def secure_router_dict(certs_dir: Path | str, listen: str, *, check_files: bool = True) -> dict:
+    """The secure router's whole configuration as plain data (also the compose router's json5 file)."""
+    ident = SecureFiles(Path(certs_dir), "router")
+    if check_files:
+        _require(ident.ca, ident.cert, ident.key, ident.dictionary)
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [_tls_endpoint(listen)]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {
+                "tls": {
+                    "root_ca_certificate": str(ident.ca),
+                    "listen_private_key": str(ident.key),
+                    "listen_certificate": str(ident.cert),
+                    "enable_mtls": True,
+                    "verify_name_on_connect": True,
+                }
+            },
+            "auth": {"usrpwd": {"dictionary_file": str(ident.dictionary)}},
+        },
+        "access_control": acl_config(),
+    }
+
+
+def _from_dict(d: dict):
+    import zenoh
+
+    try:
+        return zenoh.Config.from_json5(json.dumps(d))
+    except zenoh.ZError as exc:
+        raise SecurityConfigError(f"zenoh rejects the secure configuration: {exc}") from None
+
+
+def secure_router_config(certs_dir: Path | str, listen: str):
+    """A router on `listen` (tls/host:port) enforcing mutual TLS, usrpwd and the ACL, from a certs folder."""
+    return _from_dict(secure_router_dict(certs_dir, listen))
+
+
+def secure_client_config(certs_dir: Path | str, role: str, router: str, *, connect_timeout_ms: int = 30000):
+    """A station `role` connecting to `router` (tls/host:port) with its certificate and credentials."""
+    if role not in STATION_ROLES:
+        raise SecurityConfigError(f"unknown station role {role!r}; expected one of {STATION_ROLES}")
+    ident = SecureFiles(Path(certs_dir), role)
+    _require(ident.ca, ident.cert, ident.key, ident.credentials)
+    user, password = read_credentials(ident.credentials)
+    return _from_dict(
+        {
+            "mode": "client",
+            "connect": {"endpoints": [_tls_endpoint(router)], "timeout_ms": connect_timeout_ms},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "transport": {
+                "link": {
+                    "tls": {
+                        "root_ca_certificate": str(ident.ca),
+                        "connect_private_key": str(ident.key),
+                        "connect_certificate": str(ident.cert),
+                        "enable_mtls": True,
+                        "verify_name_on_connect": True,
+                    }
+                },
+                "auth": {"usrpwd": {"user": user, "password": password}},
+            },
+        }
+    )

@@ -1,14 +1,13 @@
-"""`python -m copilot_station --scenario F [--router EP] [--out DIR] [--run-id ID] [--t0-ns T]`."""
+"""`python -m copilot_station --scenario F [--router EP] [--secure DIR] [--out DIR] [--run-id ID]`
+[--t0-ns T].
+"""
 
 from __future__ import annotations
 
 import logging
 
-import zenoh
-
-from common.assembly import copilot_operators
+from common.assembly import copilot_deadmen, copilot_operators
 from common.station_main import StationProcess
-from common.zenoh_net import client_config
 from copilot_station.config import CopilotConfig
 from copilot_station.station import CopilotStation
 
@@ -26,8 +25,9 @@ def main(argv: list[str] | None = None) -> int:
         epoch=proc.epoch,
         signals=proc.signals,
         viz=proc.viz,
+        deadmen=copilot_deadmen(s),
     )
-    with zenoh.open(client_config(proc.args.router)) as session:
+    with proc.open_session() as session:
         return proc.run(session, station)
 
 

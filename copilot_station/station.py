@@ -8,7 +8,7 @@ import numpy as np
 
 from common.kalman import FusionKalman, make_preset
 from common.messages import CopilotCommand, Message
-from common.operators import Operator
+from common.operators import Deadman, Operator
 from common.rerun_log import RunLog
 from common.signals import SignalLog
 from copilot_station.config import CopilotConfig
@@ -30,6 +30,7 @@ class CopilotStation:
         epoch: int,
         signals: SignalLog,
         viz: RunLog | None = None,
+        deadmen: Sequence[Deadman] | None = None,
     ) -> None:
         self.cfg = cfg
         if not operators:
@@ -42,21 +43,34 @@ class CopilotStation:
         preset = make_preset(cfg.kalman_preset, cfg.control_dt_s)
         self.kf = FusionKalman(preset, len(self.operators), cfg.control_dt_s)
         self.seq = 0
+        self.deadmen = list(deadmen) if deadmen is not None else [Deadman()] * len(self.operators)
+        self._slave_present = True  # until liveliness says otherwise
 
     def receive(self, msg: Message, now_ns: int) -> None:
-        """The co-pilot station subscribes to nothing yet."""
+        """Nothing the co-pilot station hears changes its commands (the e-stop is the slave's to act on)."""
+
+    def presence(self, role: str, station_id: str, present: bool, now_ns: int) -> None:
+        """Liveliness of the other stations: no slave → stop commanding."""
+        if role == "slave":
+            self._slave_present = present
 
     def step(self, now_ns: int, publish: Publish) -> None:
         t_s = (now_ns - self.t0_ns) * 1e-9
         z = np.stack([op.position_m(t_s) for op in self.operators])  # (n_copilots, 3)
-        X_cpf = self.kf.step(z)  # Remark 1: the co-pilot side KF
-        publish(
-            "command",
-            CopilotCommand(
-                station=self.cfg.station_id, epoch=self.epoch, seq=self.seq, send_ns=0, state_m=X_cpf.tolist()
-            ),
-        )
-        self.seq += 1
+        engaged = np.asarray([d.engaged(t_s) for d in self.deadmen])
+        X_cpf = self.kf.step(np.where(engaged[:, None], z, np.nan))  # Remark 1: the co-pilot side KF
+        if engaged.any() and self._slave_present:
+            publish(
+                "command",
+                CopilotCommand(
+                    station=self.cfg.station_id,
+                    epoch=self.epoch,
+                    seq=self.seq,
+                    send_ns=0,
+                    state_m=X_cpf.tolist(),
+                ),
+            )
+            self.seq += 1
         for k, zk in enumerate(z, start=1):
             self.signals.record(f"copilot_{k}", now_ns, zk)
         self.signals.record("copilot_filtered", now_ns, X_cpf)

@@ -1,12 +1,11 @@
-"""`python -m master_station --scenario F [--router EP] [--out DIR] [--run-id ID] [--t0-ns T]`."""
+"""`python -m master_station --scenario F [--router EP] [--secure DIR] [--out DIR] [--run-id ID]`
+[--t0-ns T].
+"""
 
 from __future__ import annotations
 
-import zenoh
-
-from common.assembly import master_operators
+from common.assembly import master_deadmen, master_operators
 from common.station_main import StationProcess
-from common.zenoh_net import client_config
 from master_station.config import MasterConfig
 from master_station.station import MasterStation
 
@@ -21,10 +20,11 @@ def main(argv: list[str] | None = None) -> int:
         epoch=proc.epoch,
         signals=proc.signals,
         viz=proc.viz,
+        deadmen=master_deadmen(s),
     )
     # Without --t0-ns the master announces t0 once these stations are alive (DESIGN.md §1).
     required = {"slave", "copilot"} if s.copilot.enabled else {"slave"}
-    with zenoh.open(client_config(proc.args.router)) as session:
+    with proc.open_session() as session:
         return proc.run(session, station, required_roles=required)
 
 

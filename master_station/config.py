@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from common.scenario import Scenario
+
+DEFAULT_FORCE_MODEL = str(Path(__file__).resolve().parents[1] / "models" / "force_estimator.npz")
+"""The fitted IT2 force estimator shipped in the repo (`teleop train force` rebuilds it)."""
 
 
 @dataclass(frozen=True)
@@ -13,7 +17,12 @@ class MasterConfig:
     control_dt_s: float = 0.01  # control period
     kalman_preset: str = "paper"  # "paper" | "consistent" (DESIGN.md §3)
     n_masters: int = 2  # operators fused into X_mc
-    force_source: str = "direct_reflection"  # the delayed measured force, until the estimator exists
+    force_source: str = (
+        "estimator"  # "estimator" (sensorless, delay-free) | "direct_reflection" (delayed F_se)
+    )
+    force_model_path: str = DEFAULT_FORCE_MODEL  # the fitted estimator (.npz)
+    surface: str = "soft_silicon"  # the material under the pen: the estimator's context, from [task] surface
+    force_stream_timeout_ms: float = 300.0  # no slave state for this long → render zero force
 
     @classmethod
     def from_scenario(cls, s: Scenario, station_id: str = "master") -> MasterConfig:
@@ -22,4 +31,5 @@ class MasterConfig:
             control_dt_s=s.control_dt_s,
             kalman_preset=s.kalman.preset,
             n_masters=len(s.masters),
+            surface=s.task.surface,
         )

@@ -1,11 +1,10 @@
-"""`python -m slave_station --scenario F [--router EP] [--out DIR] [--run-id ID] [--t0-ns T] [--gui]`."""
+"""`python -m slave_station --scenario F [--router EP] [--secure DIR] [--out DIR] [--run-id ID]`
+[--t0-ns T] [--gui].
+"""
 
 from __future__ import annotations
 
-import zenoh
-
 from common.station_main import StationProcess
-from common.zenoh_net import client_config
 from slave_station.build import build_slave
 
 
@@ -18,7 +17,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         raise SystemExit(f"slave: {exc}") from None
     try:
-        with zenoh.open(client_config(proc.args.router)) as session:
+        with proc.open_session() as session:
             return proc.run(session, station)
     finally:
         station.robot.close()

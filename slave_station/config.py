@@ -2,26 +2,46 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from common.control import (
     Arbitration,
     FixedArbitration,
+    LearnedArbitration,
+    LearnedRestoration,
     LinearExtrapolation,
     NoRestoration,
     PidGains,
     Restoration,
+    UnknownTargetArbitration,
 )
+from common.ddpg import load_actor
+from common.provenance import REPO_ROOT
 from common.scenario import SURFACE_TOP_Z_M, Scenario
+
+MODELS_DIR = Path(os.environ.get("TELEOP_MODELS_DIR", REPO_ROOT / "models"))
+"""Where the shipped models live (`TELEOP_MODELS_DIR` overrides, e.g. in a container)."""
+SHIPPED_MODELS = {
+    "ddpg": "restoration_ddpg.npz",
+    "ddpg_age": "restoration_ddpg_age.npz",
+    "arbitration": "arbitration_ddpg.npz",
+}
 
 
 @dataclass(frozen=True)
 class SlaveConfig:
     station_id: str = "slave"
     control_dt_s: float = 0.01  # control period
-    restoration: str = "linear_extrapolation"  # "none" | "linear_extrapolation" (DDPG modes: learning issue)
-    arbitration: str = "fixed"  # "fixed" | "master_only" | "copilot_only"
+    restoration: str = "ddpg_age"  # "none" | "linear_extrapolation" | "ddpg" | "ddpg_age"
+    arbitration: str = "ddpg"  # "fixed" | "master_only" | "copilot_only" | "ddpg" | "unknown_target"
     fixed_copilot_weight: float = 0.5
+    weight_bounds: tuple[float, float] = (0.0, 1.0)  # Remark 3
+    initial_copilot_weight: float = 0.5
+    max_weight_rate_per_s: float = 2.0
+    restoration_model: str | None = None  # None: the shipped model for the mode
+    arbitration_model: str | None = None
     copilot_enabled: bool = True
     workspace_min_m: tuple[float, float, float] = (
         0.25,
@@ -44,6 +64,11 @@ class SlaveConfig:
             restoration=s.restoration.mode,
             arbitration=s.arbitration.mode,
             fixed_copilot_weight=s.arbitration.fixed_copilot_weight,
+            weight_bounds=tuple(s.arbitration.weight_bounds),
+            initial_copilot_weight=s.arbitration.initial_copilot_weight,
+            max_weight_rate_per_s=s.arbitration.max_weight_rate_per_s,
+            restoration_model=s.restoration.model,
+            arbitration_model=s.arbitration.model,
             copilot_enabled=s.copilot.enabled,
             workspace_min_m=tuple(s.safety.workspace_min_m),
             workspace_max_m=tuple(s.safety.workspace_max_m),
@@ -53,14 +78,26 @@ class SlaveConfig:
         )
 
 
+def model_path(explicit: str | None, kind: str) -> Path:
+    """The model file for `kind`: the scenario's (relative to the repo root) or the shipped one."""
+    if explicit:
+        p = Path(explicit)
+        return p if p.is_absolute() else REPO_ROOT / p
+    return MODELS_DIR / SHIPPED_MODELS[kind]
+
+
 def make_restoration(cfg: SlaveConfig) -> Restoration:
+    """The restoration strategy; learned modes load their model (ModelError naming the file)."""
     if cfg.restoration == "none":
         return NoRestoration()
     if cfg.restoration == "linear_extrapolation":
         return LinearExtrapolation()
+    if cfg.restoration in ("ddpg", "ddpg_age"):
+        path = model_path(cfg.restoration_model, cfg.restoration)
+        return LearnedRestoration(load_actor(path, kind=cfg.restoration), cfg.restoration, str(path))
     raise ValueError(
-        f"restoration mode {cfg.restoration!r} is not available in this build; "
-        "use 'none' or 'linear_extrapolation'"
+        f"restoration mode {cfg.restoration!r} is not available; "
+        "use 'none', 'linear_extrapolation', 'ddpg' or 'ddpg_age'"
     )
 
 
@@ -71,7 +108,20 @@ def make_arbitration(cfg: SlaveConfig) -> Arbitration:
         return FixedArbitration(0.0, name="master_only")
     if cfg.arbitration == "copilot_only":
         return FixedArbitration(1.0, name="copilot_only")
+    if cfg.arbitration == "ddpg":
+        path = model_path(cfg.arbitration_model, "arbitration")
+        return LearnedArbitration(
+            load_actor(path, kind="arbitration"),
+            cfg.weight_bounds,
+            cfg.initial_copilot_weight,
+            cfg.max_weight_rate_per_s,
+            str(path),
+        )
+    if cfg.arbitration == "unknown_target":
+        return UnknownTargetArbitration(
+            cfg.weight_bounds, cfg.initial_copilot_weight, cfg.max_weight_rate_per_s
+        )
     raise ValueError(
-        f"arbitration mode {cfg.arbitration!r} is not available in this build; "
-        "use 'fixed', 'master_only' or 'copilot_only'"
+        f"arbitration mode {cfg.arbitration!r} is not available; "
+        "use 'fixed', 'master_only', 'copilot_only', 'ddpg' or 'unknown_target'"
     )

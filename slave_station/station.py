@@ -65,6 +65,10 @@ class SlaveStation:
         self._X_cpf: np.ndarray | None = None
         urdf = Path(robot.urdf_path)
         signals.meta["models"] = {urdf.name: sha256_file(urdf)}
+        for strategy in (restoration, arbitration):  # learned strategies: the model file they loaded
+            path = getattr(strategy, "model_path", None)
+            if path:
+                signals.meta["models"][Path(path).name] = sha256_file(Path(path))
         if viz is not None:
             viz.log_robot_urdf(robot.urdf_path, robot.JOINT_NAMES)
 

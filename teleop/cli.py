@@ -71,7 +71,11 @@ def summary(m: dict) -> str:
         f"{f(d['measured_backward_s_p50'], 1e3, 'ms')} p99 {f(d['measured_backward_s_p99'], 1e3, 'ms')}"
     )
     fz = m["force"]
-    rows.append(f"  force ({fz['source']}) RMSE {f(fz['rmse_n'], 1, 'N')}")
+    direct = m["baselines"]["force_direct_reflection"]
+    rows.append(
+        f"  force ({fz['source']}) RMSE {f(fz['rmse_n'], 1, 'N')}; delayed direct reflection "
+        f"{f(direct['rmse_n'], 1, 'N')}"
+    )
     for name, lp in m["loop"].items():
         if lp:
             rows.append(
@@ -85,7 +89,7 @@ def summary(m: dict) -> str:
 
 def cmd_up(args) -> int:
     from common.scenario import ScenarioError
-    from common.zenoh_net import DEFAULT_ROUTER
+    from common.zenoh_net import DEFAULT_ROUTER, SECURE_ROUTER
     from teleop.launcher import LaunchError, launch
 
     try:
@@ -106,11 +110,12 @@ def cmd_up(args) -> int:
         launch(
             scen_copy,
             out,
-            router=args.router or DEFAULT_ROUTER,
+            router=args.router or (SECURE_ROUTER if args.secure else DEFAULT_ROUTER),
             run_id=run_id,
             duration_s=duration,
             copilot_enabled=s.copilot.enabled,
             extra_env=env,
+            secure_dir=Path(args.secure) if args.secure else None,
         )
     except LaunchError as exc:
         return _fail(str(exc), 1)
@@ -144,6 +149,10 @@ def cmd_experiment(args) -> int:
     facts = run_offline(s, out, rerun=not args.no_rerun)
     rec = finish_recording(out) if not args.no_rerun else None
     m = write_metrics(out)
+    if not args.no_plots:
+        from teleop.plots import plot_run
+
+        plot_run(out)  # x-direction profiles (paper Figs. 2–5) as PNGs
     print(summary(m))
     print(
         f"  offline: {facts['simulated_s']:.1f} s simulated in {facts['wall_s']:.2f} s "
@@ -179,6 +188,12 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--router", default=None, help="router endpoint to start (default tcp/127.0.0.1:7447)")
     up.add_argument("--run-id", default=None)
     up.add_argument("--viewer", action="store_true", help="also stream to a live Rerun viewer")
+    up.add_argument(
+        "--secure",
+        metavar="DIR",
+        default=None,
+        help="secure profile (`teleop certs --out DIR`): TLS, mutual auth, usrpwd, ACL on tls/127.0.0.1:7447",
+    )
     up.set_defaults(func=cmd_up)
 
     ex = sub.add_parser("experiment", help="offline run: one process, simulated time, deterministic")
@@ -187,11 +202,28 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--seed", type=int, default=None)
     ex.add_argument("--duration", type=float, default=None)
     ex.add_argument("--no-rerun", action="store_true")
+    ex.add_argument("--no-plots", action="store_true", help="skip the profile PNGs")
     ex.set_defaults(func=cmd_experiment)
 
     me = sub.add_parser("metrics", help="(re)compute RUN_DIR/metrics.json from its signals")
     me.add_argument("run_dir")
     me.set_defaults(func=cmd_metrics)
+
+    from teleop import bench  # performance: bench
+
+    bench.register(sub)
+
+    from teleop import learning_cli  # learning: train, plots, report
+
+    learning_cli.register(sub)
+
+    from teleop import force_eval  # force estimation: force-eval, force-report
+
+    force_eval.register(sub)
+
+    from teleop import certs  # security: certs
+
+    certs.register(sub)
     return p
 
 

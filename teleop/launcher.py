@@ -35,6 +35,7 @@ def station_command(
     run_id: str,
     t0_ns: int | None,
     duration_s: float | None = None,
+    secure_dir: Path | None = None,
 ) -> list[str]:
     """The command line of one station process (the same one docker-compose.yml runs)."""
     cmd = [
@@ -54,6 +55,8 @@ def station_command(
         cmd += ["--t0-ns", str(t0_ns)]
     if duration_s is not None:
         cmd += ["--duration", str(duration_s)]
+    if secure_dir is not None:
+        cmd += ["--secure", str(secure_dir)]
     return cmd
 
 
@@ -100,28 +103,39 @@ def launch(
     copilot_enabled: bool,
     start_router: bool = True,
     extra_env: dict | None = None,
+    secure_dir: Path | None = None,
 ) -> None:
-    """Run router + stations to the end (or Ctrl-C); raise LaunchError if any process fails."""
+    """Run router + stations to the end (or Ctrl-C); raise LaunchError if any process fails.
+
+    With `secure_dir` (from `teleop certs`) the router and stations use the secure profile (TLS, mutual
+    authentication, usrpwd, ACL); `router` must then be a tls/ endpoint.
+    """
     out.mkdir(parents=True, exist_ok=True)
     env = os.environ | {"PYTHONUNBUFFERED": "1"} | (extra_env or {})
     procs: dict[str, subprocess.Popen] = {}
     router_proc = None
     try:
         if start_router:
-            router_proc = _spawn("router", [sys.executable, "-m", "teleop.router", "--listen", router], env)
+            router_cmd = [sys.executable, "-m", "teleop.router", "--listen", router]
+            if secure_dir is not None:
+                router_cmd += ["--secure", str(secure_dir)]
+            router_proc = _spawn("router", router_cmd, env)
             try:
-                wait_for_port(router, timeout_s=15.0)
+                wait_for_port(router, timeout_s=15.0, alive=router_proc)
             except TimeoutError as exc:
                 raise LaunchError(f"the Zenoh router did not start on {router}: {exc}") from None
             if router_proc.poll() is not None:
                 raise LaunchError(
-                    f"the Zenoh router exited with code {router_proc.returncode} (port in use?)"
+                    f"the Zenoh router exited with code {router_proc.returncode} "
+                    "(port in use, or a broken secure profile; see its log above)"
                 )
         t0_ns = time.time_ns() + int(STARTUP_MARGIN_S * 1e9)
         roles = ["slave", "copilot", "master"] if copilot_enabled else ["slave", "master"]
         for role in roles:
             procs[role] = _spawn(
-                role, station_command(role, scenario_path, router, out, run_id, t0_ns, duration_s), env
+                role,
+                station_command(role, scenario_path, router, out, run_id, t0_ns, duration_s, secure_dir),
+                env,
             )
         deadline = t0_ns * 1e-9 + duration_s + 60.0
         while procs:

@@ -15,7 +15,14 @@ from pathlib import Path
 import msgspec
 
 from common import keys
-from common.assembly import copilot_operators, master_operators, station_inputs, station_outputs
+from common.assembly import (
+    copilot_deadmen,
+    copilot_operators,
+    master_deadmen,
+    master_operators,
+    station_inputs,
+    station_outputs,
+)
 from common.inbox import stamp_and_encode
 from common.rerun_log import RunLog
 from common.scenario import Scenario
@@ -53,6 +60,7 @@ def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", re
             epoch=1,
             signals=signals["master"],
             viz=viz["master"],
+            deadmen=master_deadmen(s),
         ),
         "slave": build_slave(s, epoch=1, signals=signals["slave"], viz=viz["slave"]),
     }
@@ -65,6 +73,7 @@ def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", re
             epoch=1,
             signals=signals["copilot"],
             viz=viz["copilot"],
+            deadmen=copilot_deadmen(s),
         )
     inboxes = {role: station_inputs(role, s, run_id, signals[role]) for role in roles}
     routes = {role: station_outputs(role, run_id) for role in roles}

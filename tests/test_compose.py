@@ -1,7 +1,8 @@
 """docker-compose.yml: valid for the real Compose v2 binary, and running the commands the tests run.
 
 No Docker engine runs here, so the file is checked with `docker-compose config` (the Go binary shipped in
-the `compose-go` wheel) and its station commands are compared with the launcher's.
+the `compose-go` wheel), its station commands are compared with the launcher's, and they are run against a
+secure Python router built from `teleop certs` output (the compose default is the secure profile).
 """
 
 import json
@@ -50,10 +51,30 @@ def test_compose_services_router_version_and_commands():
     from teleop.launcher import station_command
 
     svc = compose_json()["services"]
-    assert set(svc) == {"router", "master", "copilot", "slave"}
+    assert set(svc) == {"certs", "router", "master", "copilot", "slave"}
     router = svc["router"]
     assert router["image"] == f"eclipse/zenoh:{metadata.version('eclipse-zenoh')}"
-    assert not router.get("ports"), "the router's port must stay on the compose network for now"
+    # Secure by default: the router loads the repo's TLS + usrpwd + ACL config, so its port may be published.
+    cfg_mount = next(v for v in router["volumes"] if v["target"] == router["command"][1])
+    assert router["command"][0] == "-c" and cfg_mount["source"] == str(ROOT / "deploy" / "zenoh-router.json5")
+    assert [p["target"] for p in router.get("ports", [])] == [7447]
+    # The one-shot certs service writes the volume on first start; everyone waits for it.
+    certs = svc["certs"]
+    assert (
+        certs["command"][1:5] == ["-m", "teleop.cli", "certs", "--out"] and "--if-missing" in certs["command"]
+    )
+    out_dir = certs["command"][certs["command"].index("--out") + 1]
+    assert any(v["source"] == "certs" and v["target"] == out_dir for v in certs["volumes"])
+
+    def own_certs(name: str) -> dict:
+        mounts = [v for v in svc[name]["volumes"] if v.get("source") == "certs"]
+        assert len(mounts) == 1, f"{name} must mount only its own certs folder"
+        m = mounts[0]
+        assert m["read_only"] and m["volume"]["subpath"] == name and m["target"] == f"{out_dir}/{name}"
+        assert svc[name]["depends_on"]["certs"]["condition"] == "service_completed_successfully"
+        return m
+
+    own_certs("router")
     for role in ("master", "copilot", "slave"):
         s = svc[role]
         cmd = s["command"]
@@ -61,7 +82,8 @@ def test_compose_services_router_version_and_commands():
         # Same module and scenario as `teleop up`; router, out and run id come from the environment.
         assert cmd[0] == "python" and cmd[1:] == ours[1:5]
         env = s["environment"]
-        assert env["TELEOP_ROUTER"] == "tcp/router:7447"
+        assert env["TELEOP_ROUTER"] == "tls/router:7447" and env["TELEOP_SECURE_DIR"] == out_dir
+        own_certs(role)
         assert env["TELEOP_RUN_ID"] and env["TELEOP_OUT"].startswith("/app/runs")
         assert any(v["target"] == "/app/runs" for v in s["volumes"])
     assert (ROOT / "Dockerfile").read_text().count("torch==2.13.0") == 1
@@ -69,18 +91,22 @@ def test_compose_services_router_version_and_commands():
 
 def test_compose_station_commands_run_without_a_launcher(tmp_path):
     """The compose services' exact commands and environment (no --t0-ns: the master announces t0 once the
-    slave and co-pilot are alive), against a router on a test port instead of the `router` service."""
+    slave and co-pilot are alive), against a secure Python router on a test port instead of the `router`
+    service, with the profile `teleop certs` makes (TLS, mutual authentication, usrpwd, ACL)."""
     import os
     import sys
 
     import zenoh
 
-    from common.zenoh_net import free_tcp_endpoint, router_config
+    from common.zenoh_net import free_tcp_endpoint, secure_router_config
+    from teleop.certs import generate
 
     svc = compose_json()["services"]
-    ep = free_tcp_endpoint()
+    certs_dir = tmp_path / "certs"
+    generate(certs_dir)
+    ep = free_tcp_endpoint().replace("tcp/", "tls/")
     out = tmp_path / "compose"
-    with zenoh.open(router_config(ep)):
+    with zenoh.open(secure_router_config(certs_dir, ep)):
         procs = {}
         for role in ("slave", "copilot", "master"):
             env = (
@@ -88,6 +114,7 @@ def test_compose_station_commands_run_without_a_launcher(tmp_path):
                 | svc[role]["environment"]
                 | {
                     "TELEOP_ROUTER": ep,
+                    "TELEOP_SECURE_DIR": str(certs_dir),
                     "TELEOP_OUT": str(out),
                     "TELEOP_DURATION": "4",
                     "PYTHONUNBUFFERED": "1",

@@ -117,7 +117,7 @@ def test_up_metrics_have_the_contract_keys(up_run):
     }
     assert b["final_vs_ref_x"]["oracle_per_step"] <= b["final_vs_ref_x"]["oracle"] + 1e-12
     assert set(b["restored_vs_master_fused_x"]) == {"none", "linear_extrapolation", "quadratic_extrapolation"}
-    assert m["force"]["source"] == "direct_reflection"
+    assert m["force"]["source"] == "estimator"
     assert m["provenance"]["kalman_preset"] == "paper" and m["provenance"]["models"]
     assert m["rejected"] == {}
     # the link delays what the slave sees: restoring from it must beat using it raw

@@ -57,7 +57,7 @@ def test_master_publishes_fused_state_and_reflects_received_force():
         T0 + 5 * DT_NS,
     )
     st.step(T0 + 200 * DT_NS, pub)
-    assert sig.signals["force_rendered"].values[-1].tolist() == [0.0, 0.0, 3.0]
+    assert sig.signals["force_received"].values[-1].tolist() == [0.0, 0.0, 3.0]  # the delayed measured force
     assert sig.signals["backward_delay_s"].values[-1].tolist() == [pytest.approx(0.05)]
 
 
@@ -167,8 +167,14 @@ def test_strategy_factories():
     for mode, w in (("fixed", 0.5), ("master_only", 0.0), ("copilot_only", 1.0)):
         a = make_arbitration(SlaveConfig(arbitration=mode))
         assert a.name == mode and np.allclose(a.weights(None), w)
+    for mode in ("ddpg", "ddpg_age"):  # the shipped models load
+        assert make_restoration(SlaveConfig(restoration=mode)).name == mode
+    for mode in ("ddpg", "unknown_target"):
+        assert make_arbitration(SlaveConfig(arbitration=mode)).name == mode
+    with pytest.raises(ValueError, match="nowhere.npz"):  # a missing model names its file
+        make_restoration(SlaveConfig(restoration="ddpg_age", restoration_model="/nowhere.npz"))
     with pytest.raises(ValueError, match="not available"):
-        make_restoration(SlaveConfig(restoration="ddpg"))
+        make_restoration(SlaveConfig(restoration="quantum"))
 
 
 def test_control_logic_cannot_see_the_configured_delay():
@@ -196,6 +202,76 @@ def test_inbox_decodes_delays_orders_and_counts_rejections():
 
 def test_slave_inputs_follow_the_scenario():
     s = scenario_from_dict({"copilot": {"enabled": False}})
-    assert [i.name for _, i in station_inputs("slave", s, "r", SignalLog("slave"))] == ["master"]
+    assert [i.name for _, i in station_inputs("slave", s, "r", SignalLog("slave"))] == ["master", "estop"]
     s2 = msgspec.structs.replace(s, copilot=msgspec.structs.replace(s.copilot, enabled=True))
-    assert len(station_inputs("slave", s2, "r", SignalLog("slave"))) == 2
+    names = [i.name for _, i in station_inputs("slave", s2, "r", SignalLog("slave"))]
+    assert names == ["master", "copilot", "estop"]
+    for role in ("master", "copilot"):
+        assert "estop" in [i.name for _, i in station_inputs(role, s2, "r", SignalLog(role))]
+
+
+def slave_state_msg(seq, send_ns, fz=3.0):
+    return SlaveState(
+        station="slave",
+        epoch=1,
+        seq=seq,
+        send_ns=send_ns,
+        ee_pos_m=[0.55, 0.1, 0.2],
+        ee_vel_m_s=[0, 0, 0],
+        force_n=[0, 0, fz],
+        joint_pos_rad=[0.0] * 7,
+    )
+
+
+def test_master_deadman_drops_a_released_operator_and_all_released_stops_commands():
+    from common.operators import Deadman
+
+    s = scenario_from_dict({"kalman": {"preset": "consistent"}})
+    ops = master_operators(s)
+    dead = [Deadman(((1.0, 1.0),)), Deadman(((1.5, 1.0),))]  # both released during 1.5–2.0 s
+    st = MasterStation(
+        MasterConfig.from_scenario(
+            s,
+        ),
+        ops,
+        t0_ns=T0,
+        epoch=1,
+        signals=SignalLog("m"),
+        deadmen=dead,
+    )
+    out, pub = collect()
+    for k in range(300):
+        st.step(T0 + k * DT_NS, pub)
+    assert len(out) == 300 - 50  # nothing sent while both were released (50 ticks)
+    n_ops = [m.n_operators for _, m in out]
+    assert n_ops[:100] == [2] * 100 and n_ops[100] == 1  # from 1.0 s only operator 2 is engaged
+
+
+def test_master_renders_zero_force_when_the_stream_stops_or_the_slave_is_gone():
+    s = scenario_from_dict({"kalman": {"preset": "consistent"}})
+    from dataclasses import replace
+
+    mc = replace(MasterConfig.from_scenario(s), force_source="direct_reflection")
+    sig = SignalLog("m")
+    st = MasterStation(mc, master_operators(s), t0_ns=T0, epoch=1, signals=sig)
+    out, pub = collect()
+    now = T0
+    for k in range(10):  # a healthy stream: one state per tick
+        now = T0 + k * DT_NS
+        st.receive(slave_state_msg(k, now - 500_000_000), now)
+        st.step(now, pub)
+    assert sig.signals["force_rendered"].values[-1].tolist() == [0.0, 0.0, 3.0]
+    for k in range(10, 60):  # the stream stops; after 300 ms the rendered force is zero, not the last value
+        st.step(T0 + k * DT_NS, pub)
+    rendered = [v[2] for v in sig.signals["force_rendered"].values[10:]]
+    assert rendered[0] == 3.0 and rendered[-1] == 0.0
+    assert sum(r == 3.0 for r in rendered) <= 31
+    n_before = len(out)
+    st.presence("slave", "slave", False, T0 + 60 * DT_NS)
+    st.receive(slave_state_msg(60, T0 + 60 * DT_NS), T0 + 60 * DT_NS)
+    st.step(T0 + 61 * DT_NS, pub)
+    assert len(out) == n_before  # slave gone: no commands streamed
+    assert sig.signals["force_rendered"].values[-1].tolist() == [0.0, 0.0, 0.0]
+    st.presence("slave", "slave", True, T0 + 62 * DT_NS)
+    st.step(T0 + 62 * DT_NS, pub)
+    assert len(out) == n_before + 1  # resumes once it is back

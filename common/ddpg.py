@@ -1,0 +1,224 @@
+"""DDPG agents of §II-B: paper settings, observation features, and numpy inference of the tiny actors.
+
+Pure code (no I/O except `load_actor`, which reads one model file; no clocks, no autograd). Training lives
+in teleop/train.py (stable-baselines3); the live path (slave station) runs the exported actor here.
+
+Agents, per Cartesian axis with weights shared across axes (DESIGN.md §2):
+
+- DDPG1 restoration, Eq. 7–12. Action a (m, bound [−1, 1]) corrects the received position: x_mf = x_d + a.
+  `ddpg` (the paper's): observation (ẋ_d / V_SCALE, ẍ_d / A_SCALE) from the received fused state; it cannot
+  know the delay, so one model fits one delay. `ddpg_age` (our extension): observation
+  (ẋ_d·age / D_SCALE, ½ẍ_d·age² / D_SCALE, age / 1 s) with age = the measured message age. The products are
+  the kinematic displacements over the age, so the paper-sized actor (3 ReLU units) can express an
+  age-dependent gain, which it could not do from (ẋ_d, ẍ_d, age) with one hidden layer of three.
+- DDPG2 arbitration, Eq. 13–14. Observation (|x_mf − x_ref| / E_SCALE, |x_cpf − x_ref| / E_SCALE): the
+  magnitudes of each source's error against the known target (which source to trust does not depend on the
+  error's sign). The agent picks the weight it wants now; the rate limiter that follows (from
+  `initial_copilot_weight`) is a safety shell outside its loop. Trained with the limiter inside the loop
+  (and the applied weight in the observation), one action moves one step's reward 50× less than it moves
+  the target, and DDPG learned nothing better than `fixed_half` (measured: 18.0 mm held-out against
+  19.2 mm). The actor's tanh output maps to an absolute co-pilot weight
+  w = lo + (hi − lo)·(tanh(u) + 1)/2 in `weight_bounds` = [lo, hi], so Remark 3's bounds change without
+  retraining.
+
+Rewards use |X_e| (DESIGN.md §3): `paper` is Eq. 12/14 with the magnitude fix, `dense` is −|X_e| in metres.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+V_SCALE_M_S = 0.1  # velocity feature scale
+A_SCALE_M_S2 = 0.5  # acceleration feature scale
+D_SCALE_M = 0.05  # displacement feature scale (ddpg_age)
+AGE_SCALE_S = 1.0
+E_SCALE_M = 0.05  # arbitration error feature scale
+FEATURE_CLIP = 5.0  # restoration features are clipped to ±5 (about 8 σ of what training episodes show)
+DENSE_REWARD_SCALE_M = 1.0  # dense reward: −|X_e| in metres
+
+RESTORATION_MODES = ("ddpg", "ddpg_age")
+REWARDS = ("paper", "dense")
+OBS_DIM = {"ddpg": 2, "ddpg_age": 3, "arbitration": 2}
+MODEL_FORMAT = 1
+WIDE_CRITIC_HIDDEN = (64, 64)
+"""The critic we train with by default. The paper's 5-5-5-2 ReLU critic dies on these tasks (measured: 10 %
+of the 2-unit layer's ReLUs active after 3000 steps, dQ/da = 0, the actor never moves from its
+initialisation, held-out RMSE ≈ 0.55 m); only the critic is widened, the shipped actor keeps the paper's
+one hidden layer of three. `teleop train --critic paper` trains with the paper's critic."""
+
+
+@dataclass(frozen=True)
+class PaperDdpgSettings:
+    """DDPG settings of §III-A as DESIGN.md §2 reads them (MATLAB rlDDPGAgentOptions names)."""
+
+    actor_hidden: tuple[int, ...] = (3,)  # one hidden layer of three neurons
+    critic_hidden: tuple[int, ...] = (5, 5, 5, 2)  # three hidden layers of five plus a layer of two
+    gamma: float = 0.99
+    batch_size: int = 100
+    buffer_size: int = 10_000
+    noise_variance: float = 0.01  # OU noise "Variance", used as MATLAB does: the Gaussian increment's scale
+    noise_variance_decay: float = 1e-5  # multiplied by (1 − decay) every step
+    noise_mean_attraction: float = 0.15  # MATLAB's MeanAttractionConstant default
+    episodes: int = 20
+    steps_per_episode: int = 2000
+    step_s: float = 0.01
+    learning_rate: float = 1e-3
+    tau: float = 0.005  # target smoothing (SB3 default; MATLAB's TargetSmoothFactor default is 1e-3)
+    learning_starts: int = 100
+
+    def trained(self, critic: str) -> PaperDdpgSettings:
+        """Settings of a training run: critic "paper" keeps 5-5-5-2, "wide" uses WIDE_CRITIC_HIDDEN."""
+        if critic == "paper":
+            return self
+        if critic == "wide":
+            return replace(self, critic_hidden=WIDE_CRITIC_HIDDEN)
+        raise ValueError(f"critic must be 'paper' or 'wide', got {critic!r}")
+
+    @property
+    def total_steps(self) -> int:
+        return self.episodes * self.steps_per_episode
+
+
+def paper_reward(error_m: np.ndarray | float) -> np.ndarray:
+    """Eq. 12 / Eq. 14 with |X_e|: −10|e| above 0.1 m, 2 within (0.01, 0.1] m, 10 within 1 cm."""
+    e = np.abs(np.asarray(error_m, dtype=np.float64))
+    return np.where(e > 0.1, -10.0 * e, np.where(e > 0.01, 2.0, 10.0))
+
+
+def dense_reward(error_m: np.ndarray | float) -> np.ndarray:
+    """The dense variant: −|X_e| in metres."""
+    return -np.abs(np.asarray(error_m, dtype=np.float64)) / DENSE_REWARD_SCALE_M
+
+
+def reward(kind: str, error_m: np.ndarray | float) -> np.ndarray:
+    if kind == "paper":
+        return paper_reward(error_m)
+    if kind == "dense":
+        return dense_reward(error_m)
+    raise ValueError(f"unknown reward {kind!r}; expected one of {REWARDS}")
+
+
+# ---------------------------------------------------------------- observations (shared by env and live path)
+
+
+def restoration_obs(mode: str, X_d: np.ndarray, age_s: float | np.ndarray) -> np.ndarray:
+    """Observation rows (n_axes, OBS_DIM[mode]) from received states X_d (n_axes, 3) and the message age."""
+    X_d = np.asarray(X_d, dtype=np.float64)
+    v, a = X_d[..., 1], X_d[..., 2]
+    if mode == "ddpg":
+        obs = np.stack([v / V_SCALE_M_S, a / A_SCALE_M_S2], axis=-1)
+    elif mode == "ddpg_age":
+        age = np.broadcast_to(np.asarray(age_s, dtype=np.float64), v.shape)
+        obs = np.stack([v * age / D_SCALE_M, 0.5 * a * age**2 / D_SCALE_M, age / AGE_SCALE_S], axis=-1)
+    else:
+        raise ValueError(f"unknown restoration mode {mode!r}; expected one of {RESTORATION_MODES}")
+    # Keep the features in the range training covers (a filter's start-up transient lies far outside it).
+    return np.clip(obs, -FEATURE_CLIP, FEATURE_CLIP)
+
+
+def arbitration_obs(x_mf_m: np.ndarray, x_cpf_m: np.ndarray, x_ref_m: np.ndarray) -> np.ndarray:
+    """Observation rows (n_axes, 2): |e_m| / E_SCALE, |e_c| / E_SCALE, clipped to ±FEATURE_CLIP."""
+    e_m = np.abs(np.asarray(x_mf_m, dtype=np.float64) - x_ref_m) / E_SCALE_M
+    e_c = np.abs(np.asarray(x_cpf_m, dtype=np.float64) - x_ref_m) / E_SCALE_M
+    return np.clip(np.stack([e_m, e_c], axis=-1), 0.0, FEATURE_CLIP)
+
+
+def weight_from_action(action: np.ndarray, weight_bounds: tuple[float, float]) -> np.ndarray:
+    """Absolute co-pilot weight w = lo + (hi − lo)·(tanh(u) + 1)/2 from the actor's tanh output."""
+    lo, hi = weight_bounds
+    if not 0.0 <= lo <= hi <= 1.0:
+        raise ValueError(f"weight_bounds must satisfy 0 <= lo <= hi <= 1, got {weight_bounds}")
+    t = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+    return lo + (hi - lo) * (t + 1.0) / 2.0
+
+
+# ---------------------------------------------------------------- the actor, in numpy
+
+
+@dataclass(frozen=True)
+class ActorParams:
+    """A ReLU MLP with a tanh output (SB3's DDPG actor), its action scaled to [low, high]."""
+
+    weights: tuple[np.ndarray, ...]  # each (out, in)
+    biases: tuple[np.ndarray, ...]
+    low: float
+    high: float
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if len(self.weights) != len(self.biases) or not self.weights:
+            raise ValueError("actor needs as many bias vectors as weight matrices, at least one")
+        for k, (W, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if W.ndim != 2 or b.shape != (W.shape[0],):
+                raise ValueError(f"layer {k}: weight {W.shape} and bias {b.shape} do not fit")
+            if k and W.shape[1] != self.weights[k - 1].shape[0]:
+                raise ValueError(f"layer {k}: input width {W.shape[1]} != previous output")
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.weights[0].shape[1])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.weights[-1].shape[0])
+
+
+def actor_forward(p: ActorParams, obs: np.ndarray) -> np.ndarray:
+    """Deterministic action for observation rows (n, obs_dim): tanh MLP scaled to [low, high]."""
+    h = np.asarray(obs, dtype=np.float64)
+    last = len(p.weights) - 1
+    for k, (W, b) in enumerate(zip(p.weights, p.biases, strict=True)):
+        h = h @ W.T + b
+        h = np.tanh(h) if k == last else np.maximum(h, 0.0)
+    return p.low + 0.5 * (h + 1.0) * (p.high - p.low)
+
+
+def save_actor(path: str | Path, p: ActorParams) -> None:
+    """Write an actor to .npz (layers, action bounds, JSON metadata)."""
+    arrays = {f"W{k}": W for k, W in enumerate(p.weights)} | {f"b{k}": b for k, b in enumerate(p.biases)}
+    meta = {"format": MODEL_FORMAT, "low": p.low, "high": p.high, "n_layers": len(p.weights)} | p.meta
+    np.savez(path, **arrays, meta=np.array(json.dumps(meta)))
+
+
+class ModelError(ValueError):
+    """A model file is missing or does not fit what the caller needs; the message names the file."""
+
+
+def load_actor(path: str | Path, *, kind: str | None = None) -> ActorParams:
+    """Read an actor written by `save_actor`; check its format, `kind` (e.g. "ddpg_age") and shapes."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(
+            f"model file not found: {path} (train it with `teleop train`, or ship it in models/)"
+        )
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            n = int(meta["n_layers"])
+            weights = tuple(np.asarray(z[f"W{k}"], dtype=np.float64) for k in range(n))
+            biases = tuple(np.asarray(z[f"b{k}"], dtype=np.float64) for k in range(n))
+    except (OSError, KeyError, ValueError) as exc:
+        raise ModelError(f"model file {path} is not a teleop actor: {exc}") from None
+    if meta.get("format") != MODEL_FORMAT:
+        raise ModelError(f"model file {path} has format {meta.get('format')}, expected {MODEL_FORMAT}")
+    extra = {k: v for k, v in meta.items() if k not in ("format", "low", "high", "n_layers")}
+    try:
+        p = ActorParams(weights, biases, float(meta["low"]), float(meta["high"]), extra)
+    except ValueError as exc:
+        raise ModelError(f"model file {path}: {exc}") from None
+    if kind is not None:
+        if extra.get("kind") != kind:
+            raise ModelError(f"model file {path} holds a {extra.get('kind')!r} agent, expected {kind!r}")
+        if p.obs_dim != OBS_DIM[kind] or p.act_dim != 1:
+            raise ModelError(
+                f"model file {path}: actor maps {p.obs_dim} → {p.act_dim}, expected {OBS_DIM[kind]} → 1"
+            )
+    return p
+
+
+def settings_dict(s: PaperDdpgSettings) -> dict:
+    return asdict(s)

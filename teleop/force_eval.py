@@ -1,0 +1,517 @@
+"""Force estimation on three materials (paper §III-C): trials, fit, baselines, figures, report, training.
+
+Commands (registered on the `teleop` CLI by `register`):
+
+    teleop force-eval --out DIR [--trials 50] [--train 3] [--seed N]   # metrics.json + PNGs in DIR
+    teleop force-report DIR [--results docs/results.md] [--run RUN_DIR] # the results.md section
+    teleop train force --out DIR [--seed N]                            # DIR/force_estimator.npz
+
+The trials (slave_station.trials, PyBullet) are cached in DIR/trials.parquet and reused when their
+settings, count and seed match. Per material, `--train` trials chosen at random (seeded) train the one
+estimator for all three materials; the rest are the test set. `rmse_n` is the mean over test trials of
+each trial's RMSE of the normal force; `nrmse` divides it by the measured force's range over that
+material's test trials (DESIGN.md §7).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from common.force_estimator import (
+    MATERIAL_CODES,
+    EstimatorSettings,
+    ForceEstimator,
+    material_one_hot,
+    save_estimator,
+    settings_dict,
+    state_features,
+)
+
+log = logging.getLogger(__name__)
+
+TRIAL_MATERIALS = MATERIAL_CODES
+STATE_COLUMNS = tuple(f"xs_hat_{a}{d}" for a in "xyz" for d in ("", "_dot", "_ddot"))
+"""X̂_s columns of the trial table (slave_station.trials.STATE_COLUMNS; kept here so that importing this
+module for the CLI does not load PyBullet)."""
+CONTACT_THRESHOLD_N = 0.05
+"""Measured normal force above which a training sample counts as in contact (LDA category)."""
+PAPER_RMSE = {"hard_silicon": 0.097904, "soft_silicon": 0.088005, "sponge": 0.18961}
+"""The paper's average RMSEs (§III-C; units as printed, presumably N)."""
+KALMAN_PRESET = "consistent"
+"""The master-side filter for X̂_s is the `consistent` preset: the paper's (1 ms model at 100 Hz) lags the
+tip by ≈ 1 mm RMS in the trials, 10 N on hard silicon."""
+CONTROL_DT_S = 0.01
+"""The trials' control tick (the paper's 100 Hz)."""
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parents[1] / "models" / "force_estimator.npz"
+RESULTS_SECTION = "force-estimation"
+
+
+# --- data ------------------------------------------------------------------------------------------------
+
+
+def trial_settings():
+    """The trial generator's settings (X̂_s from the `KALMAN_PRESET` filter)."""
+    from slave_station.trials import TrialSettings
+
+    return TrialSettings(kalman_preset=KALMAN_PRESET)
+
+
+def load_or_generate_trials(out_dir: Path, n_trials: int, seed: int) -> dict[str, np.ndarray]:
+    """The trial table from DIR/trials.parquet if it matches (settings, count, seed), else run them."""
+    from slave_station.trials import STATE_COLUMNS as columns
+    from slave_station.trials import TRIAL_MATERIALS as materials
+    from slave_station.trials import generate_trials, read_trials, write_trials
+    from slave_station.trials import settings_dict as trial_settings_dict
+
+    if columns != STATE_COLUMNS or materials != TRIAL_MATERIALS:
+        raise RuntimeError("slave_station.trials and teleop.force_eval disagree on the trial columns")
+    path = out_dir / "trials.parquet"
+    from common.materials import get_material
+
+    key = {
+        "settings": trial_settings_dict(trial_settings()),
+        "materials": {m: asdict(get_material(m)) for m in TRIAL_MATERIALS},
+        "n_trials": n_trials,
+        "seed": seed,
+    }
+    if path.exists():
+        table, meta = read_trials(path)
+        if meta == key:
+            log.info("force: reusing cached trials %s", path)
+            return table
+        log.info("force: cached trials %s do not match; regenerating", path)
+    t = time.perf_counter()
+    table = generate_trials(n_trials, seed, trial_settings())
+    log.info("force: %d trials per material in %.1f s", n_trials, time.perf_counter() - t)
+    write_trials(table, path, key)
+    return table
+
+
+def dataset(table: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Features X, normal force y, material index, trial index and LDA category per row."""
+    codes = np.array([MATERIAL_CODES.index(str(m)) for m in table["material"]])
+    one_hot = np.stack([material_one_hot(m) for m in MATERIAL_CODES])[codes]
+    X_s_hat = np.column_stack([table[c] for c in STATE_COLUMNS])
+    y = np.asarray(table["f_se_z_n"], dtype=np.float64)
+    return {
+        "X": state_features(X_s_hat, one_hot),
+        "y": y,
+        "material": codes,
+        "trial": np.asarray(table["trial"], dtype=np.int64),
+        "category": codes * 2 + (y > CONTACT_THRESHOLD_N),
+        "t_s": np.asarray(table["t_s"], dtype=np.float64),
+    }
+
+
+def split_trials(n_trials: int, n_train: int, seed: int) -> dict[str, np.ndarray]:
+    """Per material, the training trial indices (drawn at random, seeded)."""
+    if not 1 <= n_train < n_trials:
+        raise ValueError(f"--train must lie in [1, trials − 1] = [1, {n_trials - 1}], got {n_train}")
+    out = {}
+    for k, m in enumerate(TRIAL_MATERIALS):
+        rng = np.random.default_rng([seed, 1000 + k])
+        out[m] = np.sort(rng.choice(n_trials, size=n_train, replace=False))
+    return out
+
+
+def train_mask(d: dict[str, np.ndarray], split: dict[str, np.ndarray]) -> np.ndarray:
+    mask = np.zeros(len(d["y"]), dtype=bool)
+    for k, m in enumerate(TRIAL_MATERIALS):
+        mask |= (d["material"] == k) & np.isin(d["trial"], split[m])
+    return mask
+
+
+def fit_estimator(d: dict[str, np.ndarray], train: np.ndarray, seed: int) -> tuple[ForceEstimator, float]:
+    """The IT2 estimator on the training rows, and its fit time in seconds."""
+    t = time.perf_counter()
+    est = ForceEstimator.fit(d["X"][train], d["y"][train], d["category"][train], EstimatorSettings(), seed)
+    fit_s = time.perf_counter() - t
+    est.meta |= {
+        "kalman_preset": KALMAN_PRESET,
+        "control_dt_s": CONTROL_DT_S,
+        "materials": list(MATERIAL_CODES),
+        "settings": settings_dict(EstimatorSettings()),
+        "seed": seed,
+    }
+    return est, fit_s
+
+
+# --- baselines -------------------------------------------------------------------------------------------
+
+
+class SpringDamper:
+    """Per material F = max(0, k (z0 − ẑ) − c ż) where ẑ < z0, else 0; k, c, z0 by least squares."""
+
+    def __init__(self) -> None:
+        self.params: dict[int, np.ndarray] = {}
+
+    @staticmethod
+    def _model(p: np.ndarray, z: np.ndarray, zd: np.ndarray) -> np.ndarray:
+        k, c, z0 = p
+        return np.where(z < z0, np.maximum(0.0, k * (z0 - z) - c * zd), 0.0)
+
+    def fit(self, X: np.ndarray, y: np.ndarray, material: np.ndarray) -> SpringDamper:
+        from scipy.optimize import least_squares
+
+        for k in np.unique(material):
+            sel = material == k
+            z, zd, f = X[sel, 0], X[sel, 1], y[sel]
+            touch = f > CONTACT_THRESHOLD_N
+            # start: linear fit of force on depth below the highest touching point
+            z0 = float(z[touch].max()) if touch.any() else float(z.min())
+            k0 = float(np.polyfit(z0 - z[touch], f[touch], 1)[0]) if touch.sum() > 2 else 1e3
+            res = least_squares(
+                lambda p, z=z, zd=zd, f=f: self._model(p, z, zd) - f,
+                x0=[max(k0, 1.0), 0.0, z0],
+                x_scale=[max(k0, 1.0), 10.0, 1e-3],
+            )
+            self.params[int(k)] = res.x
+        return self
+
+    def predict(self, X: np.ndarray, material: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(X))
+        for k, p in self.params.items():
+            sel = material == k
+            out[sel] = self._model(p, X[sel, 0], X[sel, 1])
+        return out
+
+
+def type1_baseline(est: ForceEstimator, X: np.ndarray, y: np.ndarray) -> ForceEstimator:
+    """Type-1 T–S system with the same preprocessing and rules; its fuzzifier is chosen by training error
+    from the IT2 pair and the FCM one (as much tuning as the IT2's b̲ gets)."""
+    s = EstimatorSettings()
+    best, best_err = None, np.inf
+    for m in (s.m_lower, s.m_upper, s.m_fcm):
+        cand = est.with_fuzzifiers(m, m).refit_consequents(X, y, sigma=s.sigma, s0=s.s0)
+        err = float(np.mean((cand.predict(X) - y) ** 2))
+        if err < best_err:
+            best, best_err = cand, err
+    assert best is not None
+    return best
+
+
+# --- metrics ---------------------------------------------------------------------------------------------
+
+
+def per_material_errors(d: dict[str, np.ndarray], pred: np.ndarray, test: np.ndarray) -> dict[str, dict]:
+    """DESIGN.md §7: mean over test trials of each trial's RMSE; NRMSE over the test force range."""
+    out = {}
+    for k, m in enumerate(TRIAL_MATERIALS):
+        sel = test & (d["material"] == k)
+        rmses = [
+            float(np.sqrt(np.mean((pred[sel & (d["trial"] == i)] - d["y"][sel & (d["trial"] == i)]) ** 2)))
+            for i in np.unique(d["trial"][sel])
+        ]
+        rmse = float(np.mean(rmses))
+        span = float(d["y"][sel].max() - d["y"][sel].min())
+        out[m] = {"rmse_n": rmse, "nrmse": rmse / span if span > 0 else None}
+    return out
+
+
+def benchmark_inference(est: ForceEstimator, X: np.ndarray, n: int = 5000) -> dict[str, float]:
+    """Per-sample latency of the compiled single-sample path (the master's per-tick call), in µs."""
+    f = est.compile()
+    rows = X[np.arange(n) % len(X)]
+    for x in rows[:200]:  # warm-up
+        f(x)
+    times = np.empty(n)
+    clock = time.perf_counter_ns
+    for i, x in enumerate(rows):
+        t = clock()
+        f(x)
+        times[i] = clock() - t
+    us = times / 1e3
+    return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)), "samples": n}
+
+
+def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0) -> dict:
+    """Everything `teleop force-eval` does; returns the metrics written to DIR/metrics.json."""
+    from sklearn.linear_model import LinearRegression
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    split = split_trials(n_trials, n_train, seed)
+    t_trials = time.perf_counter()
+    d = dataset(load_or_generate_trials(out_dir, n_trials, seed))
+    trials_s = time.perf_counter() - t_trials
+    train = train_mask(d, split)
+    test = ~train
+    X, y = d["X"], d["y"]
+    est, fit_s = fit_estimator(d, train, seed)
+    t1 = type1_baseline(est, X[train], y[train])
+    t1_m2 = est.with_fuzzifiers(2.0, 2.0).refit_consequents(X[train], y[train])  # the textbook m = 2
+    lin = LinearRegression().fit(X[train], y[train])
+    sd = SpringDamper().fit(X[train], y[train], d["material"][train])
+    preds = {
+        "it2": est.predict(X),
+        "type1_fuzzy": t1.predict(X),
+        "type1_fuzzy_m2": t1_m2.predict(X),
+        "linear_regression": lin.predict(X),
+        "spring_damper": sd.predict(X, d["material"]),
+    }
+    compiled = est.compile()
+    sample = X[test][:: max(1, test.sum() // 200)]
+    if not np.allclose([compiled(x) for x in sample], est.predict(sample), atol=1e-9):
+        raise RuntimeError("compiled estimator disagrees with predict")
+    bench = benchmark_inference(est, X[test])
+    materials = per_material_errors(d, preds["it2"], test)
+    n_train_rows = {m: int(n_train) for m in TRIAL_MATERIALS}
+    for m in materials:
+        materials[m] |= {"n_train": n_train_rows[m], "n_test": int(n_trials - n_train)}
+    metrics = {
+        "materials": materials,
+        "rules": est.rules,
+        "baselines": {name: per_material_errors(d, p, test) for name, p in preds.items() if name != "it2"},
+        "fit_s": fit_s,
+        "inference": bench,
+        "estimator": {
+            "b_lower": est.b_lower,
+            "m_lower": est.m_lower,
+            "m_upper": est.m_upper,
+            "type1_m": t1.m_lower,
+            "lda_axes": int(est.lda_A.shape[0]),
+            "features": list(est.feature_names),
+            "train_rows": int(train.sum()),
+            "cluster_samples": est.meta.get("cluster_samples"),
+            "fcm_iterations": est.meta.get("fcm_iterations"),
+        },
+        "spring_damper_params": {
+            TRIAL_MATERIALS[k]: {"k_n_m": float(p[0]), "c_n_s_m": float(p[1]), "z0_m": float(p[2])}
+            for k, p in sd.params.items()
+        },
+        "split": {m: v.tolist() for m, v in split.items()},
+        "trials": {"n_trials": n_trials, "n_train": n_train, "seed": seed, "rows": int(len(y))},
+        "timing_s": {"trials": trials_s},
+        "paper_rmse": PAPER_RMSE,
+    }
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    save_estimator(est, out_dir / "force_estimator.npz")
+    plot_clustering(est, d, train, out_dir / "clustering.png")
+    plot_estimates(d, preds, test, out_dir / "estimates.png")
+    return metrics
+
+
+# --- figures ---------------------------------------------------------------------------------------------
+
+
+def plot_clustering(est: ForceEstimator, d: dict[str, np.ndarray], train: np.ndarray, path: Path) -> Path:
+    """Paper Fig. 6: training data in the first two LDA axes, coloured by dominant rule, with centres."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    X = d["X"][train]
+    U = ((X - est.mean) / est.scale) @ est.lda_A.T + est.lda_a
+    lower, upper = est.firing_interval(X)
+    rule = np.argmax(lower + upper, axis=1)
+    fig, ax = plt.subplots(figsize=(7, 5.5))
+    markers = ("o", "s", "^")
+    for k, m in enumerate(TRIAL_MATERIALS):
+        sel = d["material"][train] == k
+        style = {"cmap": "tab10", "vmin": 0, "vmax": 9, "s": 6, "marker": markers[k], "alpha": 0.6}
+        ax.scatter(U[sel, 0], U[sel, 1], c=rule[sel], label=m.replace("_", " "), **style)
+    C = est.centres
+    ax.scatter(C[:, 0], C[:, 1], c="k", marker="x", s=120, linewidths=2.5, label="rule centres")
+    ax.set_xlabel("LDA axis 1")
+    ax.set_ylabel("LDA axis 2")
+    ax.set_title(f"Fuzzy clustering of the training data: p = {est.rules} rules (colour: dominant rule)")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_estimates(
+    d: dict[str, np.ndarray], preds: dict[str, np.ndarray], test: np.ndarray, path: Path
+) -> Path:
+    """Paper Fig. 7: estimated vs measured normal force on three test trials per material."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(3, 1, figsize=(9, 8.5))
+    for k, (ax, m) in enumerate(zip(axs, TRIAL_MATERIALS, strict=True)):
+        sel = test & (d["material"] == k)
+        trials = np.unique(d["trial"][sel])[:3]
+        rows = sel & np.isin(d["trial"], trials)
+        t = np.arange(rows.sum()) * CONTROL_DT_S
+        ax.plot(t, d["y"][rows], "k", lw=1.8, label="measured F_se (flange sensor)")
+        ax.plot(t, preds["it2"][rows], "C3", lw=1.2, label="IT2 T–S estimate")
+        ax.plot(t, preds["spring_damper"][rows], "C0--", lw=0.9, label="spring–damper baseline")
+        ax.set_title(f"{m.replace('_', ' ')} (test trials {', '.join(map(str, trials))})", fontsize=10)
+        ax.set_ylabel("normal force (N)")
+    axs[0].legend(fontsize=8, loc="upper right")
+    axs[-1].set_xlabel("time (s), trials back to back")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --- report ----------------------------------------------------------------------------------------------
+
+
+def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
+    """Markdown for the docs/results.md section, from force-eval (and optionally a run's) metrics."""
+
+    def cell(e: dict) -> str:
+        return f"{e['rmse_n']:.3f} N ({100 * e['nrmse']:.1f} %)"
+
+    names = list(m["baselines"])
+    lines = [
+        "## Force estimation (paper §III-C)",
+        "",
+        f"Generated by `teleop force-report {source}` from `teleop force-eval` "
+        f"({m['trials']['n_trials']} trials per material, {m['trials']['n_train']} train, seed "
+        f"{m['trials']['seed']}). RMSE of the normal force, mean over test trials, and NRMSE over the "
+        "measured range. One estimator for all three materials.",
+        "",
+        "| material | paper RMSE | IT2 T–S (ours) | " + " | ".join(n.replace("_", " ") for n in names) + " |",
+        "|---|---|---|" + "---|" * len(names),
+    ]
+    for mat, e in m["materials"].items():
+        row = [mat.replace("_", " "), f"{m['paper_rmse'][mat]:.6g}", cell(e)]
+        row += [cell(m["baselines"][n][mat]) for n in names]
+        lines.append("| " + " | ".join(row) + " |")
+    inf = m["inference"]
+    lines += [
+        "",
+        f"Rules p = {m['rules']}; fit {m['fit_s']:.2f} s on {m['estimator']['train_rows']} samples; "
+        f"inference p50 {inf['p50_us']:.1f} µs, p99 {inf['p99_us']:.1f} µs per sample; type reduction "
+        f"b̲ = {m['estimator']['b_lower']:.2f} with fuzzifiers {m['estimator']['m_lower']}/"
+        f"{m['estimator']['m_upper']} (type-1 baseline m = {m['estimator']['type1_m']}).",
+    ]
+    if run is not None:
+        f, b = run["force"], run["baselines"]["force_direct_reflection"]
+        ratio = f["rmse_n"] / b["rmse_n"] if b["rmse_n"] else float("nan")
+        lines += [
+            "",
+            f"Force at the master on `{run['scenario']}` ({run['mode']}, {run['duration_s']:.0f} s): "
+            f"{f['source']} RMSE {f['rmse_n']:.3f} N against delayed direct reflection "
+            f"{b['rmse_n']:.3f} N (ratio {ratio:.2f}).",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def write_section(results_path: Path, name: str, body: str) -> None:
+    """Replace (or append) the section between `<!-- BEGIN name -->` and `<!-- END name -->`."""
+    begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
+    block = f"{begin}\n{body}{end}\n"
+    text = results_path.read_text() if results_path.exists() else "# Results\n\n"
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        text = head + block + rest.split(end, 1)[1].lstrip("\n")
+    else:
+        text = text.rstrip("\n") + "\n\n" + block
+    results_path.parent.mkdir(parents=True, exist_ok=True)
+    results_path.write_text(text)
+
+
+# --- CLI -------------------------------------------------------------------------------------------------
+
+
+def _summary(m: dict) -> str:
+    rows = [f"force-eval: p = {m['rules']} rules, fit {m['fit_s']:.2f} s, inference p99 "
+            f"{m['inference']['p99_us']:.1f} us"]  # fmt: skip
+    names = ["it2", *m["baselines"]]
+    rows.append(f"  {'NRMSE':<14}" + "".join(f"{n:>20}" for n in names))
+    for mat in m["materials"]:
+        vals = [m["materials"][mat]] + [m["baselines"][n][mat] for n in m["baselines"]]
+        cells = (f"{v['rmse_n']:>9.3f} N {100 * v['nrmse']:5.1f} %" for v in vals)
+        rows.append(f"  {mat:<14}" + "".join(cells))
+    return "\n".join(rows)
+
+
+def cmd_force_eval(args) -> int:
+    m = evaluate(Path(args.out), args.trials, args.train, args.seed)
+    print(_summary(m))
+    print(f"  metrics   {Path(args.out) / 'metrics.json'}")
+    return 0
+
+
+def cmd_force_report(args) -> int:
+    m = json.loads((Path(args.dir) / "metrics.json").read_text())
+    run = json.loads((Path(args.run) / "metrics.json").read_text()) if args.run else None
+    src = f"{args.dir}" + (f" --run {args.run}" if args.run else "")
+    write_section(Path(args.results), RESULTS_SECTION, results_section(m, run, src))
+    print(f"force-report: wrote section {RESULTS_SECTION!r} of {args.results}")
+    return 0
+
+
+def train_force(
+    out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0, cache_dir: Path | None = None
+) -> Path:
+    """Fit the shipped estimator (the force-eval training split) and write DIR/force_estimator.npz.
+
+    The trials are read from (or cached in) `cache_dir`, e.g. a force-eval folder; by default they are
+    cached beside the model."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    d = dataset(load_or_generate_trials(cache_dir or out_dir, n_trials, seed))
+    est, fit_s = fit_estimator(d, train_mask(d, split_trials(n_trials, n_train, seed)), seed)
+    path = save_estimator(est, out_dir / "force_estimator.npz")
+    log.info("force: %d rules fitted in %.2f s -> %s", est.rules, fit_s, path)
+    return path
+
+
+def train_force_cli(args: argparse.Namespace) -> int:
+    """`teleop train force --out DIR [--seed N]` (registered in teleop.train.TRAINERS)."""
+    try:
+        cache = getattr(args, "trials_cache", None)
+        path = train_force(Path(args.out), seed=args.seed, cache_dir=Path(cache) if cache else None)
+    except ValueError as exc:
+        import sys
+
+        print(f"teleop: {exc}", file=sys.stderr)
+        return 2
+    print(f"train force: wrote {path}")
+    return 0
+
+
+def add_train_args(p: argparse.ArgumentParser) -> None:
+    """`teleop train force` flags (registered in teleop.train.EXTRA_ARGS)."""
+    p.add_argument("--trials-cache", default=None, help="force: folder holding/caching trials.parquet")
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True)
+    p.add_argument("--trials", type=int, default=50, help="trials per material")
+    p.add_argument("--train", type=int, default=3, help="training trials per material")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def register(sub) -> None:
+    """Add force-eval and force-report to the `teleop` subparsers (`train force` is in teleop.train)."""
+    fe = sub.add_parser("force-eval", help="force estimation on three materials: metrics.json + figures")
+    _add_common(fe)
+    fe.set_defaults(func=_checked(cmd_force_eval))
+    fr = sub.add_parser("force-report", help="write the force section of docs/results.md")
+    fr.add_argument("dir", help="a force-eval output folder")
+    fr.add_argument("--results", default="docs/results.md")
+    fr.add_argument("--run", default=None, help="a run folder whose force-at-the-master figures to add")
+    fr.set_defaults(func=_checked(cmd_force_report))
+
+
+def _checked(fn):
+    """Bad input → one-line message and exit status 2 (DESIGN.md §7)."""
+
+    def run(args) -> int:
+        try:
+            if hasattr(args, "trials") and args.trials < 2:
+                raise ValueError(f"--trials must be >= 2, got {args.trials}")
+            return fn(args)
+        except (ValueError, FileNotFoundError) as exc:
+            import sys
+
+            print(f"teleop: {exc}", file=sys.stderr)
+            return 2
+
+    return run

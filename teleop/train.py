@@ -1,0 +1,373 @@
+"""`teleop train ddpg1|ddpg2`: train the DDPG agents with stable-baselines3 at the paper's settings.
+
+Each run trains one agent per reward (`paper`: Eq. 12/14 with |X_e|; `dense`: −|X_e| in metres), evaluates the
+deterministic actors on fixed held-out episodes (RMSE of X_e1 or X_e2), and ships the better as
+`<name>.npz` (the numpy actor the slave runs) beside `<name>_<reward>.zip` (the SB3 model), a learning-curve
+PNG, and `ddpg_training.json` (settings, seeds, wall times, evaluation of both rewards and of the baselines).
+
+Other agents plug in through `TRAINERS`: add `TRAINERS["force"] = fn` with `fn(args) -> int` and, if they
+need flags, `EXTRA_ARGS["force"] = callable(parser)`; `register` builds the choices from the dict.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from common.ddpg import (
+    REWARDS,
+    ActorParams,
+    PaperDdpgSettings,
+    actor_forward,
+    save_actor,
+    settings_dict,
+)
+from common.provenance import sha256_file
+from teleop import force_eval
+
+log = logging.getLogger(__name__)
+
+EVAL_SEED = 10_000  # held-out evaluation episodes use seeds EVAL_SEED + k (training uses --seed)
+EVAL_EPISODES = 6
+AGE_STEPS_FACTOR = 1  # the ddpg_age extension trains at the paper's budget too (20 episodes × 2000 steps)
+
+
+def decaying_ou_noise(settings: PaperDdpgSettings, dt_s: float):
+    """Ornstein–Uhlenbeck exploration whose scale is multiplied by (1 − decay) each step (MATLAB's rule)."""
+    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+
+    class DecayingOU(OrnsteinUhlenbeckActionNoise):
+        def __call__(self) -> np.ndarray:
+            out = super().__call__()
+            self._sigma = self._sigma * (1.0 - settings.noise_variance_decay)
+            return out
+
+    return DecayingOU(
+        mean=np.zeros(1),
+        sigma=np.full(1, settings.noise_variance),
+        theta=settings.noise_mean_attraction,
+        dt=dt_s,
+    )
+
+
+def export_actor(model, low: float, high: float, meta: dict) -> ActorParams:
+    """The SB3 DDPG actor (Linear/ReLU … Linear/Tanh) as numpy arrays."""
+    import torch
+
+    layers = [m for m in model.actor.mu if isinstance(m, torch.nn.Linear)]
+    return ActorParams(
+        weights=tuple(m.weight.detach().cpu().numpy().astype(np.float64) for m in layers),
+        biases=tuple(m.bias.detach().cpu().numpy().astype(np.float64) for m in layers),
+        low=low,
+        high=high,
+        meta=meta,
+    )
+
+
+def evaluate(env, actor: ActorParams | None, episodes: int = EVAL_EPISODES, baseline=None) -> float:
+    """RMSE of the env's error (info["error_m"]) over held-out episodes, acting with the numpy actor.
+
+    `baseline(env)` returns an action instead (for reference policies)."""
+    errs = []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=EVAL_SEED + k)
+        done = False
+        while not done:
+            a = baseline(env) if baseline is not None else actor_forward(actor, obs[None])[0]
+            obs, _, term, trunc, info = env.step(np.asarray(a, dtype=np.float32))
+            errs.append(info["error_m"])
+            done = term or trunc
+    return float(np.sqrt(np.mean(np.square(errs))))
+
+
+class _Curve:
+    """Stable-baselines3 callback: episode returns for the learning curve, a tqdm progress bar."""
+
+    def __new__(cls, total: int, label: str):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        class Curve(BaseCallback):
+            def __init__(self) -> None:
+                super().__init__()
+                self.returns: list[float] = []
+                self._acc = 0.0
+                self._bar = None
+
+            def _on_training_start(self) -> None:
+                try:
+                    from tqdm import tqdm
+
+                    self._bar = tqdm(total=total, desc=label, unit="step", mininterval=1.0)
+                except ImportError:  # the bar is a convenience
+                    self._bar = None
+
+            def _on_step(self) -> bool:
+                self._acc += float(self.locals["rewards"][0])
+                if self.locals["dones"][0]:
+                    self.returns.append(self._acc)
+                    log.info("%s episode %d return %.1f", label, len(self.returns), self._acc)
+                    self._acc = 0.0
+                if self._bar is not None:
+                    self._bar.update(1)
+                return True
+
+            def _on_training_end(self) -> None:
+                if self._bar is not None:
+                    self._bar.close()
+
+        return Curve()
+
+
+def train_one(make_env: Callable[[], object], settings: PaperDdpgSettings, steps: int, seed: int, label: str):
+    """Train SB3 DDPG on `make_env()` with the paper's settings; return (model, episode returns, wall s)."""
+    import torch
+    from stable_baselines3 import DDPG
+
+    torch.set_num_threads(1)
+    env = make_env()
+    model = DDPG(
+        "MlpPolicy",
+        env,
+        learning_rate=settings.learning_rate,
+        buffer_size=settings.buffer_size,
+        learning_starts=settings.learning_starts,
+        batch_size=settings.batch_size,
+        tau=settings.tau,
+        gamma=settings.gamma,
+        action_noise=decaying_ou_noise(settings, settings.step_s),
+        policy_kwargs={
+            "net_arch": {"pi": list(settings.actor_hidden), "qf": list(settings.critic_hidden)},
+            "activation_fn": torch.nn.ReLU,
+        },
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
+    curve = _Curve(steps, label)
+    t = time.perf_counter()
+    model.learn(total_timesteps=steps, callback=curve)
+    return model, curve.returns, time.perf_counter() - t
+
+
+def plot_curves(path: Path, curves: dict[str, list[float]], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(curves), figsize=(4.5 * len(curves), 3.5), squeeze=False)
+    for ax, (name, r) in zip(axes[0], curves.items(), strict=True):  # one panel per reward: scales differ
+        ax.plot(np.arange(1, len(r) + 1), r, marker="o", ms=3)
+        ax.set_xlabel("episode")
+        ax.set_ylabel("episode return")
+        ax.set_title(f"reward {name}", fontsize=9)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _train_variants(
+    name: str,
+    kind: str,
+    env_factory: Callable[[str], object],
+    out: Path,
+    steps: int,
+    seed: int,
+    rewards: tuple[str, ...],
+    low: float,
+    high: float,
+    baselines: dict[str, Callable],
+    extra_meta: dict,
+    critic: str = "wide",
+) -> dict:
+    """Train one agent per reward, evaluate each and the baselines, ship the better as `<name>.npz`."""
+    settings = PaperDdpgSettings().trained(critic)
+    results: dict[str, dict] = {}
+    curves: dict[str, list[float]] = {}
+    eval_env = env_factory("dense")
+    for rw in rewards:
+        model, returns, wall_s = train_one(
+            lambda rw=rw: env_factory(rw), settings, steps, seed, f"{name}/{rw}"
+        )
+        meta = {"kind": kind, "reward": rw, "seed": seed, "steps": steps} | extra_meta
+        actor = export_actor(model, low, high, meta)
+        model.save(out / f"{name}_{rw}.zip")
+        save_actor(out / f"{name}_{rw}.npz", actor)
+        rmse = evaluate(eval_env, actor)
+        results[rw] = {"wall_s": wall_s, "eval_rmse_m": rmse, "episodes": len(returns), "returns": returns}
+        curves[rw] = returns
+        log.info("%s/%s: %.1f s, held-out RMSE %.2f mm", name, rw, wall_s, rmse * 1e3)
+    best = min(results, key=lambda r: results[r]["eval_rmse_m"])
+    (out / f"{name}.npz").write_bytes((out / f"{name}_{best}.npz").read_bytes())
+    plot_curves(out / f"{name}_learning_curve.png", curves, f"{name} ({kind}): episode returns")
+    base = {b: evaluate(eval_env, None, baseline=f) for b, f in baselines.items()}
+    return {
+        "kind": kind,
+        "shipped": f"{name}.npz",
+        "shipped_reward": best,
+        "sha256": sha256_file(out / f"{name}.npz"),
+        "steps": steps,
+        "seed": seed,
+        "eval": {"episodes": EVAL_EPISODES, "seed0": EVAL_SEED, "baselines_rmse_m": base},
+        "rewards": results,
+        "settings": settings_dict(settings),
+        "critic": critic,
+    } | extra_meta
+
+
+def _write_meta(out: Path, entries: dict) -> None:
+    path = out / "ddpg_training.json"
+    meta = json.loads(path.read_text()) if path.is_file() else {}
+    meta.update(entries)
+    path.write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def _scenario_facts(path: str | None) -> tuple[float, str]:
+    """The delay the paper's DDPG1 is trained for and the Kalman preset, from a scenario (or defaults)."""
+    if path is None:
+        return 0.5, "paper"
+    from common.scenario import load_scenario
+
+    s = load_scenario(path)
+    return s.link.forward_delay_s, s.kalman.preset
+
+
+def train_ddpg1(args: argparse.Namespace) -> int:
+    """DDPG1: the paper's `ddpg` (one delay) and `ddpg_age` (delays 0–1 s), each with both rewards."""
+    from teleop.envs import RestorationEnv
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    delay_s, preset = _scenario_facts(args.scenario)
+    paper_steps = args.steps or PaperDdpgSettings().total_steps
+    modes = ("ddpg", "ddpg_age") if args.mode == "both" else (args.mode,)
+    rewards = REWARDS if args.reward == "both" else (args.reward,)
+    entries = {}
+    for mode in modes:
+        steps = paper_steps * (AGE_STEPS_FACTOR if mode == "ddpg_age" and not args.steps else 1)
+
+        def factory(rw: str, mode=mode):
+            return RestorationEnv(mode=mode, reward_kind=rw, delay_s=delay_s, kalman_preset=preset)
+
+        def linear(env) -> np.ndarray:
+            s, k = env.sig, env.k
+            return np.array([s.X_d[k, 1] * s.age_s[k]])
+
+        def quadratic(env) -> np.ndarray:
+            s, k = env.sig, env.k
+            return np.array([s.X_d[k, 1] * s.age_s[k] + 0.5 * s.X_d[k, 2] * s.age_s[k] ** 2])
+
+        baselines = {"none": lambda env: np.zeros(1), "linear_extrapolation": linear}
+        baselines["quadratic_extrapolation"] = quadratic
+        extra = {"mode": mode, "kalman_preset": preset}
+        if mode == "ddpg":
+            extra["delay_s"] = delay_s
+        entries[mode] = _train_variants(
+            f"restoration_{mode}",
+            mode,
+            factory,
+            out,
+            steps,
+            args.seed,
+            rewards,
+            -1.0,
+            1.0,
+            baselines,
+            extra,
+            args.critic,
+        )
+    _write_meta(out, entries)
+    _print(entries)
+    return 0
+
+
+def train_ddpg2(args: argparse.Namespace) -> int:
+    """DDPG2: the co-pilot weight, trained with weight_bounds [0, 1] (other bounds map without retraining)."""
+    from teleop.envs import ArbitrationEnv
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _, preset = _scenario_facts(args.scenario)
+    steps = args.steps or PaperDdpgSettings().total_steps
+
+    def factory(rw: str):
+        return ArbitrationEnv(reward_kind=rw, kalman_preset=preset)
+
+    def fixed(w: float):
+        return lambda env: np.array([2.0 * w - 1.0])
+
+    def best_source(env) -> np.ndarray:
+        s, k = env.sig, env.k
+        better_c = abs(s.X_cpf[k, 0] - s.x_ref_m[k]) < abs(env._X_mf[k, 0] - s.x_ref_m[k])
+        return np.array([1.0 if better_c else -1.0])
+
+    baselines = {"fixed_half": fixed(0.5), "master_only": fixed(0.0), "copilot_only": fixed(1.0)}
+    baselines["best_source"] = best_source  # the better source at each step (knows the target)
+    rewards = REWARDS if args.reward == "both" else (args.reward,)
+    entries = {
+        "arbitration": _train_variants(
+            "arbitration_ddpg",
+            "arbitration",
+            factory,
+            out,
+            steps,
+            args.seed,
+            rewards,
+            -1.0,
+            1.0,
+            baselines,
+            {"mode": "ddpg", "kalman_preset": preset, "weight_bounds_trained": [0.0, 1.0]},
+            args.critic,
+        )
+    }
+    _write_meta(out, entries)
+    _print(entries)
+    return 0
+
+
+def _print(entries: dict) -> None:
+    for name, e in entries.items():
+        rw = ", ".join(
+            f"{k}: {v['eval_rmse_m'] * 1e3:.2f} mm in {v['wall_s']:.0f} s" for k, v in e["rewards"].items()
+        )
+        base = ", ".join(f"{k} {v * 1e3:.2f} mm" for k, v in e["eval"]["baselines_rmse_m"].items())
+        print(f"{name}: shipped {e['shipped']} ({e['shipped_reward']}); held-out RMSE {rw}; baselines {base}")
+
+
+TRAINERS: dict[str, Callable[[argparse.Namespace], int]] = {"ddpg1": train_ddpg1, "ddpg2": train_ddpg2}
+"""Agent name → trainer. Other engineers add theirs here (e.g. "force")."""
+TRAINERS["force"] = force_eval.train_force_cli  # the IT2 force estimator (teleop/force_eval.py)
+EXTRA_ARGS: dict[str, Callable[[argparse.ArgumentParser], None]] = {}
+"""Agent name → adds that agent's own flags to the `train` parser."""
+EXTRA_ARGS["force"] = force_eval.add_train_args
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    if args.agent not in TRAINERS:
+        print(f"teleop: unknown agent {args.agent!r}; expected one of {sorted(TRAINERS)}")
+        return 2
+    return TRAINERS[args.agent](args)
+
+
+def register(subparsers) -> None:
+    """Add `teleop train AGENT --out DIR [--scenario F] [--seed N] [--steps N]`."""
+    tr = subparsers.add_parser("train", help="train an agent; writes model files into --out")
+    tr.add_argument("agent", choices=sorted(TRAINERS))
+    tr.add_argument("--out", required=True)
+    tr.add_argument("--scenario", default=None, help="scenario whose delay and Kalman preset to train for")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--steps", type=int, default=None, help="total steps (default: 20 episodes × 2000)")
+    tr.add_argument("--reward", choices=(*REWARDS, "both"), default="both")
+    tr.add_argument("--mode", choices=("ddpg", "ddpg_age", "both"), default="both", help="ddpg1 only")
+    tr.add_argument("--critic", choices=("wide", "paper"), default="wide", help="see common.ddpg")
+    for add in EXTRA_ARGS.values():
+        add(tr)
+    tr.set_defaults(func=cmd_train)

@@ -1,0 +1,134 @@
+"""DDPG pieces: rewards, weight mapping, numpy actor, model files, learned and unknown-target strategies."""
+
+import numpy as np
+import pytest
+
+from common.control import (
+    ArbitrationInput,
+    LearnedArbitration,
+    LearnedRestoration,
+    UnknownTargetArbitration,
+)
+from common.ddpg import (
+    ActorParams,
+    ModelError,
+    actor_forward,
+    dense_reward,
+    load_actor,
+    paper_reward,
+    restoration_obs,
+    save_actor,
+    weight_from_action,
+)
+
+
+def actor(obs_dim: int, kind: str, seed: int = 0, low=-1.0, high=1.0) -> ActorParams:
+    rng = np.random.default_rng(seed)
+    return ActorParams(
+        (rng.normal(size=(3, obs_dim)), rng.normal(size=(1, 3))),
+        (rng.normal(size=3), rng.normal(size=1)),
+        low,
+        high,
+        {"kind": kind},
+    )
+
+
+def test_paper_reward_uses_the_magnitude_and_dense_is_monotone():
+    e = np.array([-0.5, -0.05, -0.005, 0.0, 0.005, 0.05, 0.5])
+    assert paper_reward(e).tolist() == [-5.0, 2.0, 10.0, 10.0, 10.0, 2.0, -5.0]  # Eq. 12 with |X_e|
+    d = dense_reward(np.abs(e))
+    assert d[3] == 0.0 and dense_reward(0.02) == pytest.approx(-0.02)
+    assert np.all(np.diff(dense_reward(np.linspace(0, 1, 11))) < 0)
+
+
+def test_weight_mapping_spans_the_bounds_without_retraining():
+    assert weight_from_action(np.array([-1.0, 0.0, 1.0]), (0.0, 1.0)).tolist() == [0.0, 0.5, 1.0]
+    assert weight_from_action(np.array([-1.0, 0.0, 1.0]), (0.0, 0.5)).tolist() == [0.0, 0.25, 0.5]
+    with pytest.raises(ValueError, match="weight_bounds"):
+        weight_from_action(0.0, (0.6, 0.4))
+
+
+def test_numpy_actor_matches_torch():
+    torch = pytest.importorskip("torch")
+    p = actor(2, "ddpg", seed=3, low=-0.5, high=2.0)
+    obs = np.random.default_rng(1).normal(size=(5, 2))
+    net = torch.nn.Sequential(
+        torch.nn.Linear(2, 3), torch.nn.ReLU(), torch.nn.Linear(3, 1), torch.nn.Tanh()
+    ).double()
+    with torch.no_grad():
+        for lin, W, b in zip((net[0], net[2]), p.weights, p.biases, strict=True):
+            lin.weight.copy_(torch.tensor(W))
+            lin.bias.copy_(torch.tensor(b))
+        ref = net(torch.tensor(obs)).numpy()
+    assert np.allclose(actor_forward(p, obs), -0.5 + (ref + 1) / 2 * 2.5)
+
+
+def test_model_files_round_trip_and_fail_with_the_file_name(tmp_path):
+    p = actor(3, "ddpg_age")
+    save_actor(tmp_path / "a.npz", p)
+    q = load_actor(tmp_path / "a.npz", kind="ddpg_age")
+    assert all(np.array_equal(a, b) for a, b in zip(p.weights, q.weights, strict=True))
+    with pytest.raises(ModelError, match="missing.npz"):
+        load_actor(tmp_path / "missing.npz")
+    with pytest.raises(ModelError, match=r"a\.npz.*'ddpg_age' agent, expected 'ddpg'"):
+        load_actor(tmp_path / "a.npz", kind="ddpg")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(ModelError, match="junk.npz"):
+        load_actor(tmp_path / "junk.npz")
+
+
+def test_learned_restoration_adds_the_actor_correction_to_position_only():
+    p = actor(3, "ddpg_age", seed=5)
+    r = LearnedRestoration(p, "ddpg_age")
+    X_d = np.array([[0.5, 0.06, -0.03], [0.1, -0.02, 0.01], [0.2, 0.0, 0.0]])
+    X_mf = r.restore(X_d, 0.51)
+    a = actor_forward(p, restoration_obs("ddpg_age", X_d, 0.51))[:, 0]
+    assert np.allclose(X_mf[:, 0], X_d[:, 0] + a) and np.array_equal(X_mf[:, 1:], X_d[:, 1:])
+    with pytest.raises(ValueError, match="restoration mode"):
+        LearnedRestoration(p, "quantum")
+
+
+def _inp(e_m: float, e_c: float, acc_m=0.0, acc_c=0.0, ref=True) -> ArbitrationInput:
+    X_mf = np.zeros((3, 3))
+    X_cpf = np.zeros((3, 3))
+    X_mf[:, 0], X_cpf[:, 0] = e_m, e_c
+    X_mf[:, 2], X_cpf[:, 2] = acc_m, acc_c
+    return ArbitrationInput(X_mf, X_cpf, np.zeros(3) if ref else None, 0.01)
+
+
+def test_learned_arbitration_rate_limits_from_the_initial_weight_within_bounds():
+    p = ActorParams((np.array([[1.0, 0.0]]),), (np.array([10.0]),), -1.0, 1.0, {"kind": "arbitration"})
+    arb = LearnedArbitration(p, (0.0, 0.5), 0.2, max_weight_rate_per_s=2.0)  # the actor says "co-pilot"
+    w = [arb.weights(_inp(0.05, 0.0))[0] for _ in range(30)]
+    assert w[0] == pytest.approx(0.22) and np.all(np.diff(w) <= 0.02 + 1e-12)
+    assert w[-1] == pytest.approx(0.5)  # the upper bound, reached through the limiter
+    with pytest.raises(ValueError, match="task target"):
+        arb.weights(_inp(0.0, 0.0, ref=False))
+
+
+def test_unknown_target_trusts_the_smoother_source_without_the_target():
+    arb = UnknownTargetArbitration((0.0, 1.0), 0.5, max_weight_rate_per_s=2.0)
+    for _ in range(200):  # master accelerating (an excursion), co-pilot smooth
+        w = arb.weights(_inp(0.0, 0.0, acc_m=0.3, acc_c=0.04, ref=False))
+    assert np.all(w > 0.9)
+    for _ in range(800):
+        w = arb.weights(_inp(0.0, 0.0, acc_m=0.04, acc_c=0.04, ref=False))
+    assert np.allclose(w, 0.5, atol=0.01)
+
+
+def test_report_writes_its_section_and_leaves_the_others(tmp_path):
+    """`teleop report` on a tiny configuration (3 s runs, one seed, one delay)."""
+    from teleop.cli import main
+
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    other = "<!-- BEGIN force -->\nforce table\n<!-- END force -->"
+    (docs / "results.md").write_text(f"# Results\n\n{other}\n")
+    argv = ["report", "--out", str(tmp_path / "runs"), "--docs", str(docs), "--seeds", "1", "--duration", "3"]
+    assert main(argv + ["--curve-seeds", "1", "--general-seeds", "1", "--delays", "0.5"]) == 0
+    text = (docs / "results.md").read_text()
+    assert other in text and text.count("<!-- BEGIN learning -->") == 1
+    assert "### Triple pilot" in text and "### Generalisation" in text and "µs p99" in text
+    assert (docs / "figures" / "restoration_vs_delay.png").stat().st_size > 1000
+    assert (docs / "figures" / "triple_pilot_weight.png").is_file()
+    assert (tmp_path / "runs" / "triple_ddpg" / "seed0" / "profile_arbitration.png").is_file()

@@ -1,0 +1,174 @@
+"""Tests of the IT2 T–S force estimator maths (common.fuzzy, common.force_estimator) on synthetic data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.force_estimator import (
+    MATERIAL_CODES,
+    EstimatorSettings,
+    ForceEstimator,
+    load_estimator,
+    material_one_hot,
+    save_estimator,
+    state_features,
+)
+from common.fuzzy import bounded_subsample, fcm, fcm_memberships, subtractive_clustering, wrls_step
+
+
+def blobs(seed: int = 0, n: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    centres = np.array([[0.0, 0.0], [4.0, 0.5], [1.0, 5.0]])
+    X = np.concatenate([c + 0.4 * rng.standard_normal((n, 2)) for c in centres])
+    return X, centres
+
+
+def test_fcm_matches_scikit_fuzzy_cmeans() -> None:
+    skfuzzy = pytest.importorskip("skfuzzy")
+    X, _ = blobs()
+    rng = np.random.default_rng(3)
+    U0 = rng.random((len(X), 3))
+    U0 /= U0.sum(axis=1, keepdims=True)
+    C, U, _ = fcm(X, U0, m=2.0, tol=1e-9, max_iter=500)
+    cntr, u, *_ = skfuzzy.cluster.cmeans(X.T, 3, 2.0, error=1e-9, maxiter=500, init=U0.T.copy())
+    np.testing.assert_allclose(C, cntr, atol=1e-6)
+    np.testing.assert_allclose(U, u.T, atol=1e-6)
+    # the printed Eq. 18 (denominator Σω without m) gives other centres: the standard form matters here
+    wrong = (U**2).T @ X / U.sum(axis=0)[:, None]
+    assert np.abs(wrong - C).max() > 0.1
+
+
+def test_subtractive_clustering_finds_the_blobs() -> None:
+    X, centres = blobs()
+    found = subtractive_clustering(X, radius=0.5)
+    assert len(found) == 3
+    for c in centres:
+        assert np.min(np.linalg.norm(found - c, axis=1)) < 0.5
+
+
+def test_bounded_subsample_is_bounded_seeded_and_complete_when_small() -> None:
+    idx = bounded_subsample(10_000, 500, seed=4)
+    assert len(idx) == 500 and len(np.unique(idx)) == 500 and np.all(np.diff(idx) > 0)
+    np.testing.assert_array_equal(idx, bounded_subsample(10_000, 500, seed=4))
+    np.testing.assert_array_equal(bounded_subsample(30, 500, seed=4), np.arange(30))
+
+
+def test_memberships_sum_to_one_and_sharpen_with_smaller_m() -> None:
+    X, centres = blobs()
+    soft, sharp = fcm_memberships(X, centres, 2.5), fcm_memberships(X, centres, 1.2)
+    np.testing.assert_allclose(soft.sum(axis=1), 1.0)
+    np.testing.assert_allclose(sharp.sum(axis=1), 1.0)
+    assert sharp.max(axis=1).mean() > soft.max(axis=1).mean()
+    np.testing.assert_allclose(fcm_memberships(centres, centres, 2.0), np.eye(3), atol=1e-9)
+
+
+def test_wrls_without_forgetting_is_weighted_least_squares() -> None:
+    rng = np.random.default_rng(1)
+    n, d = 400, 3
+    Xa = np.column_stack([np.ones(n), rng.standard_normal((n, d))])
+    y = Xa @ np.array([0.5, 2.0, -1.0, 0.3]) + 0.1 * rng.standard_normal(n)
+    w = rng.uniform(0.05, 1.0, size=(n, 2))
+    w[:, 1] = 1.0 - w[:, 0]
+    theta = np.zeros((2, d + 1, 1))
+    S = np.repeat(1e8 * np.eye(d + 1)[None], 2, axis=0)
+    for i in range(n):
+        wrls_step(theta, S, Xa[i], y[i : i + 1], w[i], sigma=1.0)
+    for j in range(2):
+        sw = np.sqrt(w[:, j])
+        ref, *_ = np.linalg.lstsq(Xa * sw[:, None], y * sw, rcond=None)
+        np.testing.assert_allclose(theta[j, :, 0], ref, atol=1e-5)
+
+
+def test_wrls_forgetting_tracks_a_change() -> None:
+    rng = np.random.default_rng(2)
+    theta, S = np.zeros((1, 2, 1)), 1e3 * np.eye(2)[None]
+    for i in range(600):
+        x = np.array([1.0, rng.standard_normal()])
+        slope = 1.0 if i < 300 else 3.0
+        wrls_step(theta, S, x, np.array([slope * x[1]]), np.ones(1), sigma=0.97)
+    assert theta[0, 1, 0] == pytest.approx(3.0, abs=1e-3)
+
+
+def synthetic_contact(seed: int, n_per: int = 1200) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Spring–damper contacts F = max(0, k δ − c ż), δ = 0.2 − z, on three materials (like the sim)."""
+    rng = np.random.default_rng(seed)
+    k = {"hard_silicon": 1e4, "soft_silicon": 2.5e3, "sponge": 5.5e2}
+    c = {"hard_silicon": 50.0, "soft_silicon": 50.0, "sponge": 44.0}
+    X, y, cat = [], [], []
+    for mi, m in enumerate(MATERIAL_CODES):
+        t = np.arange(n_per) * 0.01
+        z = 0.2005 - 0.002 * (1 - np.cos(2 * np.pi * t / rng.uniform(2.0, 3.0)))
+        zd = np.gradient(z, 0.01)
+        zdd = np.gradient(zd, 0.01)
+        f = np.where(z < 0.2, np.maximum(0.0, k[m] * (0.2 - z) - c[m] * zd), 0.0)
+        state = np.zeros((n_per, 3, 3))
+        state[:, 2] = np.column_stack([z, zd, zdd])
+        X.append(state_features(state, material_one_hot(m)))
+        y.append(f)
+        cat.append(2 * mi + (f > 0.05))
+    return np.concatenate(X), np.concatenate(y), np.concatenate(cat)
+
+
+@pytest.fixture(scope="module")
+def fitted() -> tuple[ForceEstimator, np.ndarray, np.ndarray]:
+    X, y, cat = synthetic_contact(0)
+    return ForceEstimator.fit(X, y, cat, EstimatorSettings(), seed=0), X, y
+
+
+def test_fit_generalises_per_material(fitted) -> None:
+    est, _, _ = fitted
+    X, y, _ = synthetic_contact(1)  # other lift periods
+    pred = est.predict(X)
+    n = len(y) // 3
+    for mi in range(3):
+        sl = slice(mi * n, (mi + 1) * n)
+        nrmse = np.sqrt(np.mean((pred[sl] - y[sl]) ** 2)) / (y[sl].max() - y[sl].min())
+        assert nrmse < 0.08, (MATERIAL_CODES[mi], nrmse)  # the real trials are measured by force-eval
+    assert 2 <= est.rules <= 20
+
+
+def test_firing_interval_is_ordered_and_type1_collapses_it(fitted) -> None:
+    est, X, y = fitted
+    lower, upper = est.firing_interval(X[::50])
+    assert np.all(lower >= 0.0) and np.all(lower <= upper + 1e-15) and np.all(upper <= 1.0)
+    assert np.any(upper - lower > 1e-3)
+    t1 = est.with_fuzzifiers(2.0, 2.0)
+    lo1, up1 = t1.firing_interval(X[::50])
+    np.testing.assert_array_equal(lo1, up1)
+
+
+def test_compiled_path_agrees_and_save_load_roundtrips(fitted, tmp_path) -> None:
+    est, X, _ = fitted
+    f = est.compile()
+    sample = X[::37]
+    np.testing.assert_allclose([f(x) for x in sample], est.predict(sample), atol=1e-9)
+    path = save_estimator(est, tmp_path / "est.npz")
+    back = load_estimator(path)
+    np.testing.assert_array_equal(back.predict(sample), est.predict(sample))
+    assert back.rules == est.rules and back.b_lower == est.b_lower
+    assert back.meta == est.meta
+
+
+def test_online_update_adapts_to_a_stiffer_surface(fitted) -> None:
+    est, X, y = fitted
+    online = ForceEstimator.from_arrays(est.to_arrays())
+    original = est.predict(X[:50])
+    stiffer = 1.3 * y  # the same contacts on a 30 % stiffer surface
+    before = np.sqrt(np.mean((online.predict(X) - stiffer) ** 2))
+    online.update(X, stiffer)
+    after = np.sqrt(np.mean((online.predict(X) - stiffer) ** 2))
+    assert after < 0.5 * before
+    np.testing.assert_array_equal(est.predict(X[:50]), original)  # the copy adapted, not the original
+
+
+def test_bad_input_is_rejected() -> None:
+    with pytest.raises(ValueError):
+        EstimatorSettings(m_lower=2.0, m_upper=1.5)
+    with pytest.raises(ValueError):
+        material_one_hot("granite")
+    X, y, cat = synthetic_contact(0, n_per=50)
+    with pytest.raises(ValueError):
+        ForceEstimator.fit(X, y[:-1], cat)
+    with pytest.raises(ValueError):
+        ForceEstimator.fit(X, y, np.zeros(len(y)))

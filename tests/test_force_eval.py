@@ -1,0 +1,124 @@
+"""Tests of the interaction trials, `teleop force-eval` / `force-report`, and the force at the master."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from slave_station.trials import (
+    TRIAL_MATERIALS,
+    TrialSettings,
+    plan_trial,
+    read_trials,
+    run_trials,
+    write_trials,
+)
+from teleop import force_eval
+
+SHORT = TrialSettings(kalman_preset="consistent", hold_s=(0.2, 0.3), settle_s=0.1)
+
+
+def test_trial_plans_are_seeded_and_in_range() -> None:
+    a = plan_trial("sponge", 7, seed=3, s=SHORT)
+    assert a == plan_trial("sponge", 7, seed=3, s=SHORT)
+    assert a != plan_trial("sponge", 8, seed=3, s=SHORT)
+    assert a != plan_trial("hard_silicon", 7, seed=3, s=SHORT)
+    plans = [plan_trial("soft_silicon", i, 0, SHORT) for i in range(40)]
+    assert {p.kind for p in plans} == {"press", "slide"}
+    assert all(SHORT.depth_m[0] <= p.depth_m <= SHORT.depth_m[1] for p in plans)
+
+
+def test_trials_press_the_material_and_round_trip_through_parquet(tmp_path) -> None:
+    tab = run_trials("hard_silicon", 2, seed=1, s=SHORT)
+    assert set(tab["material"]) == {"hard_silicon"} and set(tab["trial"]) == {0, 1}
+    fz = tab["f_se_z_n"]
+    contact = tab["ee_z_m"] < 0.2 - 2e-4
+    assert contact.any() and (~contact).any()
+    assert fz[contact].min() > 0.5 and np.abs(fz[tab["ee_z_m"] > 0.2005]).max() < 0.2
+    # X̂_s is the filtered tip position, close to the measured one
+    assert np.sqrt(np.mean((tab["xs_hat_z"] - tab["ee_z_m"]) ** 2)) < 5e-4
+    path = write_trials(tab, tmp_path / "t.parquet", {"k": 1})
+    back, meta = read_trials(path)
+    assert meta == {"k": 1}
+    for k, v in tab.items():
+        np.testing.assert_array_equal(back[k], v)
+
+
+@pytest.fixture(scope="module")
+def small_eval(tmp_path_factory):
+    out = tmp_path_factory.mktemp("force_eval")
+    return out, force_eval.evaluate(out, n_trials=4, n_train=2, seed=5)
+
+
+def test_force_eval_writes_the_contract(small_eval) -> None:
+    out, m = small_eval
+    assert json.loads((out / "metrics.json").read_text()) == m
+    assert set(m["materials"]) == set(TRIAL_MATERIALS)
+    for e in m["materials"].values():
+        assert e["n_train"] == 2 and e["n_test"] == 2
+        assert e["rmse_n"] > 0 and 0 < e["nrmse"] < 0.5
+    assert isinstance(m["rules"], int) and m["rules"] >= 2
+    assert {"type1_fuzzy", "linear_regression", "spring_damper"} <= set(m["baselines"])
+    for b in m["baselines"].values():
+        assert set(b) == set(TRIAL_MATERIALS) and all("rmse_n" in e and "nrmse" in e for e in b.values())
+    assert m["inference"]["p99_us"] > 0 and m["fit_s"] > 0
+    for png in ("clustering.png", "estimates.png"):
+        assert (out / png).stat().st_size > 10_000
+    # train and test trials are disjoint and drawn per material
+    assert all(len(v) == 2 and max(v) < 4 for v in m["split"].values())
+
+
+def test_force_eval_reuses_its_cached_trials(small_eval, monkeypatch) -> None:
+    out, m = small_eval
+    import slave_station.trials as trials
+
+    def boom(*a, **k):
+        raise AssertionError("trials regenerated despite a matching cache")
+
+    monkeypatch.setattr(trials, "generate_trials", boom)
+    again = force_eval.evaluate(out, n_trials=4, n_train=2, seed=5)
+    assert again["materials"] == m["materials"]
+
+
+def test_force_report_replaces_only_its_section(small_eval, tmp_path) -> None:
+    out, m = small_eval
+    results = tmp_path / "results.md"
+    results.write_text("# Results\n\n<!-- BEGIN other -->\nkeep me\n<!-- END other -->\n")
+    for _ in range(2):
+        force_eval.write_section(results, "force-estimation", force_eval.results_section(m, None, str(out)))
+    text = results.read_text()
+    assert "keep me" in text and text.count("<!-- BEGIN force-estimation -->") == 1
+    assert "0.097904" in text and f"{m['materials']['sponge']['rmse_n']:.3f} N" in text
+
+
+def test_cli_rejects_bad_split(tmp_path, capsys) -> None:
+    from teleop.cli import main
+
+    assert main(["force-eval", "--out", str(tmp_path), "--trials", "3", "--train", "3"]) == 2
+    assert "--train" in capsys.readouterr().err
+
+
+def test_master_feels_contact_before_the_delayed_force_arrives(tmp_path, monkeypatch) -> None:
+    """Offline triple-pilot run on the lifting task: the estimator at the master beats direct reflection."""
+    import msgspec
+
+    import common.assembly as assembly
+    import slave_station.build as build
+    from common.metrics import compute_metrics
+    from common.scenario import load_scenario
+    from common.signals import read_signals
+    from common.task import TaskPath
+    from teleop.offline import run_offline
+
+    # Until common.assembly builds the path with TaskPath.from_config (lift keys), do it here.
+    monkeypatch.setattr(assembly, "task_path", lambda s: TaskPath.from_config(s.task))
+    monkeypatch.setattr(build, "task_path", lambda s: TaskPath.from_config(s.task))
+    s = msgspec.structs.replace(load_scenario("scenarios/triple_pilot.toml"), duration_s=12.0)
+    run_offline(s, tmp_path, rerun=False)
+    m = compute_metrics(read_signals(tmp_path))
+    assert m["force"]["source"] == "estimator"
+    direct = m["baselines"]["force_direct_reflection"]["rmse_n"]
+    assert m["force"]["rmse_n"] <= 0.5 * direct, (m["force"], direct)
+    assert m["rmse_3d"]["slave_ee_vs_final"] <= 0.010
