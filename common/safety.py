@@ -127,8 +127,15 @@ class MotionGovernor:
         self.reacquiring = False
 
     def step(
-        self, x_wanted_m: np.ndarray | None, hold: bool, dt_s: float, force_n: np.ndarray | None = None
+        self,
+        x_wanted_m: np.ndarray | None,
+        hold: bool,
+        dt_s: float,
+        force_n: np.ndarray | None = None,
+        reacquire_after: bool = True,
     ) -> np.ndarray:
+        """The safe target this tick. `reacquire_after=False` for an idle hold (nothing commanded yet):
+        the first approach runs at the normal speed limit."""
         if self.x_m is None:
             raise RuntimeError("MotionGovernor.reset(x) first")
         lim = self.limits
@@ -136,7 +143,7 @@ class MotionGovernor:
             speed = float(np.linalg.norm(self.v_m_s))
             new_speed = max(0.0, speed - lim.hold_decel_m_s2 * dt_s)
             self.v_m_s = self.v_m_s * (new_speed / speed) if speed > 0 else np.zeros(3)
-            self.reacquiring = True
+            self.reacquiring = self.reacquiring or reacquire_after
         else:
             cap = lim.reacquire_speed_m_s if self.reacquiring else lim.max_ee_speed_m_s
             d = np.asarray(x_wanted_m, dtype=np.float64) - self.x_m

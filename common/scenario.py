@@ -127,6 +127,15 @@ class SafetyConfig(_Base):
     workspace_min_m: Vec3 = (0.25, -0.40, SURFACE_TOP_Z_M - 0.02)
     workspace_max_m: Vec3 = (0.85, 0.40, 0.70)
     max_ee_speed_m_s: PosFloat = 0.25  # ISO 10218-1 reduced speed
+    # A command older than stale_after_s (by its own send_ns) is never executed. It must exceed the link's
+    # delay plus jitter (a 0.1 s Servo-style value would hold forever on a 0.5 s link); 1.0 s suits the
+    # shipped 0.5 s scenarios, and `common.safety.derive_stale_after_s` derives one from measured ages.
+    stale_after_s: PosFloat = 1.0
+    watchdog_timeout_ms: PosFloat = 200.0  # no fresh command for this long → hold
+    copilot_takeover: bool = True  # masters gone → the co-pilot alone may drive
+    max_force_n: PosFloat = 30.0  # above this contact force the tool presses no further
+    hold_decel_m_s2: PosFloat = 2.0  # deceleration to standstill when holding
+    reacquire_speed_m_s: PosFloat = 0.05  # approach speed back onto the command after a hold
 
 
 class Scenario(_Base):

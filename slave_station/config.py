@@ -19,6 +19,7 @@ from common.control import (
 )
 from common.ddpg import load_actor
 from common.provenance import REPO_ROOT
+from common.safety import SafetyLimits
 from common.scenario import SURFACE_TOP_Z_M, Scenario
 
 MODELS_DIR = Path(os.environ.get("TELEOP_MODELS_DIR", REPO_ROOT / "models"))
@@ -51,6 +52,7 @@ class SlaveConfig:
     workspace_max_m: tuple[float, float, float] = (0.85, 0.40, 0.70)
     max_ee_speed_m_s: float = 0.25  # ISO 10218-1 reduced speed
     pid: PidGains = field(default_factory=PidGains)
+    safety: SafetyLimits = field(default_factory=SafetyLimits)  # freshness, fail-over, hold, force limit
     surface: str = "soft_silicon"  # material under the tool
     surface_top_z_m: float = SURFACE_TOP_Z_M
     physics_substeps: int = 4  # PyBullet steps per control tick
@@ -73,6 +75,15 @@ class SlaveConfig:
             workspace_min_m=tuple(s.safety.workspace_min_m),
             workspace_max_m=tuple(s.safety.workspace_max_m),
             max_ee_speed_m_s=s.safety.max_ee_speed_m_s,
+            safety=SafetyLimits(
+                stale_after_s=s.safety.stale_after_s,
+                watchdog_timeout_ms=s.safety.watchdog_timeout_ms,
+                copilot_takeover=s.safety.copilot_takeover,
+                max_ee_speed_m_s=s.safety.max_ee_speed_m_s,
+                hold_decel_m_s2=s.safety.hold_decel_m_s2,
+                reacquire_speed_m_s=s.safety.reacquire_speed_m_s,
+                max_force_n=s.safety.max_force_n,
+            ),
             surface=s.task.surface,
             gui=gui,
         )

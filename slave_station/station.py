@@ -18,14 +18,15 @@ from common.control import (
     Restoration,
     blend,
     clip_to_box,
-    limit_step,
 )
 from common.messages import CopilotCommand, MasterCommand, Message, SlaveState, state_array
 from common.provenance import sha256_file
 from common.rerun_log import RunLog
+from common.safety import Authority
 from common.signals import SignalLog
 from common.task import TaskPath
 from slave_station.config import SlaveConfig
+from slave_station.safety_layer import SlaveSafety
 
 Publish = Callable[[str, Message], None]
 
@@ -61,6 +62,10 @@ class SlaveStation:
         self.home_m = np.asarray(self.robot_state.ee_pos_m, dtype=np.float64).copy()
         self.latest_master: MasterCommand | None = None
         self.latest_copilot: CopilotCommand | None = None
+        self.safety = SlaveSafety(
+            cfg.safety, copilot_enabled=cfg.copilot_enabled, home_m=self.home_m, signals=signals
+        )
+        self._held = True  # holding (before the first command, or after a fault): the PID restarts after
         self._X_mf: np.ndarray | None = None  # last restored master state, for logging
         self._X_cpf: np.ndarray | None = None
         urdf = Path(robot.urdf_path)
@@ -73,21 +78,37 @@ class SlaveStation:
             viz.log_robot_urdf(robot.urdf_path, robot.JOINT_NAMES)
 
     def receive(self, msg: Message, now_ns: int) -> None:
-        """A message released by the link at `now_ns` (forward link for masters, LAN for the co-pilot)."""
-        if isinstance(msg, MasterCommand):
-            self.latest_master = msg
-            self.signals.record("forward_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
-        elif isinstance(msg, CopilotCommand):
-            self.latest_copilot = msg
-            self.signals.record("copilot_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
+        """A message released by the link at `now_ns` (forward link for masters, LAN for the co-pilot).
 
-    def _final_command(self, now_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """X_sc and the applied W_m diagonal; hold at home until the first master command."""
+        Delays are recorded for every command consumed; only fresh ones (by their own timestamp) are used.
+        """
+        if isinstance(msg, MasterCommand):
+            self.signals.record("forward_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
+            if self.safety.accept(msg, now_ns):
+                self.latest_master = msg
+        elif isinstance(msg, CopilotCommand):
+            self.signals.record("copilot_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
+            if self.safety.accept(msg, now_ns):
+                self.latest_copilot = msg
+        else:
+            self.safety.accept(msg, now_ns)  # the emergency stop
+
+    def presence(self, role: str, station_id: str, present: bool, now_ns: int) -> None:
+        """Liveliness of the other stations (authority fail-over)."""
+        self.safety.presence(role, present)
+        self.signals.record(f"{role}_present", now_ns, float(present))
+
+    def _final_command(self, now_ns: int) -> tuple[np.ndarray | None, np.ndarray]:
+        """X_sc and the applied W_m diagonal, as the current authority allows; None = hold."""
         dt = self.cfg.control_dt_s
-        if self.latest_master is None:
-            hold = np.zeros((3, 3))
-            hold[:, 0] = self.home_m
-            return hold, np.zeros(3)
+        authority = self.safety.decide(now_ns)
+        if authority in (Authority.HOLD, Authority.ESTOP):
+            return None, np.zeros(3)
+        if authority == Authority.COPILOT_ONLY:  # the masters are gone: the co-pilot drives alone
+            X_cpf = state_array(self.latest_copilot)
+            self._X_cpf = X_cpf
+            self.signals.record("copilot_received", now_ns, X_cpf)
+            return X_cpf, np.ones(3)
         X_d = state_array(self.latest_master)
         age_s = (now_ns - self.latest_master.send_ns) * 1e-9  # measured message age
         X_mf = self.restoration.restore(X_d, age_s)
@@ -95,7 +116,7 @@ class SlaveStation:
         self.signals.record("delayed_age_s", now_ns, age_s)
         self.signals.record("restored", now_ns, X_mf)
         self._X_mf = X_mf
-        if self.latest_copilot is None or not self.cfg.copilot_enabled:
+        if authority == Authority.MASTER_ONLY or self.latest_copilot is None:
             return X_mf, np.zeros(3)
         X_cpf = state_array(self.latest_copilot)
         x_ref = None
@@ -111,9 +132,20 @@ class SlaveStation:
         dt = cfg.control_dt_s
         X_sc, W_m = self._final_command(now_ns)
         ee_now = np.asarray(self.robot_state.ee_pos_m)
-        v_cmd = self.pid.step(X_sc[:, 0], X_sc[:, 1], ee_now, dt)
-        x_target = clip_to_box(ee_now + v_cmd * dt, cfg.workspace_min_m, cfg.workspace_max_m)
-        x_target = limit_step(ee_now, x_target, cfg.max_ee_speed_m_s, dt)
+        hold = X_sc is None
+        x_wanted = None
+        if not hold:
+            if self._held:  # resuming: no integral or derivative memory from before the hold
+                self.pid.reset()
+            v_cmd = self.pid.step(X_sc[:, 0], X_sc[:, 1], ee_now, dt)
+            x_wanted = clip_to_box(ee_now + v_cmd * dt, cfg.workspace_min_m, cfg.workspace_max_m)
+        self._held = hold
+        # Speed limit, hold (decelerate, keep position), rate-limited re-acquisition, contact-force limit.
+        x_target = self.safety.safe_target(x_wanted, hold, dt, self.robot_state.force_n)
+        x_target = clip_to_box(x_target, cfg.workspace_min_m, cfg.workspace_max_m)
+        if hold:
+            X_sc = np.zeros((3, 3))
+            X_sc[:, 0] = x_target  # while holding, the final command is where the robot is held
         q_sent = self.robot.command(x_target)
         self.robot_state = st = self.robot.step()
         publish(

@@ -153,9 +153,10 @@ def test_slave_restores_blends_and_tracks():
 def test_slave_limits_speed_and_workspace():
     st = slave(arbitration=FixedArbitration(0.0))
     out, pub = collect()
-    st.receive(command(0, 2.0, send_ns=T0), T0)  # far outside the box
-    for k in range(1, 400):
-        st.step(T0 + k * DT_NS, pub)
+    for k in range(1, 400):  # a fresh command every tick, far outside the box
+        now = T0 + k * DT_NS
+        st.receive(command(k, 2.0, send_ns=now - 500_000_000), now)
+        st.step(now, pub)
     steps = np.diff(np.asarray(st.robot.commanded), axis=0)
     assert np.max(np.linalg.norm(steps, axis=1)) <= 0.25 * 0.01 + 1e-12
     assert st.robot.x[0] == pytest.approx(SlaveConfig().workspace_max_m[0])
@@ -275,3 +276,70 @@ def test_master_renders_zero_force_when_the_stream_stops_or_the_slave_is_gone():
     st.presence("slave", "slave", True, T0 + 62 * DT_NS)
     st.step(T0 + 62 * DT_NS, pub)
     assert len(out) == n_before + 1  # resumes once it is back
+
+
+def fresh_master(st, k, x=0.5, v=0.0):
+    now = T0 + k * DT_NS
+    st.receive(command(k, x, v=v, send_ns=now - 500_000_000), now)
+    return now
+
+
+def test_slave_holds_when_commands_stop_and_reacquires_without_a_jump():
+    st = slave(arbitration=FixedArbitration(0.0))
+    out, pub = collect()
+    for k in range(100):  # the master commands a point at x = 0.5
+        st.step(fresh_master(st, k, x=0.5), pub)
+    x_run = st.robot.x.copy()
+    assert x_run[0] == pytest.approx(0.5, abs=1e-3)
+    held = []
+    for k in range(100, 150):  # commands stop: after the 200 ms watchdog the slave holds
+        st.step(T0 + k * DT_NS, pub)
+        held.append(st.robot.x.copy())
+    auth = st.signals.signals["authority"].values
+    assert auth[-1][0] == 3.0  # HOLD
+    assert np.allclose(held[-1], held[-15], atol=1e-9)  # stopped, and keeps its position
+    assert np.linalg.norm(held[-1] - x_run) < 2e-3  # near where it was
+    xs = []
+    for k in range(150, 400):  # commands resume 5 cm away: approached at the re-acquisition speed
+        st.step(fresh_master(st, k, x=0.55), pub)
+        xs.append(st.robot.x.copy())
+    steps = np.linalg.norm(np.diff(np.asarray(xs), axis=0), axis=1)
+    assert np.max(steps) <= 0.05 * 0.01 + 1e-9
+    assert st.robot.x[0] == pytest.approx(0.55, abs=1e-3)
+
+
+def test_stale_commands_are_rejected_and_counted():
+    st = slave()
+    out, pub = collect()
+    now = T0 + 10 * DT_NS
+    st.receive(command(0, 0.6, send_ns=now - 3_000_000_000), now)  # sent 3 s ago (stale_after_s = 1 s)
+    st.step(now, pub)
+    assert st.latest_master is None and st.signals.rejected["stale"] == 1
+    assert np.allclose(st.robot.x, [0.55, 0.0, 0.25])  # nothing executed
+
+
+def test_estop_holds_until_reset_and_failover_to_copilot():
+    from common.messages import EmergencyStop
+
+    st = slave(arbitration=FixedArbitration(0.5))
+    out, pub = collect()
+    for k in range(50):
+        fresh_master(st, k, x=0.5)
+        now = T0 + k * DT_NS
+        st.receive(command(k, 0.6, send_ns=now, station="copilot", cls=CopilotCommand), now)
+        st.step(now, pub)
+    assert st.signals.signals["authority"].values[-1][0] == 0.0  # BLEND
+    st.receive(EmergencyStop(station="copilot", epoch=1, seq=0, send_ns=T0, engaged=True), T0 + 50 * DT_NS)
+    for k in range(50, 80):  # e-stop: hold although fresh commands keep coming
+        fresh_master(st, k, x=0.5)
+        st.step(T0 + k * DT_NS, pub)
+    assert st.signals.signals["authority"].values[-1][0] == 4.0  # ESTOP
+    x_stop = st.robot.x.copy()
+    st.receive(EmergencyStop(station="master", epoch=1, seq=0, send_ns=T0, engaged=False), T0 + 80 * DT_NS)
+    st.presence("master", "master", False, T0 + 80 * DT_NS)  # and the master station is gone
+    for k in range(80, 300):
+        now = T0 + k * DT_NS
+        st.receive(command(k, 0.6, send_ns=now, station="copilot", cls=CopilotCommand), now)
+        st.step(now, pub)
+    assert st.signals.signals["authority"].values[-1][0] == 2.0  # COPILOT_ONLY
+    assert st.robot.x[0] == pytest.approx(0.6, abs=1e-3) and not np.allclose(st.robot.x, x_stop)
