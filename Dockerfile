@@ -2,7 +2,8 @@
 FROM python:3.11-slim
 
 ENV PYTHONUNBUFFERED=1 \
-    PIP_NO_CACHE_DIR=1
+    PIP_NO_CACHE_DIR=1 \
+    TELEOP_MODELS_DIR=/app/models
 
 WORKDIR /app
 COPY pyproject.toml README.md ./
@@ -12,6 +13,8 @@ COPY copilot_station ./copilot_station
 COPY slave_station ./slave_station
 COPY teleop ./teleop
 COPY scenarios ./scenarios
+COPY models ./models
+COPY deploy ./deploy
 
 # The CPU build of torch (the default PyPI wheel is the multi-GB CUDA build).
 RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \

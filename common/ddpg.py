@@ -105,26 +105,42 @@ def reward(kind: str, error_m: np.ndarray | float) -> np.ndarray:
 # ---------------------------------------------------------------- observations (shared by env and live path)
 
 
+def _clip_inplace(obs: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    np.minimum(obs, hi, out=obs)
+    return np.maximum(obs, lo, out=obs)
+
+
 def restoration_obs(mode: str, X_d: np.ndarray, age_s: float | np.ndarray) -> np.ndarray:
-    """Observation rows (n_axes, OBS_DIM[mode]) from received states X_d (n_axes, 3) and the message age."""
+    """Observation rows (n_axes, OBS_DIM[mode]) from received states X_d (n_axes, 3) and the message age.
+
+    Features are clipped to ±FEATURE_CLIP, the range training covers (a filter's start-up transient lies
+    far outside it). Written with preallocated arrays: this runs on every slave tick."""
     X_d = np.asarray(X_d, dtype=np.float64)
     v, a = X_d[..., 1], X_d[..., 2]
     if mode == "ddpg":
-        obs = np.stack([v / V_SCALE_M_S, a / A_SCALE_M_S2], axis=-1)
+        obs = np.empty((*v.shape, 2))
+        np.multiply(v, 1.0 / V_SCALE_M_S, out=obs[..., 0])
+        np.multiply(a, 1.0 / A_SCALE_M_S2, out=obs[..., 1])
     elif mode == "ddpg_age":
-        age = np.broadcast_to(np.asarray(age_s, dtype=np.float64), v.shape)
-        obs = np.stack([v * age / D_SCALE_M, 0.5 * a * age**2 / D_SCALE_M, age / AGE_SCALE_S], axis=-1)
+        age = age_s if np.isscalar(age_s) else np.asarray(age_s, dtype=np.float64)
+        obs = np.empty((*v.shape, 3))
+        np.multiply(v, age / D_SCALE_M, out=obs[..., 0])
+        np.multiply(a, 0.5 * age**2 / D_SCALE_M, out=obs[..., 1])
+        obs[..., 2] = age / AGE_SCALE_S
     else:
         raise ValueError(f"unknown restoration mode {mode!r}; expected one of {RESTORATION_MODES}")
-    # Keep the features in the range training covers (a filter's start-up transient lies far outside it).
-    return np.clip(obs, -FEATURE_CLIP, FEATURE_CLIP)
+    return _clip_inplace(obs, -FEATURE_CLIP, FEATURE_CLIP)
 
 
 def arbitration_obs(x_mf_m: np.ndarray, x_cpf_m: np.ndarray, x_ref_m: np.ndarray) -> np.ndarray:
-    """Observation rows (n_axes, 2): |e_m| / E_SCALE, |e_c| / E_SCALE, clipped to ±FEATURE_CLIP."""
-    e_m = np.abs(np.asarray(x_mf_m, dtype=np.float64) - x_ref_m) / E_SCALE_M
-    e_c = np.abs(np.asarray(x_cpf_m, dtype=np.float64) - x_ref_m) / E_SCALE_M
-    return np.clip(np.stack([e_m, e_c], axis=-1), 0.0, FEATURE_CLIP)
+    """Observation rows (n_axes, 2): |e_m| / E_SCALE, |e_c| / E_SCALE, clipped to FEATURE_CLIP."""
+    x_mf_m = np.asarray(x_mf_m, dtype=np.float64)
+    obs = np.empty((*x_mf_m.shape, 2))
+    np.subtract(x_mf_m, x_ref_m, out=obs[..., 0])
+    np.subtract(x_cpf_m, x_ref_m, out=obs[..., 1])
+    np.abs(obs, out=obs)
+    obs *= 1.0 / E_SCALE_M
+    return np.minimum(obs, FEATURE_CLIP, out=obs)
 
 
 def weight_from_action(action: np.ndarray, weight_bounds: tuple[float, float]) -> np.ndarray:
@@ -132,8 +148,8 @@ def weight_from_action(action: np.ndarray, weight_bounds: tuple[float, float]) -
     lo, hi = weight_bounds
     if not 0.0 <= lo <= hi <= 1.0:
         raise ValueError(f"weight_bounds must satisfy 0 <= lo <= hi <= 1, got {weight_bounds}")
-    t = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-    return lo + (hi - lo) * (t + 1.0) / 2.0
+    t = np.minimum(np.maximum(action, -1.0), 1.0)
+    return lo + (hi - lo) * 0.5 * (t + 1.0)
 
 
 # ---------------------------------------------------------------- the actor, in numpy
@@ -172,8 +188,12 @@ def actor_forward(p: ActorParams, obs: np.ndarray) -> np.ndarray:
     h = np.asarray(obs, dtype=np.float64)
     last = len(p.weights) - 1
     for k, (W, b) in enumerate(zip(p.weights, p.biases, strict=True)):
-        h = h @ W.T + b
-        h = np.tanh(h) if k == last else np.maximum(h, 0.0)
+        h = h @ W.T
+        h += b
+        if k == last:
+            np.tanh(h, out=h)
+        else:
+            np.maximum(h, 0.0, out=h)
     return p.low + 0.5 * (h + 1.0) * (p.high - p.low)
 
 

@@ -9,6 +9,8 @@ from importlib import metadata
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+MODELS_DIR = Path(os.environ.get("TELEOP_MODELS_DIR", REPO_ROOT / "models"))
+"""Where the shipped models live (`TELEOP_MODELS_DIR` overrides, e.g. in a container)."""
 PACKAGES = ("eclipse-zenoh", "numpy", "scipy", "torch", "pybullet", "filterpy", "rerun-sdk", "msgspec")
 
 

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
+from common.provenance import MODELS_DIR
 from common.scenario import Scenario
 
-DEFAULT_FORCE_MODEL = str(Path(__file__).resolve().parents[1] / "models" / "force_estimator.npz")
+DEFAULT_FORCE_MODEL = str(MODELS_DIR / "force_estimator.npz")
 """The fitted IT2 force estimator shipped in the repo (`teleop train force` rebuilds it)."""
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,12 +17,10 @@ from common.control import (
     UnknownTargetArbitration,
 )
 from common.ddpg import load_actor
-from common.provenance import REPO_ROOT
+from common.provenance import MODELS_DIR, REPO_ROOT
 from common.safety import SafetyLimits
 from common.scenario import SURFACE_TOP_Z_M, Scenario
 
-MODELS_DIR = Path(os.environ.get("TELEOP_MODELS_DIR", REPO_ROOT / "models"))
-"""Where the shipped models live (`TELEOP_MODELS_DIR` overrides, e.g. in a container)."""
 SHIPPED_MODELS = {
     "ddpg": "restoration_ddpg.npz",
     "ddpg_age": "restoration_ddpg_age.npz",

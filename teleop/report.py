@@ -122,6 +122,10 @@ def bench_inference(n: int = 20_000) -> dict:
             "arbitration_" + arb.name,
             lambda k: arb.weights(ArbitrationInput(X[k % 256], X[-k % 256], ref, 0.01)),
         ),
+        (
+            "one tick: both",
+            lambda k: arb.weights(ArbitrationInput(rest.restore(X[k % 256], 0.51), X[-k % 256], ref, 0.01)),
+        ),
     ):
         t = np.empty(n)
         for k in range(n):
@@ -367,6 +371,7 @@ def generate(
         s, **{"copilot.errors": []}, masters=[{**m, "errors": []} for m in s.to_dict()["masters"]]
     )
     rows = []
+    over: list[str] = []  # generalisation figures beyond 1.5× the training-like row
     floor_cop: list[float] = []
     floor_mf: list[float] = []
     base_ratio: tuple[float, float] | None = None
@@ -385,6 +390,9 @@ def generate(
         rr, ra = mean(r_rest) / mean(r_none_v), mean(r_fin) / mean(r_orc)
         if base_ratio is None:
             base_ratio = (rr, ra)
+        for what, rel in (("restoration", rr / base_ratio[0]), ("arbitration", ra / base_ratio[1])):
+            if rel > 1.5:
+                over.append(f"{what} on *{label}* ({rel:.2f}×)")
         rows.append(
             [
                 label,
@@ -439,6 +447,26 @@ def generate(
         "sent, which no causal restoration can foresee (compare the generalisation rows with other or no "
         "errors). The paper's `ddpg` applies its 0.5 s correction whatever the delay, so it over-corrects "
         "at small delays (delay table); `ddpg_age` is the default for that reason.",
+        "- Generalisation beyond 1.5× of the training-like row: "
+        + ("; ".join(over) if over else "none")
+        + ". Ratios to the oracle grow where the oracle itself gets very small (a path with little error "
+        "leaves the filters' lag as the whole error).",
+        "- Where `ddpg_age` loses to a baseline on the delay sweep: "
+        + (
+            "; ".join(
+                f"{d:.2f} s ({curve['ddpg_age'][i] * 1e3:.2f} mm against "
+                + ", ".join(
+                    f"{k} {curve[k][i] * 1e3:.2f}"
+                    for k in ("none", "linear", "ddpg")
+                    if curve[k][i] < curve["ddpg_age"][i]
+                )
+                + ")"
+                for i, d in enumerate(delays)
+                if min(curve[k][i] for k in ("none", "linear", "ddpg")) < curve["ddpg_age"][i]
+            )
+            or "nowhere"
+        )
+        + ".",
         "- `unknown_target` never reads X_ref; compare it with `fixed_half` and the known-target agent "
         "in the dual and triple tables above.",
         "",

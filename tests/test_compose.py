@@ -86,7 +86,10 @@ def test_compose_services_router_version_and_commands():
         own_certs(role)
         assert env["TELEOP_RUN_ID"] and env["TELEOP_OUT"].startswith("/app/runs")
         assert any(v["target"] == "/app/runs" for v in s["volumes"])
-    assert (ROOT / "Dockerfile").read_text().count("torch==2.13.0") == 1
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    assert dockerfile.count("torch==2.13.0") == 1
+    # the image carries the shipped models and tells the stations where they are (nothing downloads)
+    assert "COPY models ./models" in dockerfile and "TELEOP_MODELS_DIR=/app/models" in dockerfile
 
 
 def test_compose_station_commands_run_without_a_launcher(tmp_path):
