@@ -22,6 +22,11 @@ SECURE_ROUTER = "tls/127.0.0.1:7447"
 """The one-machine router of the secure profile (`teleop up --secure DIR`)."""
 
 
+LEASE_MS = 1000
+"""Session lease: a station that stops answering (frozen, cut off) is declared gone, and its liveliness
+token dropped, within about this long (Zenoh's default is 10 s). Keep-alives go 4 times per lease."""
+
+
 def _base_config(mode: str):
     import zenoh
 
@@ -29,6 +34,7 @@ def _base_config(mode: str):
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
     return conf
 
 
@@ -269,6 +275,7 @@ def secure_router_dict(certs_dir: Path | str, listen: str, *, check_files: bool 
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
             "link": {
+                "tx": {"lease": LEASE_MS},
                 "tls": {
                     "root_ca_certificate": str(ident.ca),
                     "listen_private_key": str(ident.key),
@@ -311,6 +318,7 @@ def secure_client_config(certs_dir: Path | str, role: str, router: str, *, conne
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             "transport": {
                 "link": {
+                    "tx": {"lease": LEASE_MS},
                     "tls": {
                         "root_ca_certificate": str(ident.ca),
                         "connect_private_key": str(ident.key),

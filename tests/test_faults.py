@@ -1,0 +1,460 @@
+"""Fault injection on a real distributed run: router + the three station processes, faults from outside.
+
+Each test starts an in-process Zenoh router on its own free port and the stations as `python -m
+<role>_station` processes (as compose runs them), all with a shared `--t0-ns` a few seconds ahead. Faults:
+SIGSTOP/SIGCONT and SIGKILL of a station (and a restart with a new boot epoch), a lossy jittery link from
+the scenario's [link], and an emergency stop published from the test's own Zenoh client session. Results
+come from the slave's recorded signals; measured figures are printed (`pytest -s`) and collected in
+`$TELEOP_FAULT_FIGURES` (default `<tmp>/teleop_fault_figures.json`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import keys
+from common.inbox import stamp_and_encode
+from common.messages import EmergencyStop
+from common.safety import SafetyLimits
+from common.signals import read_signals
+from common.zenoh_net import client_config, free_tcp_endpoint, router_config
+
+ROOT = Path(__file__).resolve().parent.parent
+BASE_SCENARIO = ROOT / "scenarios" / "triple_pilot.toml"
+LEAD_S = 4.0  # t0 this far after launch: every station must be up and waiting by then
+DT_S = 0.01  # the scenario's control period (100 Hz)
+SLACK_S = 0.05  # timing bounds: the ideal figure plus this, for a noisy 2-core machine
+BLEND, MASTER_ONLY, COPILOT_ONLY, HOLD, ESTOP = 0.0, 1.0, 2.0, 3.0, 4.0
+LIMITS = SafetyLimits()  # the scenario defaults the tests rely on (triple_pilot sets no [safety])
+FIGURES = Path(
+    os.environ.get("TELEOP_FAULT_FIGURES", Path(tempfile.gettempdir()) / "teleop_fault_figures.json")
+)
+
+
+def record_figure(test: str, fault: str, outcome: str, **figures: float) -> None:
+    """Print a measured row and merge it into the figures file (one row per test and fault)."""
+    rounded = {k: round(float(v), 4) for k, v in figures.items()}
+    print(f"\n[fault figures] {test} | {fault} | {outcome} | {rounded}")
+    rows = json.loads(FIGURES.read_text()) if FIGURES.exists() else []
+    rows = [r for r in rows if (r["test"], r["fault"]) != (test, fault)]
+    rows.append({"test": test, "fault": fault, "outcome": outcome, "figures": rounded})
+    FIGURES.write_text(json.dumps(rows, indent=1))
+
+
+class Run:
+    """A router in this process and station processes on a fresh port, all sharing t0."""
+
+    def __init__(self, tmp_path: Path, run_id: str, duration_s: float, extra_toml: str = "", link: str = ""):
+        text = BASE_SCENARIO.read_text()
+        if link:
+            text = text.replace("[link]\n", f"[link]\n{link}\n", 1)
+        self.scenario = tmp_path / "scenario.toml"
+        self.scenario.write_text(text + "\n" + extra_toml)
+        self.tmp = tmp_path
+        self.out = tmp_path / "run"
+        self.run_id = run_id
+        self.duration_s = duration_s
+        self.ep = free_tcp_endpoint()
+        self.router = zenoh.open(router_config(self.ep))
+        self.t0_ns = time.time_ns() + int(LEAD_S * 1e9)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+        for role in ("slave", "copilot", "master"):
+            self.spawn(role)
+
+    def spawn(self, role: str, name: str | None = None, out: Path | None = None) -> subprocess.Popen:
+        name = name or role
+        cmd = [
+            sys.executable,
+            "-m",
+            f"{role}_station",
+            "--scenario",
+            str(self.scenario),
+            "--router",
+            self.ep,
+            "--out",
+            str(out or self.out),
+            "--run-id",
+            self.run_id,
+            "--t0-ns",
+            str(self.t0_ns),
+            "--duration",
+            str(self.duration_s),
+            "--no-rerun",
+        ]
+        self.logs[name] = self.tmp / f"{name}.log"
+        env = os.environ | {"PYTHONUNBUFFERED": "1"}
+        with self.logs[name].open("w") as f:
+            self.procs[name] = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT)
+        return self.procs[name]
+
+    def log(self, name: str) -> str:
+        return self.logs[name].read_text()
+
+    def at(self, t_s: float) -> int:
+        """Sleep until t0 + t_s; the wall clock then (ns)."""
+        wait = (self.t0_ns + int(t_s * 1e9) - time.time_ns()) * 1e-9
+        if wait > 0:
+            time.sleep(wait)
+        return time.time_ns()
+
+    def check_started(self) -> None:
+        """Every station reached its loop by t0 (else the lead time is too short for this machine)."""
+        self.at(0.0)
+        for name, p in self.procs.items():
+            assert p.poll() is None, f"{name} exited early:\n{self.log(name)}"
+            assert "running" in self.log(name), f"{name} not up by t0 (LEAD_S):\n{self.log(name)}"
+
+    def finish(self, expect_ok: tuple[str, ...] = ("slave", "master", "copilot")) -> dict:
+        for name, p in self.procs.items():
+            try:
+                p.wait(timeout=self.duration_s + 30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+            if name in expect_ok:
+                assert p.returncode == 0, f"{name} exited with {p.returncode}:\n{self.log(name)}"
+        self.router.close()
+        return read_signals(self.out)
+
+    def close(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
+                p.kill()
+                p.wait()
+        self.router.close()
+
+
+@pytest.fixture
+def make_run(tmp_path):
+    runs: list[Run] = []
+
+    def make(*args, **kwargs) -> Run:
+        runs.append(Run(tmp_path, *args, **kwargs))
+        return runs[-1]
+
+    yield make
+    for r in runs:
+        r.close()
+
+
+# ---------------------------------------------------------------- reading the slave's signals
+
+
+def first_at(t_ns: np.ndarray, ok: np.ndarray, after_ns: int) -> int:
+    """The first time at or after `after_ns` where `ok` holds; fails when it never does."""
+    idx = np.flatnonzero((t_ns >= after_ns) & ok)
+    assert idx.size, "the expected state never occurred"
+    return int(t_ns[idx[0]])
+
+
+def last_before(t_ns: np.ndarray, before_ns: int) -> int:
+    idx = np.flatnonzero(t_ns < before_ns)
+    assert idx.size
+    return int(t_ns[idx[-1]])
+
+
+def target_steps_m(slave) -> tuple[np.ndarray, np.ndarray]:
+    """Per-tick displacement of the safe target the slave sent (aligned with the authority ticks)."""
+    t, x = slave.get("ee_target")
+    return t[1:], np.linalg.norm(np.diff(x, axis=0), axis=1)
+
+
+def check_rate_limits(slave) -> tuple[float, float]:
+    """No jump beyond the speed limit anywhere; every resumption after a hold starts at the re-acquisition
+    rate. Returns (peak target speed, peak measured tool speed) in m/s."""
+    t_a, auth = slave.get("authority")
+    t_s, step_m = target_steps_m(slave)
+    assert np.array_equal(t_a[1:], t_s), "authority and target ticks differ"
+    assert step_m.max() <= LIMITS.max_ee_speed_m_s * DT_S + 1e-9, step_m.max() / DT_S
+    code = auth[:, 0]
+    started = np.flatnonzero(code < HOLD)[0]  # before the first command, holding is idle
+    resumed = [k for k in range(started + 1, len(code)) if code[k] < HOLD and code[k - 1] >= HOLD]
+    for k in resumed:
+        assert step_m[k - 1] <= LIMITS.reacquire_speed_m_s * DT_S + 1e-9, (k, step_m[k - 1] / DT_S)
+    _, ee = slave.get("ee")  # per simulated tick: the physics advances dt per tick, whatever the wall clock
+    ee_speed = np.linalg.norm(np.diff(ee, axis=0), axis=1) / DT_S
+    return float(step_m.max() / DT_S), float(ee_speed.max())
+
+
+def displacement_m(slave, name: str, t_from_ns: int, t_to_ns: int) -> float:
+    """How far the signal's position moved away from where it was at `t_from_ns`, up to `t_to_ns`."""
+    t, x = slave.get(name)
+    sel = (t >= t_from_ns) & (t <= t_to_ns)
+    assert sel.any()
+    xs = x[sel]
+    return float(np.linalg.norm(xs - xs[0], axis=1).max())
+
+
+# ---------------------------------------------------------------- tests
+
+
+def test_master_sigstop_fails_over_to_copilot_and_rejoins_then_copilot_sigkill(make_run):
+    """Issue 5 test 2: a frozen master → co-pilot-only within watchdog + one tick; SIGCONT → blend again;
+    a killed co-pilot → master-only."""
+    run = make_run("faults-stop", duration_s=8.0)
+    run.check_started()
+    stop_ns = run.at(2.0)
+    run.procs["master"].send_signal(signal.SIGSTOP)
+    cont_ns = run.at(3.5)
+    run.procs["master"].send_signal(signal.SIGCONT)
+    kill_ns = run.at(5.5)
+    run.procs["copilot"].send_signal(signal.SIGKILL)
+    sig = run.finish(expect_ok=("slave", "master"))
+    slave = sig["slave"]
+    t_a, auth = slave.get("authority")
+    code = auth[:, 0]
+    assert (code[(t_a > run.t0_ns + 1.2e9) & (t_a < stop_ns)] == BLEND).all(), "not blending before the fault"
+
+    t_m, _ = slave.get("forward_delay_s")
+    last_master_ns = last_before(t_m, cont_ns)  # the last master command consumed before SIGCONT
+    failover_ns = first_at(t_a, code == COPILOT_ONLY, stop_ns)
+    failover_s = (failover_ns - last_master_ns) * 1e-9
+    assert failover_s <= LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S, failover_s
+    assert failover_ns > last_master_ns, "failed over while master commands were still fresh"
+    rejoin_ns = first_at(t_a, code == BLEND, cont_ns)
+    rejoin_s = (rejoin_ns - cont_ns) * 1e-9
+    assert rejoin_s <= 2.0, rejoin_s
+    assert (code[(t_a >= failover_ns) & (t_a < rejoin_ns)] == COPILOT_ONLY).all()
+
+    t_c, _ = slave.get("copilot_delay_s")
+    last_copilot_ns = last_before(t_c, kill_ns + int(1e9))
+    assert last_copilot_ns <= kill_ns + int(SLACK_S * 1e9)
+    master_only_ns = first_at(t_a, code == MASTER_ONLY, kill_ns)
+    master_only_s = (master_only_ns - last_copilot_ns) * 1e-9
+    assert master_only_s <= LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S, master_only_s
+    assert (code[t_a >= master_only_ns] == MASTER_ONLY).all(), "the dead co-pilot came back"
+    t_p, present = slave.get("copilot_present")
+    gone_ns = first_at(t_p, present[:, 0] == 0.0, kill_ns)
+
+    peak_target, peak_ee = check_rate_limits(slave)
+    jump_m = displacement_m(slave, "ee", failover_ns - int(DT_S * 1e9), failover_ns + int(DT_S * 1e9))
+    record_figure(
+        "master SIGSTOP",
+        "SIGSTOP master 1.5 s, then SIGCONT",
+        "copilot_only, then blend",
+        failover_after_last_command_s=failover_s,
+        failover_after_sigstop_s=(failover_ns - stop_ns) * 1e-9,
+        tool_step_at_failover_m=jump_m,
+        rejoin_after_sigcont_s=rejoin_s,
+        peak_target_speed_m_s=peak_target,
+        peak_tool_speed_m_s=peak_ee,
+    )
+    record_figure(
+        "co-pilot SIGKILL",
+        "SIGKILL co-pilot",
+        "master_only",
+        master_only_after_last_command_s=master_only_s,
+        master_only_after_kill_s=(master_only_ns - kill_ns) * 1e-9,
+        liveliness_gone_after_kill_s=(gone_ns - kill_ns) * 1e-9,
+    )
+
+
+def test_master_sigkill_holds_without_takeover_and_restarted_master_rejoins(make_run, tmp_path):
+    """Issue 5 test 2 with `copilot_takeover = false`: a killed master → hold (decelerate, keep position);
+    a restarted master (new boot epoch) → motion resumes at the re-acquisition rate, no jump."""
+    run = make_run("faults-kill", duration_s=9.0, extra_toml="[safety]\ncopilot_takeover = false\n")
+    run.check_started()
+    kill_ns = run.at(2.0)
+    run.procs["master"].send_signal(signal.SIGKILL)
+    restart_ns = run.at(3.5)
+    run.spawn("master", name="master2", out=tmp_path / "master2")
+    sig = run.finish(expect_ok=("slave", "copilot", "master2"))
+    slave = sig["slave"]
+    t_a, auth = slave.get("authority")
+    code = auth[:, 0]
+    t_m, _ = slave.get("forward_delay_s")
+    last_master_ns = last_before(t_m, restart_ns)
+    hold_ns = first_at(t_a, code == HOLD, kill_ns)
+    hold_s = (hold_ns - last_master_ns) * 1e-9  # negative: liveliness said "gone" before the watchdog
+    assert hold_s <= LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S, hold_s
+    assert not (code == COPILOT_ONLY).any(), "the co-pilot took over although the scenario forbids it"
+
+    t_p, present = slave.get("master_present")
+    gone_ns = first_at(t_p, present[:, 0] == 0.0, kill_ns)
+    back_ns = first_at(t_p, present[:, 0] == 1.0, restart_ns)
+    resume_ns = first_at(t_a, code < HOLD, back_ns)
+    assert (code[(t_a >= hold_ns) & (t_a < resume_ns)] == HOLD).all()
+    rejoin_s = (resume_ns - back_ns) * 1e-9
+    assert rejoin_s <= 2.0, rejoin_s
+    # Holding: the target decelerates to a standstill within v_max / a, then does not move at all.
+    stop_after_ns = hold_ns + int((LIMITS.max_ee_speed_m_s / LIMITS.hold_decel_m_s2 + DT_S) * 1e9)
+    decel_bound_m = LIMITS.max_ee_speed_m_s**2 / (2 * LIMITS.hold_decel_m_s2) + LIMITS.max_ee_speed_m_s * DT_S
+    target_disp = displacement_m(slave, "ee_target", hold_ns, resume_ns - 1)
+    assert target_disp <= decel_bound_m + 1e-9, target_disp
+    assert displacement_m(slave, "ee_target", stop_after_ns, resume_ns - 1) < 1e-9
+    ee_disp = displacement_m(slave, "ee", hold_ns, resume_ns - 1)
+    ee_disp_since_kill = displacement_m(slave, "ee", kill_ns, resume_ns - 1)
+    peak_target, peak_ee = check_rate_limits(slave)
+    record_figure(
+        "master SIGKILL, no take-over",
+        "SIGKILL master, restart 1.5 s later",
+        "hold, then blend with the new epoch",
+        hold_after_last_command_s=hold_s,
+        hold_after_kill_s=(hold_ns - kill_ns) * 1e-9,
+        liveliness_gone_after_kill_s=(gone_ns - kill_ns) * 1e-9,
+        tool_displacement_after_hold_m=ee_disp,
+        tool_displacement_after_kill_m=ee_disp_since_kill,
+        restart_to_alive_s=(back_ns - restart_ns) * 1e-9,
+        rejoin_after_alive_s=rejoin_s,
+        peak_target_speed_m_s=peak_target,
+        peak_tool_speed_m_s=peak_ee,
+    )
+
+
+def test_estop_from_each_station_id_holds_until_reset(make_run):
+    """Issue 5 test 5 (e-stop): an e-stop published from a client session under each station id → estop at
+    the first tick after consumption; the target stands still until the explicit reset, then resumes."""
+    run = make_run("faults-estop", duration_s=7.0)
+    with zenoh.open(client_config(run.ep)) as s:
+        pub = s.declare_publisher(keys.estop(run.run_id))
+        run.check_started()
+        epoch, seq, events = time.time_ns(), 0, []
+        for k, station in enumerate(("master", "copilot", "slave")):
+            for engaged, at_s in ((True, 2.0 + 1.5 * k), (False, 2.9 + 1.5 * k)):
+                run.at(at_s)
+                seq += 1
+                msg = EmergencyStop(station=station, epoch=epoch, seq=seq, send_ns=0, engaged=engaged)
+                sent_ns = time.time_ns()
+                pub.put(stamp_and_encode(msg, sent_ns))
+                events.append((station, engaged, sent_ns))
+        sig = run.finish()
+    slave = sig["slave"]
+    t_a, auth = slave.get("authority")
+    code = auth[:, 0]
+    stop_s, resume_s, still_m, ee_still_m = [], [], [], []
+    for (station, _, on_ns), (_, _, off_ns) in zip(events[::2], events[1::2], strict=True):
+        estop_ns = first_at(t_a, code == ESTOP, on_ns)
+        stop_s.append((estop_ns - on_ns) * 1e-9)
+        assert stop_s[-1] <= DT_S + SLACK_S, (station, stop_s[-1])
+        assert (code[(t_a > on_ns) & (t_a < off_ns)] != ESTOP).sum() <= 1 + SLACK_S / DT_S, station
+        resume_ns = first_at(t_a, code == BLEND, off_ns)
+        resume_s.append((resume_ns - off_ns) * 1e-9)
+        assert resume_s[-1] <= DT_S + SLACK_S, (station, resume_s[-1])
+        assert (code[(t_a >= estop_ns) & (t_a < off_ns)] == ESTOP).all(), station
+        standstill_ns = estop_ns + int((LIMITS.max_ee_speed_m_s / LIMITS.hold_decel_m_s2 + DT_S) * 1e9)
+        still_m.append(displacement_m(slave, "ee_target", standstill_ns, off_ns))
+        assert still_m[-1] < 1e-9, (station, still_m[-1])
+        ee_still_m.append(displacement_m(slave, "ee", standstill_ns + int(0.1e9), off_ns))
+    peak_target, peak_ee = check_rate_limits(slave)
+    record_figure(
+        "e-stop",
+        "EmergencyStop from a client session as master, copilot, slave; reset 0.9 s later",
+        "estop latched until reset, then blend",
+        max_estop_after_publish_s=max(stop_s),
+        max_resume_after_reset_s=max(resume_s),
+        max_target_motion_while_stopped_m=max(still_m),
+        max_tool_motion_while_stopped_m=max(ee_still_m),
+        peak_target_speed_m_s=peak_target,
+    )
+
+
+def test_lossy_jittery_link_executes_in_order_and_holds_while_stale(make_run):
+    """Issue 5 test 4 (loss and jitter): 10 % loss with 0.2 s retransmissions and 50 ms jitter on the
+    master link, `stale_after_s = 0.65` → stale commands are never executed, the slave holds while nothing
+    fresh arrives, and what it executes is in order with no duplicates."""
+    stale_s, watchdog_ms = 0.65, 100.0
+    run = make_run(
+        "faults-link",
+        duration_s=7.0,
+        link="jitter_s = 0.05\nloss = 0.1",
+        extra_toml=(
+            f"[safety]\nstale_after_s = {stale_s}\nwatchdog_timeout_ms = {watchdog_ms}\n"
+            "copilot_takeover = false\n"  # so a stalled master stream shows as a hold
+        ),
+    )
+    run.check_started()
+    sig = run.finish()
+    slave = sig["slave"]
+    t_m, age = slave.get("forward_delay_s")
+    send_ns = t_m - np.round(age[:, 0] * 1e9).astype(np.int64)
+    assert (np.diff(send_ns) > 0).all(), "master commands consumed out of order or twice"
+    t_a, auth = slave.get("authority")
+    code = auth[:, 0]
+    t_d, used_age = slave.get("delayed_age_s")  # recorded on every tick a master command drives
+    assert used_age.max() <= stale_s, used_age.max()
+    fresh_ns = t_m[age[:, 0] <= stale_s]
+    idx = np.searchsorted(fresh_ns, t_d, side="right") - 1
+    assert (idx >= 0).all()
+    since_fresh_s = (t_d - fresh_ns[idx]) * 1e-9
+    assert since_fresh_s.max() <= watchdog_ms * 1e-3 + 1e-9, since_fresh_s.max()
+    stale_count = slave.rejected.get("stale", 0)
+    assert stale_count == int((age[:, 0] > stale_s).sum()) and stale_count > 0, slave.rejected
+    running = t_a > t_a[np.flatnonzero(code < HOLD)[0]]
+    hold_ticks = int((code[running] == HOLD).sum())
+    assert hold_ticks > 0, "10 % loss with 0.2 s retransmissions never stalled the stream"
+    peak_target, _ = check_rate_limits(slave)
+    record_figure(
+        "lossy link",
+        "10% loss (tcp, 0.2 s retransmit), 50 ms jitter; stale_after 0.65 s, watchdog 100 ms",
+        "stale rejected, hold while stale, in order, no duplicates",
+        stale_rejected=stale_count,
+        commands_consumed=len(t_m),
+        hold_fraction=hold_ticks / int(running.sum()),
+        max_executed_age_s=float(used_age.max()),
+        peak_target_speed_m_s=peak_target,
+    )
+
+
+def test_slave_sigkill_stops_the_commanders_and_a_restarted_slave_resumes(make_run, tmp_path):
+    """Issue 5 test 2 (slave): a killed slave → master and co-pilot see it gone by liveliness and stop
+    streaming commands, the master renders zero force; a restarted slave is seen again, the commands
+    resume, and the new slave reaches blend within the rate limits."""
+    run = make_run("faults-slave", duration_s=8.0)
+    arrivals: list[tuple[int, str]] = []
+    with zenoh.open(client_config(run.ep)) as s:
+        subs = [
+            s.declare_subscriber(k, lambda sample: arrivals.append((time.time_ns(), str(sample.key_expr))))
+            for k in (keys.master_commands(run.run_id), keys.copilot_commands(run.run_id))
+        ]
+        run.check_started()
+        kill_ns = run.at(2.0)
+        run.procs["slave"].send_signal(signal.SIGKILL)
+        restart_ns = run.at(2.5)
+        run.spawn("slave", name="slave2", out=tmp_path / "slave2")
+        sig = run.finish(expect_ok=("master", "copilot", "slave2"))
+        for sub in subs:
+            sub.undeclare()
+    master = sig["master"]
+    t_p, present = master.get("slave_present")
+    gone_ns = first_at(t_p, present[:, 0] == 0.0, kill_ns)
+    back_ns = first_at(t_p, present[:, 0] == 1.0, restart_ns)
+    t_arr = np.array([t for t, _ in arrivals], dtype=np.int64)
+    is_master = np.array(["/master/" in k for _, k in arrivals])
+    quiet = (t_arr > gone_ns + int(SLACK_S * 1e9)) & (t_arr < back_ns)
+    assert quiet.sum() == 0, f"{quiet.sum()} commands streamed while the slave was gone"
+    for name, mask in (("master", is_master), ("copilot", ~is_master)):
+        after = t_arr[mask & (t_arr >= back_ns)]
+        assert after.size and after[0] - back_ns <= 0.2e9, f"{name} did not resume after the restart"
+    resumed_s = max((t_arr[m & (t_arr >= back_ns)][0] - back_ns) * 1e-9 for m in (is_master, ~is_master))
+    t_f, force = master.get("force_rendered")
+    gap = (t_f > gone_ns) & (t_f < back_ns)
+    assert gap.any() and (force[gap] == 0.0).all(), "the master rendered force from a dead slave"
+    before = (t_f > run.t0_ns + int(1e9)) & (t_f < kill_ns)
+    slave2 = read_signals(tmp_path / "slave2")["slave"]
+    t_a, auth = slave2.get("authority")
+    blend_ns = first_at(t_a, auth[:, 0] == BLEND, restart_ns)
+    check_rate_limits(slave2)
+    record_figure(
+        "slave SIGKILL",
+        "SIGKILL slave, restart 0.5 s later",
+        "commanders stop, zero force; resume after restart",
+        slave_gone_seen_after_kill_s=(gone_ns - kill_ns) * 1e-9,
+        restart_to_alive_s=(back_ns - restart_ns) * 1e-9,
+        commands_resumed_after_alive_s=resumed_s,
+        restarted_slave_blend_after_alive_s=(blend_ns - back_ns) * 1e-9,
+        commands_while_gone=int(quiet.sum()),
+        nonzero_force_fraction_before_kill=float((np.abs(force[before]).sum(axis=1) > 0).mean()),
+    )
