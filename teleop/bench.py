@@ -339,18 +339,30 @@ def bench_offline(duration_s: float) -> dict:
 
 
 def trained_model_times() -> dict:
-    """Training and fit wall times recorded by `teleop train` next to the shipped models."""
-    out = {"ddpg1": None, "ddpg2": None, "force": None}
-    for meta in sorted((REPO_ROOT / "models").glob("*.json")) if (REPO_ROOT / "models").is_dir() else []:
-        try:
-            d = json.loads(meta.read_text())
-        except json.JSONDecodeError:
-            continue
-        for key in out:
-            if key in meta.stem and isinstance(d, dict):
-                wall = d.get("wall_s") or d.get("train_wall_s") or d.get("fit_s")
-                if wall is not None and out[key] is None:
-                    out[key] = float(wall)
+    """Agent training wall times at the paper's budget, as recorded by `teleop train` in
+    models/ddpg_training.json (the shipped reward's run), and the force estimator's fit time measured here:
+    3 training trials per material generated in PyBullet, then one fit."""
+    out: dict = {"ddpg1": None, "ddpg2": None, "force": None, "source": {}}
+    meta = REPO_ROOT / "models" / "ddpg_training.json"
+    if meta.exists():
+        d = json.loads(meta.read_text())
+
+        def wall(agent: str) -> float | None:
+            runs = d.get(agent, {}).get("rewards", {})
+            walls = [r.get("wall_s") for r in runs.values() if isinstance(r, dict) and r.get("wall_s")]
+            return float(max(walls)) if walls else None
+
+        out["ddpg1"] = wall("ddpg")
+        out["ddpg1_age"] = wall("ddpg_age")
+        out["ddpg2"] = wall("arbitration")
+        out["source"]["ddpg"] = "models/ddpg_training.json (slowest reward variant per agent)"
+    from slave_station.trials import generate_trials
+    from teleop.force_eval import dataset, fit_estimator, trial_settings
+
+    d = dataset(generate_trials(3, seed=0, s=trial_settings()))
+    _, fit_s = fit_estimator(d, np.ones(len(d["y"]), dtype=bool), 0)
+    out["force"] = fit_s
+    out["source"]["force"] = "measured in this bench: one fit on 3 trials per material"
     return out
 
 
@@ -572,8 +584,11 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
         + " |"
         for r in res["scaling"]
     )
+    cpu_total = sum(v for v in res["up_1khz"]["cpu_percent"].values() if v)
     train = ", ".join(
-        f"{k} {f(v)} s" if v is not None else f"{k}: not recorded" for k, v in s["train_s"].items()
+        f"{k} {f(v)} s" if v is not None else f"{k}: not recorded"
+        for k, v in s["train_s"].items()
+        if k != "source"
     )
     text = (
         f"""# Benchmarks
@@ -624,6 +639,10 @@ longest overrun run {res["up_1khz"]["bare"]["max_consecutive_overruns"]}.
 
 ![latency CDFs](bench_transport.png)
 
+Both paths end in the same receiver process (raw: the Zenoh callback; ours: the station loop that the
+callback wakes), in alternating 0.5 s blocks from one publisher process, so they share the machine and
+that process's interpreter; a raw p99 above ours means the callback thread itself was held up.
+
 Measured delay with 0.5 s injected, minus 0.5 s: p50 {f(res["delay_error_ms"]["p50"], 3)} ms,
 p99 {f(res["delay_error_ms"]["p99"], 3)} ms.
 
@@ -637,13 +656,24 @@ p99 {f(res["delay_error_ms"]["p99"], 3)} ms.
 
 - offline `teleop experiment` (triple pilot, no recording): {f(res["offline"]["simulated_s"], 0)} s
   simulated in {f(res["offline"]["wall_s"], 2)} s = {f(res["offline"]["realtime_factor"], 1)}× real time;
-- training / fit wall time, as recorded when the shipped models were trained: {train};
+- training wall time at the paper's budget (20 × 2000 steps, as recorded when the shipped models were
+  trained) and the estimator's fit time (measured in this bench): {train};
 - peak RSS of `teleop up` as a whole (three stations): {f(s["rss_mb_total_up"], 0)} MB.
 
 ## What bounds the misses
 
-Two CPU cores carry four processes (router, master, co-pilot, slave) plus the launcher; every station
-loop is a Python interpreter. See the closing notes of the performance issue for what was tried.
+At 1 kHz the three stations alone used {f(cpu_total, 0)} % CPU (of {res["provenance"]["cpus"]}00 % on this
+machine), beside the router, the launcher and the bare loop: the loops are preempted, so the wall-clock
+step p99 (several ms) is mostly time spent waiting for a core, while the step p50 stays near the sum of its
+parts above (the slave's IK and physics alone take {f(res["parts_us"]["ik_physics_1000hz"]["p50"], 0)} µs at
+1 kHz). The offline speed is bounded the same way: IK and physics at 100 Hz take
+{f(res["parts_us"]["ik_physics_100hz"]["p50"], 0)} µs of the 10 ms tick on their own, so even with every
+other part free the offline runner could not pass
+{f(1e4 / res["parts_us"]["ik_physics_100hz"]["p50"], 0)}× real time.
+The measured delay's p99 error is the wake-up latency of a loaded machine (p50 is
+{f(res["delay_error_ms"]["p50"], 2)} ms). What would close the gaps: IK at a lower rate than the haptic loop
+with joint-space interpolation between solutions, the master and co-pilot loops in one process, and C-level
+loops for the 1 kHz part.
 """
     )
     DOC.write_text(text)
