@@ -39,6 +39,7 @@ class SafetyLimits:
     copilot_takeover: bool = True  # masters gone → the co-pilot alone may drive
     max_ee_speed_m_s: float = 0.25  # reduced speed, ISO 10218-1
     hold_decel_m_s2: float = 2.0  # deceleration to standstill when holding
+    max_ee_accel_m_s2: float = 2.5  # bound on the commanded tool acceleration (no velocity jumps)
     reacquire_speed_m_s: float = 0.05  # approach speed back onto the command after a hold
     max_force_n: float = 30.0  # contact force above which the tool stops pressing further
 
@@ -48,6 +49,7 @@ class SafetyLimits:
             "watchdog_timeout_ms",
             "max_ee_speed_m_s",
             "hold_decel_m_s2",
+            "max_ee_accel_m_s2",
             "reacquire_speed_m_s",
             "max_force_n",
         ):
@@ -154,6 +156,10 @@ class MotionGovernor:
                 v = v * (cap / speed)
             elif self.reacquiring:
                 self.reacquiring = False  # caught up with the command: normal speed from now on
+            dv = v - self.v_m_s  # bounded acceleration: a standing arm does not jump to full speed
+            dv_norm = float(np.linalg.norm(dv))
+            if dv_norm > lim.max_ee_accel_m_s2 * dt_s:
+                v = self.v_m_s + dv * (lim.max_ee_accel_m_s2 * dt_s / dv_norm)
             self.v_m_s = v
         if force_n is not None and float(force_n[2]) > lim.max_force_n and self.v_m_s[2] < 0.0:
             self.v_m_s = self.v_m_s * np.array([1.0, 1.0, 0.0])  # do not press further

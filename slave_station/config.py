@@ -78,6 +78,7 @@ class SlaveConfig:
                 copilot_takeover=s.safety.copilot_takeover,
                 max_ee_speed_m_s=s.safety.max_ee_speed_m_s,
                 hold_decel_m_s2=s.safety.hold_decel_m_s2,
+                max_ee_accel_m_s2=s.safety.max_ee_accel_m_s2,
                 reacquire_speed_m_s=s.safety.reacquire_speed_m_s,
                 max_force_n=s.safety.max_force_n,
             ),

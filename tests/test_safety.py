@@ -97,7 +97,8 @@ def test_reacquisition_is_rate_limited_then_normal():
 
 
 def test_speed_limit_and_force_limit():
-    g = MotionGovernor(SafetyLimits(max_ee_speed_m_s=0.25, max_force_n=10.0))
+    # the acceleration bound is tested on its own below; here it is out of the way
+    g = MotionGovernor(SafetyLimits(max_ee_speed_m_s=0.25, max_force_n=10.0, max_ee_accel_m_s2=1e6))
     g.reset(np.zeros(3))
     x = g.step(np.array([1.0, 0, 0]), hold=False, dt_s=0.01)
     assert np.linalg.norm(x) == pytest.approx(0.0025)
@@ -120,3 +121,12 @@ def test_estop_latches_until_an_explicit_reset():
     assert e.engaged and e.by == "copilot"
     e.update(False, "master")
     assert not e.engaged and e.by is None
+
+
+def test_acceleration_is_bounded_from_standstill():
+    g = MotionGovernor(SafetyLimits(max_ee_speed_m_s=0.25, max_ee_accel_m_s2=2.5))
+    g.reset(np.zeros(3))
+    xs = [g.step(np.array([1.0, 0, 0]), hold=False, dt_s=0.01) for _ in range(30)]
+    v = np.diff(np.vstack([np.zeros(3), xs])[:, 0]) / 0.01
+    assert v[0] == pytest.approx(0.025) and np.all(np.diff(v) <= 2.5 * 0.01 + 1e-12)
+    assert v[-1] == pytest.approx(0.25)  # then cruises at the speed limit
