@@ -39,7 +39,7 @@ class SafetyLimits:
     copilot_takeover: bool = True  # masters gone → the co-pilot alone may drive
     max_ee_speed_m_s: float = 0.25  # reduced speed, ISO 10218-1
     hold_decel_m_s2: float = 2.0  # deceleration to standstill when holding
-    max_ee_accel_m_s2: float = 2.5  # bound on the commanded tool acceleration (no velocity jumps)
+    max_ee_accel_m_s2: float = 2.5  # bound on the tool acceleration of speed-limited moves
     reacquire_speed_m_s: float = 0.05  # approach speed back onto the command after a hold
     max_force_n: float = 30.0  # contact force above which the tool stops pressing further
 
@@ -152,14 +152,18 @@ class MotionGovernor:
             dist = float(np.linalg.norm(d))
             v = d / dt_s
             speed = dist / dt_s
-            if speed > cap:
+            limited = speed > cap
+            if limited:
                 v = v * (cap / speed)
+                # A speed-limited move (a long approach, a jump in the command) also gets a bounded
+                # acceleration, so a standing arm does not leap to full speed and overshoot the cap.
+                # Ordinary tracking passes through untouched: the PID's small corrections stay immediate.
+                dv = v - self.v_m_s
+                dv_norm = float(np.linalg.norm(dv))
+                if dv_norm > lim.max_ee_accel_m_s2 * dt_s:
+                    v = self.v_m_s + dv * (lim.max_ee_accel_m_s2 * dt_s / dv_norm)
             elif self.reacquiring:
                 self.reacquiring = False  # caught up with the command: normal speed from now on
-            dv = v - self.v_m_s  # bounded acceleration: a standing arm does not jump to full speed
-            dv_norm = float(np.linalg.norm(dv))
-            if dv_norm > lim.max_ee_accel_m_s2 * dt_s:
-                v = self.v_m_s + dv * (lim.max_ee_accel_m_s2 * dt_s / dv_norm)
             self.v_m_s = v
         if force_n is not None and float(force_n[2]) > lim.max_force_n and self.v_m_s[2] < 0.0:
             self.v_m_s = self.v_m_s * np.array([1.0, 1.0, 0.0])  # do not press further

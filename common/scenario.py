@@ -135,7 +135,7 @@ class SafetyConfig(_Base):
     copilot_takeover: bool = True  # masters gone → the co-pilot alone may drive
     max_force_n: PosFloat = 30.0  # above this contact force the tool presses no further
     hold_decel_m_s2: PosFloat = 2.0  # deceleration to standstill when holding
-    max_ee_accel_m_s2: PosFloat = 2.5  # bound on the commanded tool acceleration (no velocity jumps)
+    max_ee_accel_m_s2: PosFloat = 2.5  # bound on the tool acceleration of speed-limited moves
     reacquire_speed_m_s: PosFloat = 0.05  # approach speed back onto the command after a hold
 
 
