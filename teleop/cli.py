@@ -126,7 +126,8 @@ def cmd_up(args) -> int:
     m = write_metrics(out)
     print(summary(m))
     if rec:
-        print(f"  recording {rec}  (open with: rerun {rec})")
+        viewer = Path(sys.executable).parent / "rerun"
+        print(f"  recording {rec}  (open with: {viewer if viewer.exists() else 'rerun'} {rec})")
     print(f"  metrics   {out / 'metrics.json'}")
     return 0
 
