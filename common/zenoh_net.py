@@ -26,6 +26,11 @@ LEASE_MS = 1000
 """Session lease: a station that stops answering (frozen, cut off) is declared gone, and its liveliness
 token dropped, within about this long (Zenoh's default is 10 s). Keep-alives go 4 times per lease."""
 
+CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+"""How a client retries its router (`connect/retry`), first and after the router died: every 0.1 s, backing
+off to every 0.5 s, so a restarted router is rejoined within about 0.5 s whatever the outage. Zenoh's
+default (1 s doubling to 4 s) took 4.0 s after a router down for 3 s (measured); issue 5 asks for 2 s."""
+
 
 def _base_config(mode: str):
     import zenoh
@@ -44,6 +49,7 @@ def client_config(router: str = DEFAULT_ROUTER):
     conf.insert_json5("connect/endpoints", json.dumps([router]))
     # Keep retrying while the router starts (stations may come up first under compose).
     conf.insert_json5("connect/timeout_ms", "30000")
+    conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     return conf
 
 
@@ -282,7 +288,7 @@ def secure_router_dict(certs_dir: Path | str, listen: str, *, check_files: bool 
                     "listen_certificate": str(ident.cert),
                     "enable_mtls": True,
                     "verify_name_on_connect": True,
-                }
+                },
             },
             "auth": {"usrpwd": {"dictionary_file": str(ident.dictionary)}},
         },
@@ -314,7 +320,11 @@ def secure_client_config(certs_dir: Path | str, role: str, router: str, *, conne
     return _from_dict(
         {
             "mode": "client",
-            "connect": {"endpoints": [_tls_endpoint(router)], "timeout_ms": connect_timeout_ms},
+            "connect": {
+                "endpoints": [_tls_endpoint(router)],
+                "timeout_ms": connect_timeout_ms,
+                "retry": CONNECT_RETRY,
+            },
             "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
             "transport": {
                 "link": {
@@ -325,7 +335,7 @@ def secure_client_config(certs_dir: Path | str, role: str, router: str, *, conne
                         "connect_certificate": str(ident.cert),
                         "enable_mtls": True,
                         "verify_name_on_connect": True,
-                    }
+                    },
                 },
                 "auth": {"usrpwd": {"user": user, "password": password}},
             },

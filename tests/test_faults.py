@@ -28,7 +28,7 @@ from common.inbox import stamp_and_encode
 from common.messages import EmergencyStop
 from common.safety import SafetyLimits
 from common.signals import read_signals
-from common.zenoh_net import client_config, free_tcp_endpoint, router_config
+from common.zenoh_net import client_config, free_tcp_endpoint, router_config, wait_for_port
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE_SCENARIO = ROOT / "scenarios" / "triple_pilot.toml"
@@ -66,12 +66,16 @@ class Run:
         self.run_id = run_id
         self.duration_s = duration_s
         self.ep = free_tcp_endpoint()
-        self.router = zenoh.open(router_config(self.ep))
+        self.router = self.open_router()
         self.t0_ns = time.time_ns() + int(LEAD_S * 1e9)
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
         for role in ("slave", "copilot", "master"):
             self.spawn(role)
+
+    def open_router(self):
+        """The run's router: a Zenoh session in router mode in this process (anything with `close()`)."""
+        return zenoh.open(router_config(self.ep))
 
     def spawn(self, role: str, name: str | None = None, out: Path | None = None) -> subprocess.Popen:
         name = name or role
@@ -457,4 +461,111 @@ def test_slave_sigkill_stops_the_commanders_and_a_restarted_slave_resumes(make_r
         restarted_slave_blend_after_alive_s=(blend_ns - back_ns) * 1e-9,
         commands_while_gone=int(quiet.sum()),
         nonzero_force_fraction_before_kill=float((np.abs(force[before]).sum(axis=1) > 0).mean()),
+    )
+
+
+class RouterProcess:
+    """`python -m teleop.router --listen EP` (plain profile) as its own process, so a test can SIGKILL it."""
+
+    def __init__(self, ep: str, log_path: Path):
+        self.ep, self.log_path = ep, log_path
+        self.proc: subprocess.Popen | None = None
+        self.start()
+
+    def start(self) -> int:
+        """Launch the router and wait until it accepts connections; the wall clock then (ns)."""
+        env = os.environ | {"PYTHONUNBUFFERED": "1"}
+        cmd = [sys.executable, "-m", "teleop.router", "--listen", self.ep]
+        with self.log_path.open("a") as f:
+            self.proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT)
+        wait_for_port(self.ep, timeout_s=10.0, alive=self.proc)
+        assert self.proc.poll() is None, f"router exited:\n{self.log_path.read_text()}"
+        return time.time_ns()
+
+    def kill(self) -> None:
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait()
+
+    def close(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+class RouterProcessRun(Run):
+    """A run whose router is a separate `teleop.router` process instead of a session in this process."""
+
+    def open_router(self) -> RouterProcess:
+        return RouterProcess(self.ep, self.tmp / "router.log")
+
+
+def test_router_sigkill_and_restart_stations_reconnect_and_nothing_stale_executes(tmp_path):
+    """Issue 5 test 3: SIGKILL the router mid-run, restart it on the same endpoint 0.5 s later → the
+    stations keep running, the slave holds while no command arrives, every station is connected again
+    within 2 s of the restart, the slave is back in blend, and no command older than stale_after_s drives."""
+    run = RouterProcessRun(tmp_path, "faults-router", duration_s=6.0)
+    try:
+        run.check_started()
+        kill_ns = run.at(2.0)
+        run.router.kill()
+        for name, p in run.procs.items():
+            assert p.poll() is None, f"{name} exited when the router died:\n{run.log(name)}"
+        respawn_ns = run.at(2.5)
+        listening_ns = run.router.start()
+        sig = run.finish()
+    finally:
+        run.close()
+    slave, master = sig["slave"], sig["master"]
+    t_a, auth = slave.get("authority")
+    code = auth[:, 0]
+    assert (code[(t_a > run.t0_ns + 1.2e9) & (t_a < kill_ns)] == BLEND).all(), "not blending before the fault"
+
+    # (1) hold while no fresh command arrives (both commanders are cut off, so no fail-over is possible).
+    t_m, _ = slave.get("forward_delay_s")
+    last_master_ns = last_before(t_m, respawn_ns)
+    hold_ns = first_at(t_a, code == HOLD, kill_ns)
+    hold_s = (hold_ns - last_master_ns) * 1e-9
+    assert hold_s <= LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S, hold_s
+
+    # (2) reconnect: every station sees the others alive again, commands flow, the slave blends.
+    back_ns = []
+    for station, role in ((slave, "master"), (slave, "copilot"), (master, "slave")):
+        t_p, present = station.get(f"{role}_present")
+        back_ns.append(first_at(t_p, present[:, 0] == 1.0, respawn_ns))
+    reconnect_s = (max(back_ns) - respawn_ns) * 1e-9
+    assert reconnect_s <= 2.0, reconnect_s
+    blend_ns = first_at(t_a, code == BLEND, respawn_ns)
+    blend_s = (blend_ns - respawn_ns) * 1e-9
+    assert blend_s <= 2.0 + LIMITS.stale_after_s, blend_s  # reconnect, then one link delay of commands
+    down = (t_a >= hold_ns) & (t_a < min(back_ns))
+    assert (code[down] == HOLD).all(), "moved while the router was down"
+    # Between reconnect and blend the co-pilot (LAN) may drive alone until the delayed master commands arrive.
+    assert np.isin(code[(t_a >= hold_ns) & (t_a < blend_ns)], (HOLD, COPILOT_ONLY)).all()
+    first_cmd_ns = first_at(t_m, t_m > 0, respawn_ns)
+    assert (code[t_a >= blend_ns + int(0.5e9)] == BLEND).all(), "did not stay in blend after the restart"
+
+    # (3) nothing stale executes: the age of the master command driving each blend/master-only tick.
+    t_d, used_age = slave.get("delayed_age_s")
+    assert np.isin(t_d, t_a[(code == BLEND) | (code == MASTER_ONLY)]).all()
+    assert used_age.max() <= LIMITS.stale_after_s, used_age.max()
+    after = t_d >= respawn_ns
+    assert after.any()
+    peak_target, _ = check_rate_limits(slave)
+    record_figure(
+        "router SIGKILL",
+        "SIGKILL router process, restart on the same endpoint 0.5 s later",
+        "stations keep running, hold, reconnect, blend",
+        hold_after_last_command_s=hold_s,
+        hold_after_kill_s=(hold_ns - kill_ns) * 1e-9,
+        router_listening_after_respawn_s=(listening_ns - respawn_ns) * 1e-9,
+        reconnect_after_restart_s=reconnect_s,
+        first_command_after_restart_s=(first_cmd_ns - respawn_ns) * 1e-9,
+        blend_after_restart_s=blend_s,
+        max_executed_age_s=float(used_age.max()),
+        max_executed_age_after_restart_s=float(used_age[after].max()),
+        peak_target_speed_m_s=peak_target,
     )
