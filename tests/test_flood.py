@@ -1,0 +1,168 @@
+"""Issue 5 test 8: a flood on an allowed key → master command latency p99 against an unflooded baseline.
+
+Two runs of the same scenario in one test (router in this process, stations as `python -m <role>_station`
+processes, as tests/test_faults.py runs them): a baseline, then one where this test's own Zenoh client
+session publishes on the master command key replays of master commands it captured earlier in that run
+(valid payloads, old sequence numbers) alternating with junk bytes: first at a paced rate (phase A), then
+as fast as it can (phase B). The master command latency at the slave is its `forward_delay_s` minus the
+configured forward delay, compared with the baseline over the same task-time window. Phase A must keep the
+latency within a generous bound; phase B only has to stay safe (nothing replayed, nothing stale executed,
+blend again after the flood), since its figure shows the slave's single loop thread saturating. Figures
+are printed (`pytest -s`).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from common import keys
+from common.safety import SafetyLimits
+from common.signals import read_signals
+from common.zenoh_net import client_config, free_tcp_endpoint, router_config
+
+ROOT = Path(__file__).resolve().parent.parent
+BASE_SCENARIO = ROOT / "scenarios" / "triple_pilot.toml"
+LEAD_S = 4.0
+DURATION_S = 5.5
+FORWARD_DELAY_S = 0.5  # triple_pilot's [link] forward_delay_s
+LIMITS = SafetyLimits()  # triple_pilot sets no [safety]
+PACED_RATE_HZ = 5000.0
+PHASES_S = {"paced": (1.0, 2.0), "full": (2.3, 3.3)}  # task time of each flood phase
+EXTRA_P99_BOUND_S = 0.05  # phase A, generous for a noisy 2-core machine; the measured figure is printed
+RECOVERED_FROM_S = 5.0  # phase B's backlog is cleared by then (measured ≈ 1 s after the flood)
+JUNK = b"\x00\xffnot a message"
+
+
+def flood(pub, replays: list[bytes], end_ns: int, rate_hz: float | None, counts: dict[str, int]) -> None:
+    """Replays alternating with junk until `end_ns`, paced to `rate_hz` (None: as fast as possible)."""
+    start_ns, k = time.time_ns(), 0
+    while (now_ns := time.time_ns()) < end_ns:
+        if rate_hz is not None and k >= (now_ns - start_ns) * 1e-9 * rate_hz:
+            continue
+        if k % 2:
+            pub.put(JUNK)
+            counts["junk"] += 1
+        else:
+            pub.put(replays[(k // 2) % len(replays)])
+            counts["replays"] += 1
+        k += 1
+    counts["sent"] += k
+
+
+def run_once(tmp_path: Path, name: str, with_flood: bool) -> tuple[dict, int, dict[str, dict[str, int]]]:
+    """One run; returns (signals, t0_ns, per phase: sent, replays, junk)."""
+    ep = free_tcp_endpoint()
+    run_id = f"flood-{name}"
+    out = tmp_path / name
+    scenario = tmp_path / "scenario.toml"
+    scenario.write_text(BASE_SCENARIO.read_text())
+    router = zenoh.open(router_config(ep))
+    procs: dict[str, subprocess.Popen] = {}
+    counts = {phase: {"sent": 0, "replays": 0, "junk": 0} for phase in PHASES_S}
+    t0_ns = time.time_ns() + int(LEAD_S * 1e9)
+    try:
+        env = os.environ | {"PYTHONUNBUFFERED": "1"}
+        for role in ("slave", "copilot", "master"):
+            cmd = [sys.executable, "-m", f"{role}_station", "--scenario", str(scenario), "--router", ep]
+            cmd += ["--out", str(out), "--run-id", run_id, "--t0-ns", str(t0_ns)]
+            cmd += ["--duration", str(DURATION_S), "--no-rerun"]
+            with (tmp_path / f"{name}-{role}.log").open("w") as f:
+                procs[role] = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT)
+        with zenoh.open(client_config(ep)) as s:
+            captured: list[bytes] = []
+            lock = threading.Lock()
+
+            def capture(sample) -> None:
+                with lock:
+                    if len(captured) < 50:
+                        captured.append(sample.payload.to_bytes())
+
+            sub = s.declare_subscriber(keys.master_commands(run_id), capture)
+            pub = s.declare_publisher(keys.master_command(run_id))
+
+            def at(t_s: float) -> int:
+                wait_s = (t0_ns + int(t_s * 1e9) - time.time_ns()) * 1e-9
+                if wait_s > 0:
+                    time.sleep(wait_s)
+                return t0_ns + int(t_s * 1e9)
+
+            at(PHASES_S["paced"][0])
+            sub.undeclare()
+            with lock:
+                replays = list(captured)
+            assert replays, "captured no master command to replay"
+            if with_flood:
+                for phase, rate_hz in (("paced", PACED_RATE_HZ), ("full", None)):
+                    at(PHASES_S[phase][0])
+                    flood(pub, replays, t0_ns + int(PHASES_S[phase][1] * 1e9), rate_hz, counts[phase])
+            for role, p in procs.items():
+                p.wait(timeout=DURATION_S + LEAD_S + 30)
+                log = (tmp_path / f"{name}-{role}.log").read_text()
+                assert p.returncode == 0, f"{name}: {role} exited {p.returncode}:\n{log}"
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        router.close()
+    return read_signals(out), t0_ns, counts
+
+
+def extra_latency_s(slave, t0_ns: int, from_s: float, to_s: float) -> np.ndarray:
+    """Latency beyond the link delay of the master commands sent in task time [from_s, to_s)."""
+    t_m, age = slave.get("forward_delay_s")
+    sent_s = (t_m - np.round(age[:, 0] * 1e9).astype(np.int64) - t0_ns) * 1e-9
+    sel = (sent_s >= from_s) & (sent_s < to_s)
+    assert sel.sum() > 10, sel.sum()
+    return age[sel, 0] - FORWARD_DELAY_S
+
+
+def test_flood_on_the_master_key_is_rejected_and_latency_reported(tmp_path):
+    base, base_t0, _ = run_once(tmp_path, "baseline", with_flood=False)
+    flooded, t0_ns, counts = run_once(tmp_path, "flooded", with_flood=True)
+    slave = flooded["slave"]
+
+    # Nothing of the flood executed: consumed master commands strictly in send order, none stale.
+    t_m, age = slave.get("forward_delay_s")
+    sent_ns = t_m - np.round(age[:, 0] * 1e9).astype(np.int64)
+    assert (np.diff(sent_ns) > 0).all(), "a replayed master command was executed"
+    _, used_age = slave.get("delayed_age_s")
+    assert used_age.max() <= LIMITS.stale_after_s, used_age.max()
+    rejected = slave.rejected
+    junk = sum(c["junk"] for c in counts.values())
+    replays = sum(c["replays"] for c in counts.values())
+    assert 0 < rejected.get("malformed", 0) <= junk, (rejected, junk)
+    assert 0 < rejected.get("duplicate_or_replay", 0) <= replays, (rejected, replays)
+    assert base["slave"].rejected.get("duplicate_or_replay", 0) == 0, base["slave"].rejected
+    t_a, auth = slave.get("authority")
+    task_s = (t_a - t0_ns) * 1e-9
+    assert (auth[task_s >= RECOVERED_FROM_S, 0] == 0.0).all(), "not blending again after the flood"
+
+    rows = []
+    for phase, (from_s, to_s) in PHASES_S.items():
+        base_extra = extra_latency_s(base["slave"], base_t0, from_s, to_s)
+        flood_extra = extra_latency_s(slave, t0_ns, from_s, to_s)
+        n_base = len(base_extra)
+        p99_base, p99_flood = np.quantile(base_extra, 0.99), np.quantile(flood_extra, 0.99)
+        during = (task_s >= from_s + FORWARD_DELAY_S) & (task_s < to_s + FORWARD_DELAY_S)
+        blend = float((auth[during, 0] == 0.0).mean())
+        rate = counts[phase]["sent"] / (to_s - from_s)
+        rows.append((phase, rate, p99_base, p99_flood, len(flood_extra), n_base, blend))
+        print(
+            f"\n[flood] {phase}: {counts[phase]['sent']} sent ({rate:.0f}/s, half replays, half junk); "
+            f"master command extra latency p50/p99 baseline {np.median(base_extra) * 1e3:.1f}/"
+            f"{p99_base * 1e3:.1f} ms, flooded {np.median(flood_extra) * 1e3:.1f}/{p99_flood * 1e3:.1f} ms; "
+            f"commands executed {len(flood_extra)} of {n_base} (baseline); blend fraction {blend:.3f}"
+        )
+    print(f"[flood] rejected at the slave {dict(rejected)}; sent {junk} junk, {replays} replays; 0 executed")
+    phase, _, p99_base, p99_flood, n_flood, n_base, blend = rows[0]
+    assert p99_flood - p99_base <= EXTRA_P99_BOUND_S, (phase, p99_flood, p99_base)
+    assert n_flood >= 0.95 * n_base and blend >= 0.95, (phase, n_flood, n_base, blend)
