@@ -44,6 +44,10 @@ _IK_MAX_AIM_OFFSET_M = 0.005
 """Largest re-aim offset (the bias is below 1 mm where the target is reachable)."""
 
 
+JOINT_SPEED_MARGIN = 0.99
+"""Fraction of the joint velocity limits the joint targets may use per tick."""
+
+
 @dataclass(frozen=True)
 class RobotConfig:
     """Settings of the simulated slave robot and its surface."""
@@ -245,7 +249,9 @@ class IiwaSim:
             raise ValueError(f"x_target_m must be 3 finite numbers, got {x_target_m!r}")
         q_now = self._joint_positions()
         q_ik = self._solve_ik(x_target, q_now)
-        step_max = self.velocity_limit_rad_s * self.cfg.control_dt_s
+        # 1 % below the datasheet limit: PyBullet's position motor steps slightly past its target, and the
+        # measured joint speed must stay within the iiwa's limits (tests/test_limits_e2e.py).
+        step_max = JOINT_SPEED_MARGIN * self.velocity_limit_rad_s * self.cfg.control_dt_s
         q_cmd = np.clip(q_ik, q_now - step_max, q_now + step_max)
         q_cmd = np.clip(q_cmd, self.lower_rad, self.upper_rad)
         self._q_from, self._q_cmd = q_now, q_cmd

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from common.materials import MATERIALS, Material, get_material
-from slave_station.robot import IiwaSim, RobotConfig, RobotState
+from slave_station.robot import JOINT_SPEED_MARGIN, IiwaSim, RobotConfig, RobotState
 
 logger = logging.getLogger(__name__)
 
@@ -178,7 +178,8 @@ def test_tracks_circle_in_free_air_within_3_mm(sim_free: IiwaSim) -> None:
 
 def test_joint_targets_respect_speed_and_position_limits(sim_free: IiwaSim) -> None:
     sim_free.reset()
-    step_max = sim_free.velocity_limit_rad_s * DT_S
+    limit_step = sim_free.velocity_limit_rad_s * DT_S  # the datasheet limit over one tick
+    step_max = JOINT_SPEED_MARGIN * limit_step  # what the targets may use: 1 % below the limit
     saturated = False
     # Far from rest, then out of reach (which reverses several joints at full speed). At a sudden reversal the
     # effort limits cannot always stop a joint within one physics step, so the measured motion may exceed the
@@ -189,7 +190,7 @@ def test_joint_targets_respect_speed_and_position_limits(sim_free: IiwaSim) -> N
             q_cmd = sim_free.command(np.array(target))
             q_after = sim_free.step().joint_pos_rad
             assert np.all(np.abs(q_cmd - q_before) <= step_max + 1e-12)
-            assert np.all(np.abs(q_after - q_before) <= step_max * tolerance)
+            assert np.all(np.abs(q_after - q_before) <= limit_step * tolerance)  # measured, vs the datasheet
             assert np.all(q_cmd >= sim_free.lower_rad) and np.all(q_cmd <= sim_free.upper_rad)
             saturated |= bool(np.any(np.abs(q_cmd - q_before) > 0.999 * step_max))
     assert saturated  # the clip was actually exercised
