@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from common.link import LinkConfig
+from common.link import LinkConfig, LinkEvent
 from common.operators import (
     Deadman,
     Operator,
@@ -73,12 +73,12 @@ def copilot_operators(s: Scenario) -> list[Operator]:
 
 def forward_link(s: Scenario) -> LinkConfig:
     """Master → slave link (only the link layer and the metrics may read the delay)."""
-    return _link(s, s.link.forward_delay_s, salt=1)
+    return _link(s, s.link.forward_delay_s, salt=1, direction="forward")
 
 
 def backward_link(s: Scenario) -> LinkConfig:
     """Slave → master link."""
-    return _link(s, s.link.backward_delay_s, salt=2)
+    return _link(s, s.link.backward_delay_s, salt=2, direction="backward")
 
 
 def lan_link(s: Scenario) -> LinkConfig:
@@ -86,7 +86,12 @@ def lan_link(s: Scenario) -> LinkConfig:
     return LinkConfig(delay_s=0.0, seed=s.link_seed() + 3)
 
 
-def _link(s: Scenario, delay_s: float, salt: int) -> LinkConfig:
+def _link(s: Scenario, delay_s: float, salt: int, direction: str) -> LinkConfig:
+    events = tuple(
+        LinkEvent(at_s=e.at_s, kind=e.kind, duration_s=e.duration_s, delay_s=e.delay_s or 0.0)
+        for e in s.link.events
+        if e.direction in (direction, "both")
+    )
     return LinkConfig(
         delay_s=delay_s,
         jitter_s=s.link.jitter_s,
@@ -94,6 +99,7 @@ def _link(s: Scenario, delay_s: float, salt: int) -> LinkConfig:
         retransmit_timeout_s=s.link.retransmit_timeout_s,
         mode=s.link.mode,
         seed=s.link_seed() + salt,
+        events=events,
     )
 
 

@@ -39,6 +39,10 @@ class Inbox:
         self.signals = signals
         self._last_log_ns: dict[str, int] = {}
 
+    def set_t0_ns(self, t0_ns: int) -> None:
+        """The run's t0: the link's scheduled faults count from it."""
+        self.link.set_t0_ns(t0_ns)
+
     def _reject(self, exc: Rejected, now_ns: int) -> None:
         self.signals.reject(exc.reason)
         last = self._last_log_ns.get(exc.reason)

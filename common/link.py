@@ -12,6 +12,16 @@ has released by "now". Because the link sits at the receiver, any real network i
 - ``udp``: a lost item is dropped; otherwise it is released at ``arrival + delay + jitter`` and may
   overtake earlier items. Ties release in push order.
 
+Scheduled faults (`LinkConfig.events`, times in seconds from the run's t0, given by `Link.set_t0_ns`;
+before it is given the events do not apply):
+
+- ``outage`` from `at_s` for `duration_s`: nothing is delivered in [at, at + duration). tcp holds an item
+  whose release falls inside and releases it at the end of the outage (in order: head-of-line blocking);
+  udp drops it.
+- ``delay`` at `at_s`: items arriving from then on get the one-way delay `delay_s` instead of `delay_s` of
+  the config (the latest step applies). tcp never reorders: when the delay drops, the faster items wait
+  behind the slower ones already in flight.
+
 Pure: no clocks, no I/O; all randomness from a numpy Generator seeded by `LinkConfig.seed`. Jitter and
 loss draw from two independent child streams, so changing `loss` leaves the jitter sequence unchanged.
 """
@@ -30,8 +40,31 @@ import numpy as np
 T = TypeVar("T")
 
 MODES = ("tcp", "udp")
+EVENT_KINDS = ("outage", "delay")
 MAX_RETRANSMISSIONS = 50
 """Cap on the lost attempts of one tcp item (the probability of reaching it is loss**50)."""
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """A scheduled link fault, `at_s` seconds after the run's t0 (see the module docstring)."""
+
+    at_s: float
+    kind: str
+    duration_s: float = 0.0
+    """``outage``: how long nothing is delivered (> 0)."""
+    delay_s: float = 0.0
+    """``delay``: the one-way delay from `at_s` on."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in EVENT_KINDS:
+            raise ValueError(f"kind: unknown event {self.kind!r}, expected one of {', '.join(EVENT_KINDS)}")
+        for name in ("at_s", "duration_s", "delay_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{name}: must be a finite number >= 0, got {v!r}")
+        if self.kind == "outage" and self.duration_s <= 0.0:
+            raise ValueError(f"duration_s: an outage needs a duration > 0, got {self.duration_s!r}")
 
 
 @dataclass(frozen=True)
@@ -50,6 +83,8 @@ class LinkConfig:
     """``"tcp"`` or ``"udp"``."""
     seed: int = 0
     """Seed of the jitter and loss draws."""
+    events: tuple[LinkEvent, ...] = ()
+    """Scheduled outages and delay steps, relative to the run's t0."""
 
     def __post_init__(self) -> None:
         for name in ("delay_s", "jitter_s"):
@@ -66,6 +101,8 @@ class LinkConfig:
             raise ValueError(f"mode: unknown mode {self.mode!r}, expected one of {', '.join(MODES)}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer) or self.seed < 0:
             raise ValueError(f"seed: must be an integer >= 0, got {self.seed!r}")
+        if not all(isinstance(e, LinkEvent) for e in self.events):
+            raise ValueError(f"events: must be LinkEvent items, got {self.events!r}")
 
 
 @dataclass
@@ -77,6 +114,8 @@ class LinkStats:
     dropped: int = 0
     retransmissions: int = 0
     """Total lost attempts over all tcp items (each cost one retransmit timeout)."""
+    held_by_outage: int = 0
+    """tcp items whose release an outage postponed (udp: counted in `dropped`)."""
 
 
 def _ns(seconds: float) -> int:
@@ -97,6 +136,36 @@ class Link(Generic[T]):
         self._heap: list[tuple[int, int, T]] = []  # udp: (release, push index, item)
         self._last_release_ns: int | None = None
         self._count = 0
+        self._t0_ns: int | None = None
+        self._delay_steps: list[tuple[int, int]] = []  # (time from t0, delay), by time
+        self._outages: list[tuple[int, int]] = []  # [start, end) from t0, by start
+
+    def set_t0_ns(self, t0_ns: int) -> None:
+        """The run's t0 on the shared clock; the scheduled events count from it."""
+        self._t0_ns = operator.index(t0_ns)
+        events = sorted(self.cfg.events, key=lambda e: e.at_s)
+        self._delay_steps = [(_ns(e.at_s), _ns(e.delay_s)) for e in events if e.kind == "delay"]
+        self._outages = [(_ns(e.at_s), _ns(e.at_s + e.duration_s)) for e in events if e.kind == "outage"]
+
+    def _delay_at(self, arrival_ns: int) -> int:
+        """The one-way delay of an item arriving at `arrival_ns` (the latest delay step before it)."""
+        delay_ns = self._delay_ns
+        if self._t0_ns is not None:
+            for at_ns, step_ns in self._delay_steps:
+                if arrival_ns - self._t0_ns < at_ns:
+                    break
+                delay_ns = step_ns
+        return delay_ns
+
+    def _outage_end(self, release_ns: int) -> int | None:
+        """End of the outage (possibly chained) that `release_ns` falls in, or None when the link is up."""
+        if self._t0_ns is None:
+            return None
+        t_ns, end_ns = release_ns - self._t0_ns, None
+        for start_ns, stop_ns in self._outages:
+            if start_ns <= t_ns < stop_ns:
+                t_ns = end_ns = stop_ns
+        return None if end_ns is None else end_ns + self._t0_ns
 
     def push(self, item: T, arrival_ns: int) -> int | None:
         """Schedule `item`, which reached this station at `arrival_ns`.
@@ -108,9 +177,10 @@ class Link(Generic[T]):
         jitter_ns = (
             int(self._rng_jitter.integers(0, self._jitter_ns, endpoint=True)) if self._jitter_ns else 0
         )
-        release_ns = arrival_ns + self._delay_ns + jitter_ns
+        release_ns = arrival_ns + self._delay_at(arrival_ns) + jitter_ns
         if self.cfg.mode == "udp":
-            if self.cfg.loss > 0.0 and self._rng_loss.random() < self.cfg.loss:
+            lost = self.cfg.loss > 0.0 and self._rng_loss.random() < self.cfg.loss
+            if lost or self._outage_end(release_ns) is not None:
                 self.stats.dropped += 1
                 return None
             heapq.heappush(self._heap, (release_ns, self._count, item))
@@ -121,6 +191,10 @@ class Link(Generic[T]):
                 lost = min(int(self._rng_loss.geometric(1.0 - self.cfg.loss)) - 1, MAX_RETRANSMISSIONS)
             self.stats.retransmissions += lost
             release_ns += lost * self._timeout_ns
+            outage_end_ns = self._outage_end(release_ns)
+            if outage_end_ns is not None:
+                self.stats.held_by_outage += 1
+                release_ns = outage_end_ns
             if self._last_release_ns is not None:
                 release_ns = max(release_ns, self._last_release_ns)  # head-of-line blocking
             self._last_release_ns = release_ns

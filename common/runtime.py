@@ -260,6 +260,8 @@ class StationRuntime:
         if t0 is None:
             return self.stats
         self.station.t0_ns = t0
+        for inbox in self._inboxes:
+            inbox.set_t0_ns(t0)
         if self.on_start is not None:
             self.on_start(t0)
         self.signals.meta["t0_ns"] = t0

@@ -87,6 +87,24 @@ class TaskConfig(_Base):
     lift_period_s: PosFloat = 5.0
 
 
+class LinkEventSettings(_Base):
+    """A scheduled link fault (`[[link.events]]`), `at_s` seconds after t0 (common/link.py)."""
+
+    at_s: NonNegFloat
+    kind: Literal["outage", "delay"]
+    duration_s: NonNegFloat = 0.0  # outage: nothing delivered for this long (tcp holds, udp drops)
+    delay_s: NonNegFloat | None = None  # delay: the one-way delay from at_s on
+    direction: Literal["forward", "backward", "both"] = "both"  # master → slave, slave → master, or both
+
+    def __post_init__(self) -> None:
+        if self.kind == "outage" and self.duration_s <= 0.0:
+            raise ValueError(f"duration_s: an outage needs a duration > 0, got {self.duration_s}")
+        if self.kind == "delay" and self.delay_s is None:
+            raise ValueError("delay_s: a delay event needs delay_s")
+        if self.kind == "outage" and self.delay_s is not None:
+            raise ValueError("delay_s: only a delay event takes delay_s")
+
+
 class LinkSettings(_Base):
     """The emulated master↔slave link (DESIGN.md §5). Only the link layer and metrics read this."""
 
@@ -97,6 +115,7 @@ class LinkSettings(_Base):
     retransmit_timeout_s: PosFloat = 0.2
     mode: Literal["tcp", "udp"] = "tcp"
     seed: int | None = None
+    events: tuple[LinkEventSettings, ...] = ()  # scheduled outages and delay steps
 
 
 class KalmanConfig(_Base):

@@ -32,6 +32,16 @@ off to every 0.5 s, so a restarted router is rejoined within about 0.5 s whateve
 default (1 s doubling to 4 s) took 4.0 s after a router down for 3 s (measured); issue 5 asks for 2 s."""
 
 
+MAX_MESSAGE_BYTES = 64 * 1024
+"""Zenoh's receive cap (`transport/link/rx/max_message_size`, "maximum size of the defragmentation buffer
+at receiver end ... fragmented messages that are larger than the configured size will be dropped"; default
+1 GiB), in every session and router. Only a message larger than one batch (~48-64 KiB on TCP) is fragmented,
+so the cap is set to the batch size: above it nothing is delivered. Our decoders reject anything above
+`common.messages.MAX_PAYLOAD_BYTES` (16 KiB) as "oversized" (tests/test_zenoh.py). Shared memory is off
+because its transport optimisation hands large payloads over outside the links and so past this cap
+(measured: a 200 kB put reached a subscriber whose router and session capped at 20 kB)."""
+
+
 def _base_config(mode: str):
     import zenoh
 
@@ -40,6 +50,8 @@ def _base_config(mode: str):
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
+    conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 
 
@@ -282,6 +294,7 @@ def secure_router_dict(certs_dir: Path | str, listen: str, *, check_files: bool 
         "transport": {
             "link": {
                 "tx": {"lease": LEASE_MS},
+                "rx": {"max_message_size": MAX_MESSAGE_BYTES},
                 "tls": {
                     "root_ca_certificate": str(ident.ca),
                     "listen_private_key": str(ident.key),
@@ -291,6 +304,7 @@ def secure_router_dict(certs_dir: Path | str, listen: str, *, check_files: bool 
                 },
             },
             "auth": {"usrpwd": {"dictionary_file": str(ident.dictionary)}},
+            "shared_memory": {"enabled": False},
         },
         "access_control": acl_config(),
     }
@@ -329,6 +343,7 @@ def secure_client_config(certs_dir: Path | str, role: str, router: str, *, conne
             "transport": {
                 "link": {
                     "tx": {"lease": LEASE_MS},
+                    "rx": {"max_message_size": MAX_MESSAGE_BYTES},
                     "tls": {
                         "root_ca_certificate": str(ident.ca),
                         "connect_private_key": str(ident.key),
@@ -338,6 +353,7 @@ def secure_client_config(certs_dir: Path | str, role: str, router: str, *, conne
                     },
                 },
                 "auth": {"usrpwd": {"user": user, "password": password}},
+                "shared_memory": {"enabled": False},
             },
         }
     )

@@ -76,6 +76,9 @@ def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", re
             deadmen=copilot_deadmen(s),
         )
     inboxes = {role: station_inputs(role, s, run_id, signals[role]) for role in roles}
+    for subs in inboxes.values():
+        for _, inbox in subs:
+            inbox.set_t0_ns(t0)
     routes = {role: station_outputs(role, run_id) for role in roles}
 
     def publisher(role: str, now_ns: int):

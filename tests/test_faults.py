@@ -569,3 +569,134 @@ def test_router_sigkill_and_restart_stations_reconnect_and_nothing_stale_execute
         max_executed_age_after_restart_s=float(used_age[after].max()),
         peak_target_speed_m_s=peak_target,
     )
+
+
+def test_link_outage_and_delay_step_hold_then_resume_in_order(make_run):
+    """Issue 5 test 4 (outage, delay step): on the master → slave link a 2 s outage (tcp: held, released
+    at its end), then a delay step 0.5 → 2.0 s and back to 0.5 s → what executes is in order with no
+    duplicates and never older than stale_after_s; the slave holds during the outage and while the
+    commands are stale, and resumes after each."""
+    out_at_s, out_s, up_at_s, down_at_s, slow_s, stale_s = 1.5, 2.0, 4.5, 5.5, 2.0, 1.0
+    run = make_run(
+        "faults-outage",
+        duration_s=9.0,
+        extra_toml=f"[safety]\nstale_after_s = {stale_s}\ncopilot_takeover = false\n"
+        + "".join(
+            f'[[link.events]]\nat_s = {at_s}\nkind = "{kind}"\n{key} = {value}\ndirection = "forward"\n'
+            for at_s, kind, key, value in (
+                (out_at_s, "outage", "duration_s", out_s),
+                (up_at_s, "delay", "delay_s", slow_s),
+                (down_at_s, "delay", "delay_s", 0.5),
+            )
+        ),
+    )
+    run.check_started()
+    sig = run.finish()
+    slave = sig["slave"]
+    ns = lambda t_s: run.t0_ns + int(t_s * 1e9)  # noqa: E731
+    watchdog_ns = int((LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S) * 1e9)
+    t_m, age = slave.get("forward_delay_s")  # every master command consumed, with its age
+    send_ns = t_m - np.round(age[:, 0] * 1e9).astype(np.int64)
+    assert (np.diff(send_ns) > 0).all(), "master commands consumed out of order or twice"
+    assert slave.rejected.get("duplicate_or_replay", 0) == 0, slave.rejected
+    t_a, auth = slave.get("authority")
+    code = auth[:, 0]
+    t_d, used_age = slave.get("delayed_age_s")
+    assert used_age.max() <= stale_s, used_age.max()
+    stale_count = slave.rejected.get("stale", 0)
+    assert stale_count == int((age[:, 0] > stale_s).sum()) and stale_count > 0, slave.rejected
+
+    # Outage: nothing consumed inside it; hold within watchdog + one tick; blend again soon after its end.
+    out_end_ns = ns(out_at_s + out_s)
+    assert not ((t_m >= ns(out_at_s)) & (t_m < out_end_ns)).any(), "delivered during the outage"
+    last_before_out_ns = last_before(t_m, ns(out_at_s))
+    hold1_ns = first_at(t_a, code == HOLD, last_before_out_ns)
+    assert hold1_ns - last_before_out_ns <= watchdog_ns, (hold1_ns - last_before_out_ns) * 1e-9
+    assert (code[(t_a >= hold1_ns) & (t_a < out_end_ns)] == HOLD).all(), "moved during the outage"
+    burst = (t_m >= out_end_ns) & (t_m < out_end_ns + int(DT_S * 1e9))
+    assert burst.sum() > 100 and (age[burst, 0] > stale_s).any(), "the outage did not hold commands back"
+    resume1_ns = first_at(t_a, code == BLEND, out_end_ns)
+    assert resume1_ns - out_end_ns <= watchdog_ns, (resume1_ns - out_end_ns) * 1e-9
+
+    # Delay step: the stream stalls for the extra delay, then arrives stale → hold until fresh ones arrive.
+    last_fast_ns = last_before(t_m, ns(up_at_s + slow_s))  # the last 0.5 s-delay command
+    hold2_ns = first_at(t_a, code == HOLD, last_fast_ns)
+    assert hold2_ns - last_fast_ns <= watchdog_ns, (hold2_ns - last_fast_ns) * 1e-9
+    slow = (t_m >= ns(up_at_s + slow_s - 0.1)) & (t_m < ns(down_at_s + slow_s - 0.1))
+    assert slow.sum() > 50 and (age[slow, 0] > stale_s).all(), "the 2 s delay did not apply"
+    fresh_again_ns = int(t_m[(t_m > last_fast_ns) & (age[:, 0] <= stale_s)][0])
+    assert (code[(t_a >= hold2_ns) & (t_a < fresh_again_ns)] == HOLD).all(), "moved on stale commands"
+    resume2_ns = first_at(t_a, code == BLEND, fresh_again_ns)
+    assert resume2_ns - fresh_again_ns <= int((DT_S + SLACK_S) * 1e9), (resume2_ns - fresh_again_ns) * 1e-9
+    assert (code[t_a >= resume2_ns + int(0.2e9)] == BLEND).all(), "did not stay in blend after the faults"
+    peak_target, _ = check_rate_limits(slave)
+    record_figure(
+        "link outage + delay step",
+        "forward link: 2 s outage at 1.5 s (tcp), delay 0.5 → 2.0 s at 4.5 s, → 0.5 s at 5.5 s; "
+        "stale_after 1.0 s",
+        "hold during outage and while stale, resume, in order, no duplicates",
+        hold_after_last_command_s=(hold1_ns - last_before_out_ns) * 1e-9,
+        resume_after_outage_end_s=(resume1_ns - out_end_ns) * 1e-9,
+        commands_released_at_outage_end=int(burst.sum()),
+        delay_step_hold_after_last_fast_command_s=(hold2_ns - last_fast_ns) * 1e-9,
+        delay_step_hold_duration_s=(resume2_ns - hold2_ns) * 1e-9,
+        resume_after_first_fresh_command_s=(resume2_ns - fresh_again_ns) * 1e-9,
+        stale_rejected=stale_count,
+        commands_consumed=len(t_m),
+        max_executed_age_s=float(used_age.max()),
+        peak_target_speed_m_s=peak_target,
+    )
+
+
+def test_replayed_master_commands_from_the_wire_are_never_executed(make_run):
+    """Issue 5 test 5 (replay): a client session records 1 s of real master commands off the wire, then
+    re-publishes them 2 s later on the master's key → the slave executes none (each counted as
+    duplicate_or_replay or stale), keeps executing the live stream in order, and stays in blend."""
+    run = make_run("faults-replay", duration_s=6.0)
+    recorded: list[bytes] = []
+    recording = [False]
+
+    def on_sample(sample) -> None:
+        if recording[0]:
+            recorded.append(sample.payload.to_bytes())
+
+    with zenoh.open(client_config(run.ep)) as s:
+        sub = s.declare_subscriber(keys.master_commands(run.run_id), on_sample)
+        pub = s.declare_publisher(keys.master_command(run.run_id))
+        run.check_started()
+        run.at(1.0)
+        recording[0] = True
+        run.at(2.0)
+        recording[0] = False
+        sub.undeclare()
+        replay = list(recorded)
+        replay_ns = run.at(4.0)
+        for payload in replay:
+            pub.put(payload)
+        replay_end_ns = time.time_ns()
+        sig = run.finish()
+    n = len(replay)
+    assert n >= 80, f"recorded only {n} master commands in 1 s"
+    slave = sig["slave"]
+    rejected = slave.rejected
+    replay_rejected = rejected.get("duplicate_or_replay", 0) + rejected.get("stale", 0)
+    assert replay_rejected == n, (n, rejected)
+    t_m, age = slave.get("forward_delay_s")
+    send_ns = t_m - np.round(age[:, 0] * 1e9).astype(np.int64)
+    assert (np.diff(send_ns) > 0).all(), "a master command executed twice or out of order"
+    after = t_m >= replay_ns
+    assert after.sum() > 100 and (age[after, 0] <= LIMITS.stale_after_s).all(), "an old command executed"
+    t_a, auth = slave.get("authority")
+    code = auth[:, 0]
+    assert (code[(t_a > run.t0_ns + int(1.2e9))] == BLEND).all(), "the replay disturbed the slave"
+    peak_target, _ = check_rate_limits(slave)
+    record_figure(
+        "replay",
+        "1 s of recorded master commands re-published 2 s later from a client session",
+        "none executed, counted as duplicate_or_replay/stale; blend throughout",
+        replayed=n,
+        rejected_duplicate_or_replay=rejected.get("duplicate_or_replay", 0),
+        rejected_stale=rejected.get("stale", 0),
+        replay_publish_s=(replay_end_ns - replay_ns) * 1e-9,
+        peak_target_speed_m_s=peak_target,
+    )

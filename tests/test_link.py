@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.link import MAX_RETRANSMISSIONS, Link, LinkConfig
+from common.link import MAX_RETRANSMISSIONS, Link, LinkConfig, LinkEvent
 
 MS = 1_000_000  # ns
 T0 = 1_700_000_000 * 1_000_000_000  # a realistic time.time_ns() value: the link must stay exact at this size
@@ -229,3 +229,114 @@ def test_float_times_are_rejected() -> None:
 def test_invalid_configs_are_rejected_naming_the_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field):
         LinkConfig(**kwargs)
+
+
+# ---------------------------------------------------------------- scheduled faults (outage, delay step)
+
+
+def _scheduled(mode: str, *events: LinkEvent, delay_s: float = 0.5) -> Link[int]:
+    link: Link[int] = Link(LinkConfig(delay_s=delay_s, mode=mode, events=events))
+    link.set_t0_ns(T0)
+    return link
+
+
+def test_tcp_outage_holds_items_and_releases_them_in_order_at_its_end() -> None:
+    link = _scheduled("tcp", LinkEvent(at_s=1.0, kind="outage", duration_s=2.0))
+    arrivals, releases = _push_all(link, 400, 10 * MS)  # arrivals 0 .. 3.99 s, releases 0.5 .. 4.49 s
+    rel = np.array(releases, dtype=np.int64) - T0
+    inside = (arrivals - T0 + 500 * MS >= 1000 * MS) & (arrivals - T0 + 500 * MS < 3000 * MS)
+    assert inside.sum() == 200 and link.stats.held_by_outage == 200
+    assert (rel[inside] == 3000 * MS).all()  # held to the end of the outage
+    np.testing.assert_array_equal(rel[~inside], arrivals[~inside] - T0 + 500 * MS)  # others untouched
+    popped = _drain(link, T0 + 5000 * MS, 1 * MS)
+    assert [item for _, item in popped] == list(range(400))  # every item, in push order
+    pop_t = np.array([t for t, _ in popped]) - T0
+    assert not ((pop_t >= 1000 * MS) & (pop_t < 3000 * MS)).any(), "delivered during the outage"
+    assert link.stats.dropped == 0
+
+
+def test_udp_outage_drops_what_it_would_deliver_during_the_outage() -> None:
+    link = _scheduled("udp", LinkEvent(at_s=1.0, kind="outage", duration_s=2.0))
+    arrivals, releases = _push_all(link, 400, 10 * MS)
+    release_t = arrivals - T0 + 500 * MS
+    inside = (release_t >= 1000 * MS) & (release_t < 3000 * MS)
+    assert all(r is None for r, i in zip(releases, inside, strict=True) if i)
+    assert all(r == a + 500 * MS for r, a, i in zip(releases, arrivals, inside, strict=True) if not i)
+    assert link.stats.dropped == 200 and link.stats.held_by_outage == 0
+    assert link.pop_ready(T0 + 10_000 * MS) == [k for k in range(400) if not inside[k]]
+
+
+def test_delay_step_up_applies_from_its_time_and_tcp_keeps_order_when_it_drops() -> None:
+    link = _scheduled(
+        "tcp",
+        LinkEvent(at_s=1.0, kind="delay", delay_s=2.0),
+        LinkEvent(at_s=2.0, kind="delay", delay_s=0.5),
+    )
+    arrivals, releases = _push_all(link, 300, 10 * MS)  # arrivals 0 .. 2.99 s
+    t = arrivals - T0
+    lat = np.array(releases, dtype=np.int64) - arrivals
+    assert (lat[t < 1000 * MS] == 500 * MS).all()
+    assert (lat[(t >= 1000 * MS) & (t < 2000 * MS)] == 2000 * MS).all()
+    # After the drop back to 0.5 s the fast items queue behind the last slow one (released at 3.99 s) ...
+    after = t >= 2000 * MS
+    np.testing.assert_array_equal(lat[after], np.maximum(500 * MS, 3990 * MS - t[after]))
+    # ... so nothing is reordered.
+    assert (np.diff(np.array(releases)) >= 0).all()
+    assert [item for _, item in _drain(link, T0 + 5000 * MS, 1 * MS)] == list(range(300))
+
+
+def test_udp_delay_drop_lets_fast_items_overtake() -> None:
+    link = _scheduled("udp", LinkEvent(at_s=1.0, kind="delay", delay_s=0.1))
+    _push_all(link, 200, 10 * MS)
+    items = link.pop_ready(T0 + 10_000 * MS)
+    assert sorted(items) == list(range(200)) and items != list(range(200))
+
+
+def test_events_wait_for_t0_and_count_from_it() -> None:
+    cfg = LinkConfig(delay_s=0.5, events=(LinkEvent(at_s=1.0, kind="delay", delay_s=2.0),))
+    unset: Link[int] = Link(cfg)
+    assert unset.push(0, T0 + 5000 * MS) == T0 + 5500 * MS  # no t0 yet: the events do not apply
+    link: Link[int] = Link(cfg)
+    link.set_t0_ns(T0 + 1000 * MS)
+    assert link.push(0, T0 + 1999 * MS) == T0 + 2499 * MS
+    assert link.push(1, T0 + 2000 * MS) == T0 + 4000 * MS
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"at_s": 0.0, "kind": "cut"}, "kind"),
+        ({"at_s": -1.0, "kind": "delay"}, "at_s"),
+        ({"at_s": 1.0, "kind": "outage"}, "duration_s"),
+        ({"at_s": 1.0, "kind": "delay", "delay_s": float("inf")}, "delay_s"),
+    ],
+)
+def test_invalid_events_are_rejected_naming_the_field(kwargs: dict, field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        LinkEvent(**kwargs)
+
+
+def test_scenario_link_events_reach_the_forward_and_backward_links() -> None:
+    from common.assembly import backward_link, forward_link
+    from common.scenario import ScenarioError, scenario_from_dict
+
+    events = [
+        {"at_s": 2.0, "kind": "outage", "duration_s": 2.0, "direction": "forward"},
+        {"at_s": 5.0, "kind": "delay", "delay_s": 2.0},
+    ]
+    s = scenario_from_dict({"link": {"events": events}})
+    assert forward_link(s).events == (
+        LinkEvent(at_s=2.0, kind="outage", duration_s=2.0),
+        LinkEvent(at_s=5.0, kind="delay", delay_s=2.0),
+    )
+    assert backward_link(s).events == (LinkEvent(at_s=5.0, kind="delay", delay_s=2.0),)
+    for bad, key in (
+        ({"at_s": 1.0, "kind": "outage"}, "duration_s"),
+        ({"at_s": 1.0, "kind": "delay"}, "delay_s"),
+        ({"at_s": 1.0, "kind": "cut"}, "kind"),
+        ({"at_s": -1.0, "kind": "delay", "delay_s": 1.0}, "at_s"),
+        ({"at_s": 1.0, "kind": "delay", "delay_s": 1.0, "extra": 1}, "extra"),
+    ):
+        with pytest.raises(ScenarioError, match=key) as exc:
+            scenario_from_dict({"link": {"events": [bad]}})
+        assert "\n" not in str(exc.value) and "$.link.events[0]" in str(exc.value), str(exc.value)

@@ -65,3 +65,52 @@ def test_session_configs():
     r = router_config("tcp/127.0.0.1:7999")
     assert r.get_json("mode") == '"router"' and r.get_json("listen/endpoints") == '["tcp/127.0.0.1:7999"]'
     assert r.get_json("scouting/multicast/enabled") == "false"
+
+
+def test_payloads_above_the_zenoh_cap_are_not_delivered_and_oversized_ones_are_rejected():
+    """The receive cap in the session configs (MAX_MESSAGE_BYTES): a put above it never reaches the
+    subscriber; one above MAX_PAYLOAD_BYTES but under the cap arrives and the decoder rejects it as
+    "oversized". The publisher uses Zenoh's defaults (an intruder need not use our config)."""
+    from common.inbox import Inbox
+    from common.link import LinkConfig
+    from common.messages import MAX_PAYLOAD_BYTES
+    from common.signals import SignalLog
+    from common.zenoh_net import MAX_MESSAGE_BYTES
+
+    assert MAX_PAYLOAD_BYTES < MAX_MESSAGE_BYTES
+    ep = free_tcp_endpoint()
+    intruder = zenoh.Config()
+    intruder.insert_json5("mode", '"client"')
+    intruder.insert_json5("connect/endpoints", f'["{ep}"]')
+    intruder.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(router_config(ep)):
+        with zenoh.open(client_config(ep)) as rx, zenoh.open(intruder) as tx:
+            sizes, last = [], threading.Event()
+            log = SignalLog("slave")
+            inbox = Inbox("master", MasterCommand, LinkConfig(), log, {"master"})
+
+            def on_sample(sample):
+                payload = sample.payload.to_bytes()
+                sizes.append(len(payload))
+                inbox.push_payload(payload, time.time_ns())
+                if len(payload) == 1:
+                    last.set()
+
+            sub = rx.declare_subscriber(keys.master_commands("zcap"), on_sample)
+            time.sleep(0.3)
+            sent = [
+                MAX_PAYLOAD_BYTES + 1,
+                2 * MAX_PAYLOAD_BYTES,
+                MAX_MESSAGE_BYTES + 1,
+                4 * MAX_MESSAGE_BYTES,
+                1,
+            ]
+            for n in sent:
+                tx.put(keys.master_command("zcap"), bytes(n))
+                time.sleep(0.05)
+            assert last.wait(5.0), sizes
+            sub.undeclare()
+    print(f"\n[zenoh cap] sent {sent} bytes, delivered {sizes}, rejected {dict(log.rejected)}")
+    assert sizes == [MAX_PAYLOAD_BYTES + 1, 2 * MAX_PAYLOAD_BYTES, 1]
+    assert log.rejected["oversized"] == 2, log.rejected
+    assert inbox.pop_ready(time.time_ns()) == []
