@@ -700,3 +700,49 @@ def test_replayed_master_commands_from_the_wire_are_never_executed(make_run):
         replay_publish_s=(replay_end_ns - replay_ns) * 1e-9,
         peak_target_speed_m_s=peak_target,
     )
+
+
+def test_copilot_sigstop_goes_master_only_and_rejoins(make_run):
+    """Issue 5 test 2 (co-pilot SIGSTOP): a frozen co-pilot → master-only within watchdog + one tick of its
+    last consumed command; SIGCONT → blend again within 2 s, with no jump beyond the rate limits."""
+    run = make_run("faults-copilot-stop", duration_s=6.0)
+    run.check_started()
+    stop_ns = run.at(2.0)
+    run.procs["copilot"].send_signal(signal.SIGSTOP)
+    cont_ns = run.at(3.5)
+    run.procs["copilot"].send_signal(signal.SIGCONT)
+    sig = run.finish()
+    slave = sig["slave"]
+    t_a, auth = slave.get("authority")
+    code = auth[:, 0]
+    assert (code[(t_a > run.t0_ns + 1.2e9) & (t_a < stop_ns)] == BLEND).all(), "not blending before the fault"
+
+    t_c, _ = slave.get("copilot_delay_s")
+    last_copilot_ns = last_before(t_c, cont_ns)  # the last co-pilot command consumed before SIGCONT
+    assert last_copilot_ns <= stop_ns + int(SLACK_S * 1e9)
+    master_only_ns = first_at(t_a, code == MASTER_ONLY, stop_ns)
+    master_only_s = (master_only_ns - last_copilot_ns) * 1e-9
+    assert master_only_s <= LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S, master_only_s
+    assert master_only_ns > last_copilot_ns, "master-only while co-pilot commands were still fresh"
+    rejoin_ns = first_at(t_a, code == BLEND, cont_ns)
+    rejoin_s = (rejoin_ns - cont_ns) * 1e-9
+    assert rejoin_s <= 2.0, rejoin_s
+    assert (code[(t_a >= master_only_ns) & (t_a < rejoin_ns)] == MASTER_ONLY).all()
+    assert (code[t_a >= rejoin_ns + int(0.5e9)] == BLEND).all(), "did not stay in blend after SIGCONT"
+
+    peak_target, peak_ee = check_rate_limits(slave)
+    dt_ns = int(DT_S * 1e9)
+    step_m = displacement_m(slave, "ee", master_only_ns - dt_ns, master_only_ns + dt_ns)
+    record_figure(
+        "co-pilot SIGSTOP",
+        "SIGSTOP co-pilot 1.5 s, then SIGCONT",
+        "master_only, then blend",
+        master_only_after_last_command_s=master_only_s,
+        master_only_after_sigstop_s=(master_only_ns - stop_ns) * 1e-9,
+        tool_step_at_master_only_m=step_m,
+        tool_travel_master_only_m=displacement_m(slave, "ee", stop_ns, rejoin_ns),
+        tool_step_at_rejoin_m=displacement_m(slave, "ee", rejoin_ns - dt_ns, rejoin_ns + dt_ns),
+        rejoin_after_sigcont_s=rejoin_s,
+        peak_target_speed_m_s=peak_target,
+        peak_tool_speed_m_s=peak_ee,
+    )
