@@ -325,8 +325,9 @@ class IiwaSim:
         return np.array([s[0] for s in joints])
 
     def _send(self, q_rad: np.ndarray, qd_rad_s: np.ndarray) -> None:
+        vmax_all = JOINT_SPEED_MARGIN * self.velocity_limit_rad_s  # the motors' own cap, with the same margin
         for j, q, qd, effort, vmax in zip(
-            self._joint_ids, q_rad, qd_rad_s, self.effort_limit_n_m, self.velocity_limit_rad_s, strict=True
+            self._joint_ids, q_rad, qd_rad_s, self.effort_limit_n_m, vmax_all, strict=True
         ):
             pb.setJointMotorControl2(
                 self._robot,

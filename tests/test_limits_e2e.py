@@ -26,9 +26,11 @@ JUMP_START_S = 2.0  # the masters' error; at the slave one 0.5 s link delay late
 JUMP_DURATION_S = 1.5  # long enough for the masters' Kalman filter to follow the 0.5 m step (0.1 s: 0.2 m)
 # KUKA LBR iiwa 14 R820 data sheet, max. joint speed A1..A7 (°/s).
 IIWA14_MAX_JOINT_SPEED_DEG_S = np.array([85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0])
-# The robot clips each tick's joint target to limit × dt, and PyBullet's position motor may step a hair past
-# it (measured: A4 at 75.04 °/s = 1.0005 × its limit in the jump run); allowed, and printed, up to this.
-SIM_OVERSHOOT_TOLERANCE = 1.01
+# The robot clips each tick's joint target, and caps its motors, at 99 % of the limits
+# (slave_station/robot.py JOINT_SPEED_MARGIN), because PyBullet's position motor steps a hair past its
+# target (measured at 100 %: A4 at 75.04 °/s = 1.0005 × its limit in the jump run; at 99 %: 0.991 ×).
+# The measured joint speed must stay within the data sheet: no tolerance above it.
+SIM_OVERSHOOT_TOLERANCE = 1.0
 
 
 def scenario_text(jump: bool) -> str:
