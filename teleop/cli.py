@@ -214,6 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench.register(sub)
 
+    from teleop import estop  # safety: an operator's stop button
+
+    estop.register(sub)
+
     from teleop import learning_cli  # learning: train, plots, report
 
     learning_cli.register(sub)

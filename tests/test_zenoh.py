@@ -114,3 +114,44 @@ def test_payloads_above_the_zenoh_cap_are_not_delivered_and_oversized_ones_are_r
     assert sizes == [MAX_PAYLOAD_BYTES + 1, 2 * MAX_PAYLOAD_BYTES, 1]
     assert log.rejected["oversized"] == 2, log.rejected
     assert inbox.pop_ready(time.time_ns()) == []
+
+
+def test_teleop_estop_command_publishes_a_latched_stop_and_its_reset():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from common.messages import EmergencyStop
+
+    ep = free_tcp_endpoint()
+    root = Path(__file__).resolve().parent.parent
+    with zenoh.open(router_config(ep)), zenoh.open(client_config(ep)) as listener:
+        got = []
+        sub = listener.declare_subscriber(
+            keys.estop("estop-test"), lambda s: got.append(decode(s.payload.to_bytes(), EmergencyStop))
+        )
+        for extra in ([], ["--reset"]):
+            res = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "teleop.cli",
+                    "estop",
+                    "--run-id",
+                    "estop-test",
+                    "--router",
+                    ep,
+                    "--as",
+                    "copilot",
+                    *extra,
+                ],
+                cwd=root,
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+            assert res.returncode == 0, res.stderr
+        time.sleep(0.3)
+        sub.undeclare()
+    assert [m.engaged for m in got] == [True] * 3 + [False] * 3
+    assert all(m.station == "copilot" for m in got)
