@@ -128,6 +128,26 @@ class Deadman:
         return not any(start <= t_s < start + duration for start, duration in self.released)
 
 
+def deadmen_for(n_operators: int, deadmen: Sequence[Deadman] | None) -> list[Deadman]:
+    """One deadman switch per operator (always held when none are given)."""
+    out = list(deadmen) if deadmen is not None else [Deadman()] * n_operators
+    if len(out) != n_operators:
+        raise ValueError(f"{len(out)} deadman switches for {n_operators} operators")
+    return out
+
+
+def sample_operators(
+    operators: Sequence[Operator], deadmen: Sequence[Deadman], t_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every operator's command at t_s: (z (n, 3), engaged (n,) bool, z with released operators as NaN).
+
+    The NaN rows are what a fusion filter skips, so a released operator drops out of it.
+    """
+    z = np.stack([op.position_m(t_s) for op in operators])
+    engaged = np.array([d.engaged(t_s) for d in deadmen], dtype=bool)
+    return z, engaged, np.where(engaged[:, None], z, np.nan)
+
+
 @runtime_checkable
 class Operator(Protocol):
     """Anything that commands a position: synthetic, replayed, and later a live device."""

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-import numpy as np
-
 from common.kalman import FusionKalman, make_preset
 from common.messages import CopilotCommand, Message
-from common.operators import Deadman, Operator
+from common.operators import Deadman, Operator, deadmen_for, sample_operators
 from common.rerun_log import RunLog
 from common.signals import SignalLog
 from copilot_station.config import CopilotConfig
@@ -43,7 +41,7 @@ class CopilotStation:
         preset = make_preset(cfg.kalman_preset, cfg.control_dt_s)
         self.kf = FusionKalman(preset, len(self.operators), cfg.control_dt_s)
         self.seq = 0
-        self.deadmen = list(deadmen) if deadmen is not None else [Deadman()] * len(self.operators)
+        self.deadmen = deadmen_for(len(self.operators), deadmen)
         self._slave_present = True  # until liveliness says otherwise
 
     def receive(self, msg: Message, now_ns: int) -> None:
@@ -56,9 +54,8 @@ class CopilotStation:
 
     def step(self, now_ns: int, publish: Publish) -> None:
         t_s = (now_ns - self.t0_ns) * 1e-9
-        z = np.stack([op.position_m(t_s) for op in self.operators])  # (n_copilots, 3)
-        engaged = np.asarray([d.engaged(t_s) for d in self.deadmen])
-        X_cpf = self.kf.step(np.where(engaged[:, None], z, np.nan))  # Remark 1: the co-pilot side KF
+        z, engaged, z_used = sample_operators(self.operators, self.deadmen, t_s)  # (n_copilots, 3)
+        X_cpf = self.kf.step(z_used)  # Remark 1: the co-pilot side KF
         if engaged.any() and self._slave_present:
             publish(
                 "command",

@@ -27,7 +27,7 @@ import numpy as np
 from common.force_estimator import MATERIAL_CODES, load_estimator, material_one_hot, state_features
 from common.kalman import FusionKalman, make_preset
 from common.messages import MasterCommand, Message, SlaveState
-from common.operators import Deadman, Operator
+from common.operators import Deadman, Operator, deadmen_for, sample_operators
 from common.provenance import sha256_file
 from common.rerun_log import RunLog
 from common.signals import SignalLog
@@ -88,9 +88,7 @@ class MasterStation:
         self.slave_kf = FusionKalman(slave_preset, n_obs=1, control_dt_s=cfg.control_dt_s)
         self.signals.meta["force_source"] = self.force_source
         self.seq = 0
-        self.deadmen = list(deadmen) if deadmen is not None else [Deadman()] * len(self.operators)
-        if len(self.deadmen) != len(self.operators):
-            raise ValueError(f"{len(self.deadmen)} deadman switches for {len(self.operators)} operators")
+        self.deadmen = deadmen_for(len(self.operators), deadmen)
         self._slave_present = True  # until liveliness says otherwise (offline runs have no liveliness)
         self._last_slave_ns: int | None = None
         self.latest_slave: SlaveState | None = None
@@ -134,11 +132,9 @@ class MasterStation:
 
     def step(self, now_ns: int, publish: Publish) -> None:
         t_s = (now_ns - self.t0_ns) * 1e-9
-        z = np.stack([op.position_m(t_s) for op in self.operators])  # (n_masters, 3)
-        engaged = [d.engaged(t_s) for d in self.deadmen]
-        z_used = np.where(np.asarray(engaged)[:, None], z, np.nan)  # a released operator drops out
+        z, engaged, z_used = sample_operators(self.operators, self.deadmen, t_s)  # (n_masters, 3)
         X_mc = self.fusion.step(z_used)  # Eq. 3–6, sequential scalar updates
-        n_engaged = sum(engaged)
+        n_engaged = int(engaged.sum())
         if n_engaged and self._slave_present:
             publish(
                 "command",
@@ -152,7 +148,7 @@ class MasterStation:
                 ),
             )
             self.seq += 1
-        self.signals.record("engaged", now_ns, np.asarray(engaged, dtype=np.float64))
+        self.signals.record("engaged", now_ns, engaged.astype(np.float64))
         self._cmd_t_ns.append(now_ns)
         self._cmd_pos_m.append(X_mc[:, 0].copy())
 
