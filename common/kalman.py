@@ -41,6 +41,7 @@ model_dt_s = control_dt_s and s = 1.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -269,6 +270,9 @@ class FusionKalman:
         self._A = np.asarray(preset.A, dtype=np.float64)
         self._c = np.asarray(preset.C, dtype=np.float64).reshape(-1)
         self._I = np.eye(DIM_X)
+        self._A_rows = self._A.tolist()
+        self._W_rows = np.asarray(preset.W, dtype=np.float64).tolist()
+        self._shared_ok = backend == "numpy" and np.array_equal(self._c, [1.0, 0.0, 0.0])
         if preset.name == "paper" and not np.isclose(self.time_scale, 1.0):
             logger.info(
                 "Kalman preset 'paper' assumes a %.3g s step, control at %.3g s: output rescaled by %.3g",
@@ -282,6 +286,11 @@ class FusionKalman:
         """Back to X̂ = 0, P = P0 on every axis."""
         self._x = np.zeros((self.n_axes, DIM_X))
         self._P = np.repeat(np.array(self.preset.P0)[None], self.n_axes, axis=0)
+        # The axes share A, W, C and R, so while every observation row is present or missing on all axes at
+        # once their covariances stay equal: one 3×3 P in Python floats then serves all axes (~5x faster
+        # than stacked numpy at this size, where each numpy call costs more than the arithmetic).
+        self._P_shared: list[list[float]] | None = self.preset.P0.tolist() if self._shared_ok else None
+        self._x_rows: list[list[float]] = self._x.tolist()
 
     def step(self, z_m: np.ndarray) -> np.ndarray:
         """One predict and up to n_obs scalar updates per axis.
@@ -292,9 +301,15 @@ class FusionKalman:
         z_m = np.asarray(z_m, dtype=np.float64)
         if z_m.shape != (self.n_obs, self.n_axes):
             raise ValueError(f"z_m must have shape {(self.n_obs, self.n_axes)}, got {z_m.shape}")
-        if np.any(np.isinf(z_m)):
+        rows = z_m.tolist()
+        if any(z in (math.inf, -math.inf) for row in rows for z in row):
             raise ValueError("z_m must be finite or NaN (missing)")
         p = self.preset
+        if self.backend == "numpy" and self._P_shared is not None:
+            masks = [[z == z for z in row] for row in rows]  # z == z is False only for NaN
+            if all(all(m) or not any(m) for m in masks):
+                return self._step_shared(rows, [all(m) for m in masks])
+            self._leave_shared()  # an operator missing on some axes only: per-axis covariances from now on
         if self.backend == "filterpy":
             # Same maths as `predict` / `update_scalar`, called on filterpy directly: the inputs are already
             # checked float64, and the wrappers' checks cost ~10 % of a step.
@@ -324,6 +339,46 @@ class FusionKalman:
         self._x, self._P = x, P
         return self.state_si
 
+    def _step_shared(self, rows: list[list[float]], present: list[bool]) -> np.ndarray:
+        """The numpy backend's maths with one covariance for all axes, in Python floats (C = [1, 0, 0])."""
+        A, W, R, I3 = self._A_rows, self._W_rows, self.preset.R, (0, 1, 2)
+        x = [[a[0] * v[0] + a[1] * v[1] + a[2] * v[2] for a in A] for v in self._x_rows]  # Eq. 3: X* = A X̂
+        P = self._P_shared
+        AP = [[a[0] * P[0][j] + a[1] * P[1][j] + a[2] * P[2][j] for j in I3] for a in A]
+        # Eq. 6, outer part: A P Aᵀ + W
+        P = [
+            [AP[i][0] * b[0] + AP[i][1] * b[1] + AP[i][2] * b[2] + W[i][j] for j, b in enumerate(A)]
+            for i in I3
+        ]
+        for row, has in zip(rows, present, strict=True):
+            if not has:
+                continue
+            S = P[0][0] + R  # C P Cᵀ + R
+            K = [P[0][0] / S, P[1][0] / S, P[2][0] / S]  # Eq. 5
+            for v, z in zip(x, row, strict=True):
+                innov = z - v[0]
+                v[0] += K[0] * innov  # Eq. 4
+                v[1] += K[1] * innov
+                v[2] += K[2] * innov
+            # Joseph form (I − K C) P (I − K C)ᵀ + K R Kᵀ, written out for C = [1, 0, 0]
+            MP = [[(1.0 - K[i]) * P[0][j] if i == 0 else P[i][j] - K[i] * P[0][j] for j in I3] for i in I3]
+            P = [
+                [
+                    (MP[i][0] * (1.0 - K[0]) if j == 0 else MP[i][j] - MP[i][0] * K[j]) + R * (K[i] * K[j])
+                    for j in I3
+                ]
+                for i in I3
+            ]
+        self._x_rows, self._P_shared = x, P
+        self._x = np.array(x)
+        return self._x * self._si_scale
+
+    def _leave_shared(self) -> None:
+        """Hand the shared covariance over to the stacked per-axis arrays of the general path."""
+        self._x = np.array(self._x_rows)
+        self._P = np.repeat(np.array(self._P_shared)[None], self.n_axes, axis=0)
+        self._P_shared = None
+
     @property
     def state_model(self) -> np.ndarray:
         """(n_axes, 3) state in the preset's own units (per model step, not per second)."""
@@ -337,9 +392,11 @@ class FusionKalman:
     @property
     def P(self) -> np.ndarray:
         """(n_axes, 3, 3) covariances in the preset's own units (as filterpy holds them)."""
+        if self._P_shared is not None:
+            return np.repeat(np.array(self._P_shared)[None], self.n_axes, axis=0)
         return np.array(self._P)
 
     @property
     def P_si(self) -> np.ndarray:
         """(n_axes, 3, 3) covariances in SI units: D P D with D = diag(1, s, s²)."""
-        return np.array(self._P) * np.multiply.outer(self._si_scale, self._si_scale)
+        return self.P * np.multiply.outer(self._si_scale, self._si_scale)

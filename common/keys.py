@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 ROOT = "teleop"
 
 
@@ -57,6 +59,7 @@ def slave_states(run_id: str) -> str:
     return f"{run_root(run_id)}/slave/*/state"
 
 
+@functools.lru_cache(maxsize=4096)
 def matches(pattern: str, key: str) -> bool:
     """Whether a concrete key matches a pattern with `*` (one chunk) and `**` (any chunks), as Zenoh does.
 

@@ -125,29 +125,39 @@ def _shape(value: object) -> tuple[int, ...]:
     return ()
 
 
-def _flat(value: object) -> list[float]:
-    if isinstance(value, list):
-        return [x for v in value for x in _flat(v)]
-    return [value]  # type: ignore[list-item]
+def _flat_if_shaped(value: list, shape: tuple[int, ...]) -> list[float] | None:
+    """The values of a (n,) or (n, m) field as one list, or None if its shape is not `shape`.
+
+    msgspec has already checked the element types (list[float] / list[list[float]]).
+    """
+    if len(value) != shape[0]:
+        return None
+    if len(shape) == 1:
+        return value
+    if any(len(row) != shape[1] for row in value):
+        return None
+    return [x for row in value for x in row]
 
 
 def validate(msg: Message) -> Message:
     """Check version, shapes and values of a decoded message; raise Rejected."""
     if msg.v != SCHEMA_VERSION:
         raise Rejected("bad_version", f"schema v{msg.v}, this build reads v{SCHEMA_VERSION}")
+    isfinite = math.isfinite
     for name, shape in msg.SHAPES.items():
         value = getattr(msg, name)
-        if _shape(value) != shape:
+        flat = _flat_if_shaped(value, shape)
+        if flat is None:
             raise Rejected("bad_shape", f"{name} has shape {_shape(value)}, expected {shape}")
-        if not all(math.isfinite(x) for x in _flat(value)):
+        if not all(map(isfinite, flat)):
             raise Rejected("non_finite", f"{name} holds NaN or Inf")
+        if name == "state_m" and max(map(abs, flat)) > 1e3:
+            raise Rejected("out_of_range", "state magnitude above 1e3")
     positions = [getattr(msg, f) for f in msg.POSITION_FIELDS]
     if isinstance(msg, MasterCommand | CopilotCommand):
         positions.append([axis[0] for axis in msg.state_m])
-        if any(abs(x) > 1e3 for x in _flat(msg.state_m)):
-            raise Rejected("out_of_range", "state magnitude above 1e3")
     for p in positions:
-        if any(abs(x) > MAX_ABS_POSITION_M for x in p):
+        if max(map(abs, p)) > MAX_ABS_POSITION_M:
             raise Rejected("out_of_range", f"position beyond {MAX_ABS_POSITION_M} m")
     if isinstance(msg, EmergencyStop) and len(msg.reason) > 200:
         raise Rejected("out_of_range", "estop reason longer than 200 characters")

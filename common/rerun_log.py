@@ -221,6 +221,7 @@ class RunLog:
         path_max_points: int = 2000,
         path_every: int = 5,
         path_min_step_m: float = 1e-3,
+        max_rate_hz: float = 100.0,
     ) -> None:
         if not run_id:
             raise ValueError("run_id must be a non-empty string")
@@ -232,8 +233,12 @@ class RunLog:
             raise ValueError("need path_max_points >= 2, path_every >= 1, path_min_step_m >= 0")
         if spawn_viewer and serve and viewer_port == grpc_port:
             raise ValueError(f"viewer_port and grpc_port are both {grpc_port}; give them different ports")
+        if not max_rate_hz > 0.0:
+            raise ValueError(f"max_rate_hz must be > 0, got {max_rate_hz}")
         self.run_id = run_id
         self.station = station
+        self._due_interval_ns = int(0.95e9 / max_rate_hz)  # 5 % short: tick times jitter around the grid
+        self._next_due_ns: dict[str, int] = {}
         self.path = Path(path) if path is not None else None
         self.enabled = self.path is not None or spawn_viewer or serve
         self.grpc_url: str | None = None  # where a viewer can connect when `serve` is on
@@ -336,6 +341,20 @@ class RunLog:
             or (period is not None and abs(t_ns - self._last_flush_ns) >= period)
         ):
             self._flush_buffers()  # hands data to Rerun; does not wait for the file
+
+    def due(self, t_ns: int, key: str = "tick") -> bool:
+        """Whether to log the tick at t_ns under `key`: at most max_rate_hz ticks a second are logged.
+
+        A viewer gains nothing from 1 kHz samples, and logging them would cost a 1 kHz loop ~30 µs a tick
+        and the recording ten times its size; metrics come from the signals, which keep every tick.
+        """
+        if self._rec is None:
+            return False
+        nxt = self._next_due_ns.get(key)
+        if nxt is not None and t_ns < nxt:
+            return False
+        self._next_due_ns[key] = t_ns + self._due_interval_ns
+        return True
 
     def set_t0_ns(self, t0_ns: int) -> None:
         """Start the `task_time` timeline at `t0_ns`; samples buffered before keep only `time`."""

@@ -10,6 +10,7 @@ callbacks only enqueue payloads with their arrival time; one loop thread owns th
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import logging
 import queue
@@ -35,6 +36,22 @@ PRESENCE = -1
 
 SEGMENT_S = 1.0
 """Signals are written as an append-only segment this often, so a killed station loses at most this much."""
+
+SPIN_MIN_NS = 20_000
+SPIN_MARGIN_NS = 20_000
+"""Bounds of the adaptive spin before each deadline (`StationRuntime._adapt_spin`)."""
+
+PR_SET_TIMERSLACK = 29
+
+
+def set_timer_slack_ns(ns: int = 1) -> bool:
+    """Linux: let this thread's timed waits end within `ns` of their deadline rather than the default
+    50 µs slack (halves the oversleep of a 1 kHz loop here). False where it is not available."""
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, ns, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
 
 START_MARGIN_S = 1.0
 """When the master announces t0 itself (compose), the run starts this long after all stations are alive."""
@@ -93,6 +110,8 @@ class StationRuntime:
         self.on_start = on_start
         self.stats = LoopStats()
         self.spin_ns = int(spin_us * 1e3)
+        self.spin_max_ns = 2 * self.spin_ns
+        self._oversleep_ns: list[int] = []
         self.run_dir = run_dir  # where signal segments go while running (None: only at the end)
         self._segments: queue.SimpleQueue[dict | None] = queue.SimpleQueue()
         self._arrivals: queue.SimpleQueue[tuple[int, bytes, int]] = queue.SimpleQueue()
@@ -206,16 +225,21 @@ class StationRuntime:
     def _wait_until(self, wake_ns: int) -> None:
         """Sleep, then spin, until `wake_ns` or the next arrival, whichever comes first.
 
-        Sleep-then-spin: a timed wait wakes up ~0.1 ms late on a loaded Linux box, so the loop blocks on
-        the arrival queue until `spin_ns` before the deadline and polls for the rest (at most `spin_ns` of
-        CPU per wake-up). An arrival ends the wait at once, since it may be due for release now.
+        Sleep-then-spin: a timed wait wakes up late (~60 µs here even with a 1 ns timer slack), so the loop
+        blocks on the arrival queue until `spin_ns` before the deadline and polls for the rest (at most
+        `spin_ns` of CPU per wake-up). An arrival ends the wait at once, since it may be due for release now.
+        The spin adapts to the measured oversleep of the timed waits (`_adapt_spin`).
         """
         q = self._arrivals
         while True:
             remaining = wake_ns - time.time_ns()
             try:
                 if remaining > self.spin_ns:
-                    item = q.get(timeout=(remaining - self.spin_ns) * 1e-9)
+                    wait_end = wake_ns - self.spin_ns
+                    try:
+                        item = q.get(timeout=(remaining - self.spin_ns) * 1e-9)
+                    finally:
+                        self._oversleep_ns.append(time.time_ns() - wait_end)
                 else:
                     item = q.get_nowait()
             except queue.Empty:
@@ -224,6 +248,17 @@ class StationRuntime:
                 continue
             self._accept(item)
             return
+
+    def _adapt_spin(self) -> None:
+        """Spin for the 95th percentile of the recent timed waits' oversleep plus a margin, within bounds:
+        a fixed spin either wastes a core's time on a quiet machine or wakes late on a busy one."""
+        over = [d for d in self._oversleep_ns if d > 0]  # a wait cut short by an arrival is not an oversleep
+        self._oversleep_ns.clear()
+        if len(over) < 50:
+            return
+        over.sort()
+        p95 = over[int(0.95 * (len(over) - 1))]
+        self.spin_ns = min(max(p95 + SPIN_MARGIN_NS, SPIN_MIN_NS), self.spin_max_ns)
 
     def _on_presence(self, sample) -> None:
         """Liveliness callback (Zenoh thread): queue (PRESENCE, (role, station, alive), time)."""
@@ -278,6 +313,7 @@ class StationRuntime:
         # collector's generations so a collection during the loop only walks what the loop allocates.
         gc.collect()
         gc.freeze()
+        set_timer_slack_ns(1)
         rec = self.signals.record
         viz = getattr(self.station, "viz", None)
         while not self.stop.is_set():
@@ -301,7 +337,7 @@ class StationRuntime:
             self.stats.ticks += 1
             self.stats.overruns += overrun
             rec("loop", next_tick, (step_start - next_tick, step_end - step_start, overrun))
-            if viz is not None:
+            if viz is not None and viz.due(next_tick, "loop"):
                 viz.set_time_ns(next_tick)
                 viz.log_scalar(f"loop/{self.station_id}/step_us", (step_end - step_start) * 1e-3)
                 viz.log_scalar(f"loop/{self.station_id}/start_lateness_us", (step_start - next_tick) * 1e-3)
@@ -312,6 +348,7 @@ class StationRuntime:
                 next_tick += missed * self.period_ns
             if step_start >= next_announce:
                 self._announce()
+                self._adapt_spin()
                 next_announce += 1_000_000_000
             if self.run_dir is not None and step_end >= next_segment:
                 self._segments.put(self.signals.take_segment())  # slices only; the writer thread encodes

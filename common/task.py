@@ -83,6 +83,8 @@ class TaskPath:
 
     def position_m(self, t_s: float | np.ndarray) -> np.ndarray:
         """X_ref at time t_s: shape (3,) for a scalar time, (N, 3) for N times."""
+        if isinstance(t_s, float | int):  # one tick's time: plain floats, ~5x faster than the array path
+            return np.array(self._position_scalar(float(t_s)))
         t, scalar = _times(t_s)
         w, r = self.omega_rad_s, self.radius_m
         s, c = np.sin(w * t), np.cos(w * t)
@@ -97,6 +99,15 @@ class TaskPath:
         out[:, 2] = 0.5 * self.lift_m * (1.0 - np.cos(self.lift_omega_rad_s * t))
         out += np.asarray(self.center_m)
         return out[0] if scalar else out
+
+    def _position_scalar(self, t: float) -> list[float]:
+        """`position_m` for one time, in Python floats (the same expressions)."""
+        w, r = self.omega_rad_s, self.radius_m
+        s, c = math.sin(w * t), math.cos(w * t)
+        y = r * c if self.shape == "circle" else r * s * c if self.shape == "figure8" else 0.0
+        z = 0.5 * self.lift_m * (1.0 - math.cos(self.lift_omega_rad_s * t))
+        cx, cy, cz = self.center_m
+        return [r * s + cx, y + cy, z + cz]
 
     def velocity_m_s(self, t_s: float | np.ndarray) -> np.ndarray:
         """dX_ref/dt at time t_s, same shapes as `position_m`."""

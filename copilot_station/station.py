@@ -71,7 +71,7 @@ class CopilotStation:
         for k, zk in enumerate(z, start=1):
             self.signals.record(f"copilot_{k}", now_ns, zk)
         self.signals.record("copilot_filtered", now_ns, X_cpf)
-        if self.viz is not None:
+        if self.viz is not None and self.viz.due(now_ns):
             self.viz.set_time_ns(now_ns)
             for k, zk in enumerate(z, start=1):
                 self.viz.log_position(f"copilot_{k}", zk)

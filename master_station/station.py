@@ -184,7 +184,7 @@ class MasterStation:
         for k, zk in enumerate(z, start=1):
             self.signals.record(f"master_{k}", now_ns, zk)
         self.signals.record("master_fused", now_ns, X_mc)
-        if self.viz is not None:
+        if self.viz is not None and self.viz.due(now_ns):
             self.viz.set_time_ns(now_ns)
             for k, zk in enumerate(z, start=1):
                 self.viz.log_position(f"master_{k}", zk)

@@ -16,6 +16,7 @@ def build_slave(s: Scenario, *, epoch: int, signals, viz, gui: bool = False) -> 
         RobotConfig(
             control_dt_s=cfg.control_dt_s,
             substeps=cfg.physics_substeps,
+            ik_every_ticks=cfg.ik_every_ticks,
             gui=cfg.gui,
             surface=cfg.surface,
             surface_top_z_m=cfg.surface_top_z_m,

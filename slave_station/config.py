@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -52,8 +53,19 @@ class SlaveConfig:
     safety: SafetyLimits = field(default_factory=SafetyLimits)  # freshness, fail-over, hold, force limit
     surface: str = "soft_silicon"  # material under the tool
     surface_top_z_m: float = SURFACE_TOP_Z_M
-    physics_substeps: int = 4  # PyBullet steps per control tick
+    max_physics_dt_s: float = 0.0025  # longest PyBullet step: 4 substeps a tick at 100 Hz, 1 at 1 kHz
+    ik_rate_hz: float = 100.0  # full IK solves per second; ticks between them use a Jacobian correction
     gui: bool = False  # PyBullet GUI instead of DIRECT
+
+    @property
+    def physics_substeps(self) -> int:
+        """PyBullet steps per control tick: enough that none is longer than max_physics_dt_s."""
+        return max(1, math.ceil(self.control_dt_s / self.max_physics_dt_s - 1e-9))
+
+    @property
+    def ik_every_ticks(self) -> int:
+        """Control ticks per full IK solve (1 at 100 Hz: every tick; 10 at 1 kHz)."""
+        return max(1, round(1.0 / (self.control_dt_s * self.ik_rate_hz)))
 
     @classmethod
     def from_scenario(cls, s: Scenario, station_id: str = "slave", gui: bool = False) -> SlaveConfig:

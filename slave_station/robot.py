@@ -56,6 +56,10 @@ class RobotConfig:
     """One control tick (the paper's 100 Hz)."""
     substeps: int = 4
     """Physics steps per control tick."""
+    ik_every_ticks: int = 1
+    """Control ticks per full IK solve. Above 1 (a 1 kHz loop), the ticks in between move the joints by the
+    position Jacobian's damped pseudo-inverse from the last solve: the target moves well under a millimetre
+    between solves, where the first-order step is exact to micrometres, at ~5 % of a solve's cost."""
     gui: bool = False
     """Open PyBullet's GUI instead of DIRECT (only one GUI per process)."""
     surface: str = "soft_silicon"
@@ -75,6 +79,8 @@ class RobotConfig:
             raise ValueError(f"control_dt_s must be > 0, got {self.control_dt_s!r}")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps!r}")
+        if self.ik_every_ticks < 1:
+            raise ValueError(f"ik_every_ticks must be >= 1, got {self.ik_every_ticks!r}")
         if len(self.rest_posture_rad) != 7:
             raise ValueError(f"rest_posture_rad needs 7 values, got {len(self.rest_posture_rad)}")
         if len(self.surface_center_m) != 2 or len(self.surface_size_m) != 2:
@@ -224,6 +230,13 @@ class IiwaSim:
     def reset(self) -> RobotState:
         """Put the joints at the rest posture (pen down, at rest) and hold them for one settling tick."""
         self._ik_aim_offset_m = np.zeros(3)
+        # Last full IK solution and its target, their change since the solve before, the Jacobian's
+        # pseudo-inverse there, and the ticks since that solve (ik_every_ticks > 1 only).
+        self._ik_q: np.ndarray | None = None
+        self._ik_x = np.zeros(3)
+        self._ik_dq, self._ik_dx = np.zeros(7), np.zeros(3)
+        self._ik_J_pinv = np.zeros((7, 3))
+        self._ik_tick = 0
         for j, q in zip(self._joint_ids, self._rest, strict=True):
             pb.resetJointState(self._robot, j, float(q), 0.0, physicsClientId=self._client)
         self._q_from, self._q_cmd = self._rest.copy(), self._rest.copy()
@@ -248,7 +261,24 @@ class IiwaSim:
         if x_target.shape != (3,) or not np.all(np.isfinite(x_target)):
             raise ValueError(f"x_target_m must be 3 finite numbers, got {x_target_m!r}")
         q_now = self._joint_positions()
-        q_ik = self._solve_ik(x_target, q_now)
+        if self.cfg.ik_every_ticks == 1:
+            q_ik = self._solve_ik(x_target, q_now)
+        elif 0 < self._ik_tick < self.cfg.ik_every_ticks:
+            # Between solves: the solutions' own joint-space trend (so the next solve, with its null-space
+            # pull toward the rest pose, continues it without a jump) plus a first-order correction for
+            # where the target went off the trend.
+            frac = self._ik_tick / self.cfg.ik_every_ticks
+            self._ik_tick += 1
+            q_trend = self._ik_q + self._ik_dq * frac
+            x_trend = self._ik_x + self._ik_dx * frac
+            q_ik = q_trend + self._ik_J_pinv @ (x_target - x_trend)
+        else:
+            q_ik = self._solve_ik(x_target, q_now)
+            if self._ik_q is not None:
+                self._ik_dq, self._ik_dx = q_ik - self._ik_q, x_target - self._ik_x
+            self._ik_q, self._ik_x = q_ik, x_target.copy()
+            self._ik_J_pinv = self._position_jacobian_pinv(q_ik)
+            self._ik_tick = 1
         # 1 % below the datasheet limit: PyBullet's position motor steps slightly past its target, and the
         # measured joint speed must stay within the iiwa's limits (tests/test_limits_e2e.py).
         step_max = JOINT_SPEED_MARGIN * self.velocity_limit_rad_s * self.cfg.control_dt_s
@@ -389,6 +419,22 @@ class IiwaSim:
                 offset = offset * (_IK_MAX_AIM_OFFSET_M / norm)
         self._ik_aim_offset_m = best_offset if best_err_m < _IK_MAX_AIM_OFFSET_M else np.zeros(3)
         return best_q
+
+    def _position_jacobian_pinv(self, q: np.ndarray, damping_m: float = 1e-3) -> np.ndarray:
+        """(7, 3) damped pseudo-inverse Jᵀ (J Jᵀ + λ² I)⁻¹ of the tool-tip position Jacobian at q."""
+        self._set_twin(q)
+        zeros = [0.0] * len(self._joint_ids)
+        J_lin, _ = pb.calculateJacobian(
+            self._twin,
+            self._tip_link,
+            [0.0, 0.0, 0.0],
+            q.tolist(),
+            zeros,
+            zeros,
+            physicsClientId=self._ik_client,
+        )
+        J = np.asarray(J_lin)
+        return J.T @ np.linalg.inv(J @ J.T + damping_m**2 * np.eye(3))
 
     def _environment_force_n(self) -> np.ndarray:
         """F_se from the flange sensor with the pen's weight and inertia removed, world frame.

@@ -173,7 +173,7 @@ class SlaveStation:
         rec("ee", t_after, st.ee_pos_m)
         rec("force_measured", t_after, st.force_n)
         rec("joints", t_after, st.joint_pos_rad)
-        if self.viz is not None:
+        if self.viz is not None and self.viz.due(now_ns):
             v = self.viz
             v.set_time_ns(now_ns)
             if self.task is not None:

@@ -106,8 +106,9 @@ def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", re
             stations[role].step(t, publisher(role, t))
             step_ns = time.perf_counter_ns() - c0
             signals[role].record("loop", t, (0, step_ns, 0))
-            viz[role].set_time_ns(t)
-            viz[role].log_scalar(f"loop/{role}/step_us", step_ns * 1e-3)
+            if viz[role].due(t, "loop"):
+                viz[role].set_time_ns(t)
+                viz[role].log_scalar(f"loop/{role}/step_us", step_ns * 1e-3)
     wall_s = time.perf_counter() - wall0
     stations["slave"].robot.close()
     for role in roles:

@@ -456,14 +456,19 @@ def test_fusion_rejects_bad_input_and_resets() -> None:
 
 
 @pytest.mark.parametrize(
-    "preset, rtol",
+    "preset, rtol, atol",
     [
-        (consistent_preset(CONTROL_DT_S, P0_scale=1e6), 1e-10),  # well-conditioned: equal to round-off
-        (paper_preset(), 1e-9),  # P0 = 1e15, model units stay well scaled
+        (consistent_preset(CONTROL_DT_S, P0_scale=1e6), 1e-10, 1e-12),  # well-conditioned: equal to round-off
+        # P0 = 1e15: the first steps' variances are differences of ~1e15 numbers, so the order of the float
+        # operations (BLAS in filterpy, Python floats in our shared-covariance path) shows at ~1e-6 relative
+        # until the transient dies out; test_numpy_backend_as_close_to_exact_as_filterpy bounds it.
+        (paper_preset(), 1e-5, 1e-7),
     ],
 )
-def test_numpy_backend_equals_filterpy(preset, rtol) -> None:
-    """The vectorised backend (all axes at once) gives filterpy's numbers, NaN rows included."""
+@pytest.mark.parametrize("mixed_rows", [False, True])
+def test_numpy_backend_equals_filterpy(preset, rtol, atol, mixed_rows) -> None:
+    """The fast backend (shared covariance in Python floats while every row is all-present or all-missing,
+    stacked numpy per-axis covariances after a row is missing on some axes only) gives filterpy's numbers."""
     n_axes, n_obs = 3, 2
     fast = FusionKalman(preset, n_obs, CONTROL_DT_S, n_axes, backend="numpy")
     ref = FusionKalman(preset, n_obs, CONTROL_DT_S, n_axes, backend="filterpy")
@@ -471,11 +476,33 @@ def test_numpy_backend_equals_filterpy(preset, rtol) -> None:
     for i in range(300):
         z = 0.2 + 0.05 * np.sin(0.03 * i) + 1e-4 * rng.standard_normal((n_obs, n_axes))
         if i % 7 == 3:
-            z[0, 1] = np.nan  # one operator missing on one axis
+            if mixed_rows:
+                z[0, 1] = np.nan  # one operator missing on one axis: leaves the shared path
+            else:
+                z[0] = np.nan  # one operator missing on every axis
         if i % 11 == 5:
             z[:] = np.nan  # a pure prediction
-        np.testing.assert_allclose(fast.step(z), ref.step(z), rtol=rtol, atol=1e-12)
+        np.testing.assert_allclose(fast.step(z), ref.step(z), rtol=rtol, atol=atol)
+    assert (fast._P_shared is None) == mixed_rows
     np.testing.assert_allclose(fast.P, ref.P, rtol=1e-6, atol=1e-18)
+
+
+def test_numpy_backend_as_close_to_exact_as_filterpy() -> None:
+    """paper preset, P0 = 1e15: over the round-off transient the fast backend stays as close to the
+    exact-arithmetic filter as filterpy itself does."""
+    n = 10
+    rng = np.random.default_rng(5)
+    zs = 0.1 + 0.05 * CONTROL_DT_S * np.arange(1, n + 1)[:, None] + 1e-4 * rng.standard_normal((n, 2))
+    p = paper_preset()
+    exact = _exact_fusion(p, zs)
+    fast = FusionKalman(p, 2, CONTROL_DT_S, n_axes=1, backend="numpy")
+    ref = FusionKalman(p, 2, CONTROL_DT_S, n_axes=1, backend="filterpy")
+    for i in range(n):
+        fast.step(zs[i][:, None])
+        ref.step(zs[i][:, None])
+        err_fast = np.abs(fast.state_model[0] - exact[i][0])
+        err_ref = np.abs(ref.state_model[0] - exact[i][0])
+        assert np.all(err_fast <= 1.05 * err_ref + 1e-12)
 
 
 def test_numpy_backend_converges_to_filterpy_with_P0_1e15() -> None:

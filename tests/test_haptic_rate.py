@@ -1,0 +1,111 @@
+"""What a 1 kHz loop relies on: physics and IK rates derived from the control rate, IK between solves,
+decimated Rerun logging, the adaptive spin of the sleep-then-spin wait."""
+
+from __future__ import annotations
+
+import queue
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.rerun_log import RunLog
+from common.runtime import SPIN_MARGIN_NS, SPIN_MIN_NS, StationRuntime, set_timer_slack_ns
+from slave_station.config import SlaveConfig
+from slave_station.robot import IiwaSim, RobotConfig
+
+
+@pytest.mark.parametrize(
+    "rate_hz, substeps, ik_every",
+    [(100.0, 4, 1), (200.0, 2, 2), (500.0, 1, 5), (1000.0, 1, 10), (2000.0, 1, 20)],
+)
+def test_physics_and_ik_rates_follow_the_control_rate(rate_hz, substeps, ik_every) -> None:
+    """100 Hz keeps the paper's setup (4 physics steps a tick, IK every tick); 1 kHz steps the physics
+    once a tick (1 ms, finer than 100 Hz's 2.5 ms) and solves IK at 100 Hz."""
+    cfg = SlaveConfig(control_dt_s=1.0 / rate_hz)
+    assert cfg.physics_substeps == substeps
+    assert cfg.ik_every_ticks == ik_every
+
+
+def _track(every: int, n: int = 1500) -> tuple[np.ndarray, np.ndarray]:
+    """1 kHz tracking of a fast circle (≈ 0.19 m/s) with a full IK solve every `every` ticks."""
+    dt = 1e-3
+    with IiwaSim(RobotConfig(control_dt_s=dt, substeps=1, ik_every_ticks=every, surface="none")) as sim:
+        home = sim.home_tool_pos_m()
+        err, dq = [], []
+        q_prev = sim.state().joint_pos_rad
+        for k in range(n):
+            w = 2 * np.pi * 0.3
+            target = home + np.array([0.1 * np.sin(w * k * dt), 0.1 * np.cos(w * k * dt) - 0.1, 0.0])
+            q_cmd = sim.command(target)
+            st = sim.step()
+            if k > 300:
+                err.append(np.linalg.norm(st.ee_pos_m - target))
+                dq.append(np.abs(q_cmd - q_prev).max())
+            q_prev = q_cmd
+        return np.array(err), np.array(dq)
+
+
+def test_ik_between_solves_tracks_like_ik_every_tick() -> None:
+    """IK at 100 Hz in a 1 kHz loop, the solutions' trend plus a Jacobian correction between solves: the
+    tool follows as closely as with a full solve every tick, and the joint targets do not jump at a solve."""
+    err_1, dq_1 = _track(1)
+    err_10, dq_10 = _track(10)
+    assert np.median(err_10) < 1.5 * np.median(err_1) + 5e-6
+    assert err_10.max() < 2.0 * err_1.max() + 1e-5
+    assert dq_10.max() < 1.5 * dq_1.max()  # no null-space jump when a new solve lands
+
+
+def test_ik_every_ticks_is_validated() -> None:
+    with pytest.raises(ValueError, match="ik_every_ticks"):
+        RobotConfig(ik_every_ticks=0)
+
+
+def test_rerun_logging_is_decimated_to_its_max_rate(tmp_path: Path) -> None:
+    viz = RunLog("r", "s", tmp_path / "s.rrd", max_rate_hz=100.0)
+    t0 = 1_000_000_000
+    jitter = np.random.default_rng(0).integers(0, 100_000, 2000)  # up to 0.1 ms late
+    due = [viz.due(t0 + k * 1_000_000 + int(j)) for k, j in enumerate(jitter)]  # 2 s at 1 kHz
+    assert 195 <= sum(due) <= 205  # 100 a second
+    assert viz.due(t0 + 10**10, "loop") and not viz.due(t0 + 10**10 + 1, "loop")  # keys are independent
+    viz.close()
+    assert not RunLog("r", "s", None).due(t0)  # a disabled logger never asks for samples
+
+
+def _bare_runtime(spin_us: float) -> StationRuntime:
+    rt = StationRuntime.__new__(StationRuntime)  # the wait logic alone, no Zenoh session
+    rt._arrivals = queue.SimpleQueue()
+    rt.spin_ns = int(spin_us * 1e3)
+    rt.spin_max_ns = 2 * rt.spin_ns
+    rt._oversleep_ns = []
+    return rt
+
+
+def test_adaptive_spin_follows_the_measured_oversleep() -> None:
+    rt = _bare_runtime(150.0)
+    rt._oversleep_ns = [40_000] * 95 + [90_000] * 5
+    rt._adapt_spin()
+    assert rt.spin_ns == 40_000 + SPIN_MARGIN_NS
+    rt._oversleep_ns = [5_000] * 100
+    rt._adapt_spin()
+    assert rt.spin_ns == max(5_000 + SPIN_MARGIN_NS, SPIN_MIN_NS)
+    rt._oversleep_ns = [10_000_000] * 100  # a starved machine: spinning longer would not help
+    rt._adapt_spin()
+    assert rt.spin_ns == rt.spin_max_ns
+    rt._oversleep_ns = [-1] * 100 + [10_000] * 10  # waits ended by arrivals are no oversleep; too few left
+    rt._adapt_spin()
+    assert rt.spin_ns == rt.spin_max_ns and rt._oversleep_ns == []
+
+
+def test_wait_wakes_on_time_and_records_oversleep() -> None:
+    set_timer_slack_ns(1)
+    rt = _bare_runtime(300.0)  # generous: a loaded CI machine
+    late = []
+    for _ in range(50):
+        wake = time.time_ns() + 2_000_000
+        rt._wait_until(wake)
+        late.append(time.time_ns() - wake)
+    assert min(late) >= 0  # never early
+    assert np.median(late) < 1_000_000  # functional bound only; the bench measures the jitter
+    assert len(rt._oversleep_ns) == 50
