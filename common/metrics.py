@@ -92,6 +92,8 @@ def loop_stats(st: StationSignals) -> dict | None:
         return None
     t, v = st.get("loop")
     lateness_ns, step_ns, overrun = v[:, 0], v[:, 1], v[:, 2]
+    # 4th column (newer runs): the step's CPU time in its thread, i.e. the wall time minus preemption
+    step_cpu_ns = v[:, 3] if v.shape[1] > 3 else np.zeros(0)
     period_ns = st.meta.get("control_dt_s", 0.01) * 1e9
     span_ns = float(t[-1] - t[0]) + period_ns if len(t) else 0.0
     return {
@@ -99,6 +101,8 @@ def loop_stats(st: StationSignals) -> dict | None:
         "overrun_ratio": float(np.mean(overrun)) if len(t) else None,
         "step_us_p50": _pct(step_ns / 1e3, 50),
         "step_us_p99": _pct(step_ns / 1e3, 99),
+        "step_cpu_us_p50": _pct(step_cpu_ns / 1e3, 50),
+        "step_cpu_us_p99": _pct(step_cpu_ns / 1e3, 99),
         "start_lateness_us_p99": _pct(lateness_ns / 1e3, 99),
         "max_consecutive_overruns": longest_run(overrun > 0),
         "missed_ticks": int(st.meta.get("loop", {}).get("missed_ticks", 0)),

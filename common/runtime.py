@@ -16,6 +16,7 @@ import logging
 import queue
 import resource
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -40,6 +41,9 @@ SEGMENT_S = 1.0
 SPIN_MIN_NS = 20_000
 SPIN_MARGIN_NS = 20_000
 """Bounds of the adaptive spin before each deadline (`StationRuntime._adapt_spin`)."""
+
+GIL_SWITCH_INTERVAL_S = 2e-4
+"""Longest wait of the loop thread for the GIL while another thread runs Python (`run`)."""
 
 PR_SET_TIMERSLACK = 29
 
@@ -94,7 +98,7 @@ class StationRuntime:
         required_roles: set[str] | None = None,
         stop: threading.Event | None = None,
         on_start: Callable[[int], object] | None = None,
-        spin_us: float = 150.0,
+        spin_us: float = 60.0,
         run_dir: Path | None = None,
     ) -> None:
         self.session = session
@@ -110,7 +114,7 @@ class StationRuntime:
         self.on_start = on_start
         self.stats = LoopStats()
         self.spin_ns = int(spin_us * 1e3)
-        self.spin_max_ns = 2 * self.spin_ns
+        self.spin_max_ns = self.spin_ns  # adapts down only: on a busy machine a longer spin adds to the load
         self._oversleep_ns: list[int] = []
         self.run_dir = run_dir  # where signal segments go while running (None: only at the end)
         self._segments: queue.SimpleQueue[dict | None] = queue.SimpleQueue()
@@ -222,24 +226,28 @@ class StationRuntime:
 
     # ------------------------------------------------------------ loop
 
-    def _wait_until(self, wake_ns: int) -> None:
+    def _wait_until(self, wake_ns: int, spin: bool = True) -> None:
         """Sleep, then spin, until `wake_ns` or the next arrival, whichever comes first.
 
         Sleep-then-spin: a timed wait wakes up late (~60 µs here even with a 1 ns timer slack), so the loop
         blocks on the arrival queue until `spin_ns` before the deadline and polls for the rest (at most
         `spin_ns` of CPU per wake-up). An arrival ends the wait at once, since it may be due for release now.
-        The spin adapts to the measured oversleep of the timed waits (`_adapt_spin`).
+        The spin adapts to the measured oversleep of the timed waits (`_adapt_spin`). `spin=False` (a link
+        release, which a timed wait meets well within its 1 ms budget) only sleeps: at 1 kHz the releases
+        fall between the ticks, and spinning for both would double the spin's CPU.
         """
         q = self._arrivals
+        spin_ns = self.spin_ns if spin else 0
         while True:
             remaining = wake_ns - time.time_ns()
             try:
-                if remaining > self.spin_ns:
-                    wait_end = wake_ns - self.spin_ns
+                if remaining > spin_ns:
+                    wait_end = wake_ns - spin_ns
                     try:
-                        item = q.get(timeout=(remaining - self.spin_ns) * 1e-9)
+                        item = q.get(timeout=(remaining - spin_ns) * 1e-9)
                     finally:
-                        self._oversleep_ns.append(time.time_ns() - wait_end)
+                        if spin:
+                            self._oversleep_ns.append(time.time_ns() - wait_end)
                 else:
                     item = q.get_nowait()
             except queue.Empty:
@@ -314,29 +322,34 @@ class StationRuntime:
         gc.collect()
         gc.freeze()
         set_timer_slack_ns(1)
+        # A thread holding the GIL (the segment writer encoding a second of signals, a Zenoh callback) keeps
+        # it until the switch interval ends when the loop asks for it: 5 ms by default, 0.2 ms here.
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         rec = self.signals.record
         viz = getattr(self.station, "viz", None)
         while not self.stop.is_set():
             now = time.time_ns()
             if now >= end_ns:
                 break
-            wake = next_tick
+            wake, is_tick = next_tick, True
             for inbox in self._inboxes:
                 r = inbox.next_release_ns()
                 if r is not None and r < wake:
-                    wake = r
-            self._wait_until(wake)
+                    wake, is_tick = r, False
+            self._wait_until(wake, spin=is_tick)
             self._release()
             now = time.time_ns()
             if now < next_tick:
                 continue
             step_start = now
+            cpu_start = time.thread_time_ns()
             self.station.step(step_start, self._publish)
             step_end = time.time_ns()
+            step_cpu = time.thread_time_ns() - cpu_start  # compute alone: wall minus preemption and GIL waits
             overrun = step_end > next_tick + self.period_ns
             self.stats.ticks += 1
             self.stats.overruns += overrun
-            rec("loop", next_tick, (step_start - next_tick, step_end - step_start, overrun))
+            rec("loop", next_tick, (step_start - next_tick, step_end - step_start, overrun, step_cpu))
             if viz is not None and viz.due(next_tick, "loop"):
                 viz.set_time_ns(next_tick)
                 viz.log_scalar(f"loop/{self.station_id}/step_us", (step_end - step_start) * 1e-3)

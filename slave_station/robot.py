@@ -174,6 +174,9 @@ class IiwaSim:
         if np.any(rest < self.lower_rad) or np.any(rest > self.upper_rad):
             raise ValueError(f"rest_posture_rad {tuple(rest)} lies outside the joint limits")
         self._rest = rest
+        # IK arguments as lists once (PyBullet takes sequences; converting every call costs ~5 µs)
+        self._ik_lower, self._ik_upper = self.lower_rad.tolist(), self.upper_rad.tolist()
+        self._ik_ranges, self._ik_rest = (self.upper_rad - self.lower_rad).tolist(), rest.tolist()
 
         # F/T sensor at the flange; the pen (and the massless tip frame) hang below it.
         pb.enableJointForceTorqueSensor(self._robot, self._tool_link, True, physicsClientId=c)
@@ -237,6 +240,7 @@ class IiwaSim:
         self._ik_dq, self._ik_dx = np.zeros(7), np.zeros(3)
         self._ik_J_pinv = np.zeros((7, 3))
         self._ik_tick = 0
+        self._ik_pending: tuple[np.ndarray, np.ndarray] | None = None  # an IK call awaiting refinement
         for j, q in zip(self._joint_ids, self._rest, strict=True):
             pb.resetJointState(self._robot, j, float(q), 0.0, physicsClientId=self._client)
         self._q_from, self._q_cmd = self._rest.copy(), self._rest.copy()
@@ -263,22 +267,8 @@ class IiwaSim:
         q_now = self._joint_positions()
         if self.cfg.ik_every_ticks == 1:
             q_ik = self._solve_ik(x_target, q_now)
-        elif 0 < self._ik_tick < self.cfg.ik_every_ticks:
-            # Between solves: the solutions' own joint-space trend (so the next solve, with its null-space
-            # pull toward the rest pose, continues it without a jump) plus a first-order correction for
-            # where the target went off the trend.
-            frac = self._ik_tick / self.cfg.ik_every_ticks
-            self._ik_tick += 1
-            q_trend = self._ik_q + self._ik_dq * frac
-            x_trend = self._ik_x + self._ik_dx * frac
-            q_ik = q_trend + self._ik_J_pinv @ (x_target - x_trend)
         else:
-            q_ik = self._solve_ik(x_target, q_now)
-            if self._ik_q is not None:
-                self._ik_dq, self._ik_dx = q_ik - self._ik_q, x_target - self._ik_x
-            self._ik_q, self._ik_x = q_ik, x_target.copy()
-            self._ik_J_pinv = self._position_jacobian_pinv(q_ik)
-            self._ik_tick = 1
+            q_ik = self._ik_between_solves(x_target, q_now)
         # 1 % below the datasheet limit: PyBullet's position motor steps slightly past its target, and the
         # measured joint speed must stay within the iiwa's limits (tests/test_limits_e2e.py).
         step_max = JOINT_SPEED_MARGIN * self.velocity_limit_rad_s * self.cfg.control_dt_s
@@ -385,28 +375,31 @@ class IiwaSim:
         rot = np.array(pb.getMatrixFromQuaternion(tip[5])).reshape(3, 3)
         return np.array(tip[4]), rot[:, 2]
 
+    def _ik_call(self, x_aim: np.ndarray, q_start: np.ndarray) -> np.ndarray:
+        """One PyBullet null-space IK solve from q_start toward x_aim with the pen down."""
+        self._set_twin(q_start)
+        return np.array(
+            pb.calculateInverseKinematics(
+                self._twin,
+                self._tip_link,
+                x_aim.tolist(),
+                TOOL_DOWN_QUAT_XYZW,
+                lowerLimits=self._ik_lower,
+                upperLimits=self._ik_upper,
+                jointRanges=self._ik_ranges,
+                restPoses=self._ik_rest,
+                maxNumIterations=_IK_ITERATIONS,
+                residualThreshold=_IK_RESIDUAL_M,
+                physicsClientId=self._ik_client,
+            )
+        )
+
     def _solve_ik(self, x_target: np.ndarray, q_start: np.ndarray) -> np.ndarray:
         """Null-space IK from q_start, re-aimed by its own residual to remove PyBullet's null-space bias."""
-        ranges = self.upper_rad - self.lower_rad
         offset = self._ik_aim_offset_m  # the bias varies slowly with the pose: start from the last one
         best_q, best_err_m, best_offset = q_start, np.inf, np.zeros(3)
         for _ in range(_IK_OUTER_ITERATIONS):
-            self._set_twin(q_start)
-            q = np.array(
-                pb.calculateInverseKinematics(
-                    self._twin,
-                    self._tip_link,
-                    (x_target + offset).tolist(),
-                    TOOL_DOWN_QUAT_XYZW,
-                    lowerLimits=self.lower_rad.tolist(),
-                    upperLimits=self.upper_rad.tolist(),
-                    jointRanges=ranges.tolist(),
-                    restPoses=self._rest.tolist(),
-                    maxNumIterations=_IK_ITERATIONS,
-                    residualThreshold=_IK_RESIDUAL_M,
-                    physicsClientId=self._ik_client,
-                )
-            )
+            q = self._ik_call(x_target + offset, q_start)
             residual = x_target - self._forward_kinematics(q)[0]
             err_m = float(np.linalg.norm(residual))
             if err_m < best_err_m:
@@ -420,9 +413,42 @@ class IiwaSim:
         self._ik_aim_offset_m = best_offset if best_err_m < _IK_MAX_AIM_OFFSET_M else np.zeros(3)
         return best_q
 
-    def _position_jacobian_pinv(self, q: np.ndarray, damping_m: float = 1e-3) -> np.ndarray:
+    def _ik_between_solves(self, x_target: np.ndarray, q_now: np.ndarray) -> np.ndarray:
+        """IK for a loop faster than the IK (ik_every_ticks = N > 1), its cost spread so no tick is slow.
+
+        Every tick: the last solution's joint-space trend (so the next solve, with its null-space pull
+        toward the rest pose, continues it without a jump) plus a first-order Jacobian correction for where
+        the target left that trend. Every N ticks one IK call for the tick's target; on the next tick its
+        residual is removed with the Jacobian (instead of `_solve_ik`'s re-aimed calls) and it becomes the
+        new base. The first command solves fully.
+        """
+        N = self.cfg.ik_every_ticks
+        if self._ik_q is None:
+            self._ik_q, self._ik_x = self._solve_ik(x_target, q_now), x_target.copy()
+            self._ik_J_pinv = self._position_jacobian_pinv(self._ik_q)
+            self._ik_tick = 0
+        elif self._ik_pending is not None:  # refine last tick's IK call; it becomes the base
+            q_raw, x_raw = self._ik_pending
+            self._ik_pending = None
+            tip_m, _ = self._forward_kinematics(q_raw)  # leaves the twin at q_raw for the Jacobian
+            J_pinv = self._position_jacobian_pinv(q_raw, twin_at_q=True)
+            q_sol = q_raw + J_pinv @ (x_raw - tip_m)
+            self._ik_dq, self._ik_dx = q_sol - self._ik_q, x_raw - self._ik_x
+            self._ik_q, self._ik_x, self._ik_J_pinv = q_sol, x_raw, J_pinv
+            self._ik_tick = 1
+        elif self._ik_tick >= N:  # one IK call for this tick's target, refined next tick
+            self._ik_pending = (self._ik_call(x_target + self._ik_aim_offset_m, q_now), x_target.copy())
+        frac = self._ik_tick / N
+        self._ik_tick += 1
+        x_trend = self._ik_x + self._ik_dx * frac
+        return self._ik_q + self._ik_dq * frac + self._ik_J_pinv @ (x_target - x_trend)
+
+    def _position_jacobian_pinv(
+        self, q: np.ndarray, damping_m: float = 1e-3, twin_at_q: bool = False
+    ) -> np.ndarray:
         """(7, 3) damped pseudo-inverse Jᵀ (J Jᵀ + λ² I)⁻¹ of the tool-tip position Jacobian at q."""
-        self._set_twin(q)
+        if not twin_at_q:
+            self._set_twin(q)
         zeros = [0.0] * len(self._joint_ids)
         J_lin, _ = pb.calculateJacobian(
             self._twin,

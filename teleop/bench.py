@@ -317,7 +317,7 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
     if bare is not None:
         bare.wait(timeout=60)
         b = json.loads((out / "bare_loop.json").read_text())
-        v = np.asarray(b["loop"], dtype=np.float64).reshape(-1, 3)
+        v = np.asarray(b["loop"], dtype=np.float64).reshape(-1, 4)
         from common.metrics import longest_run
 
         res["bare"] = {

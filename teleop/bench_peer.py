@@ -128,7 +128,7 @@ def run_bare(args) -> None:
         )
         rt.run()
         rt.close()
-    t, v = signals.signals["loop"].array() if "loop" in signals.signals else (np.array([]), np.zeros((0, 3)))
+    t, v = signals.signals["loop"].array() if "loop" in signals.signals else (np.array([]), np.zeros((0, 4)))
     Path(args.out).write_text(json.dumps({"t_ns": t.tolist(), "loop": v.tolist()}))
 
 

@@ -102,10 +102,10 @@ def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", re
                 for release_ns, msg in inbox.pop_ready_timed(t - 1):
                     stations[role].receive(msg, release_ns)
         for role in roles:
-            c0 = time.perf_counter_ns()
+            c0, cpu0 = time.perf_counter_ns(), time.thread_time_ns()
             stations[role].step(t, publisher(role, t))
             step_ns = time.perf_counter_ns() - c0
-            signals[role].record("loop", t, (0, step_ns, 0))
+            signals[role].record("loop", t, (0, step_ns, 0, time.thread_time_ns() - cpu0))
             if viz[role].due(t, "loop"):
                 viz[role].set_time_ns(t)
                 viz[role].log_scalar(f"loop/{role}/step_us", step_ns * 1e-3)

@@ -77,14 +77,14 @@ def _bare_runtime(spin_us: float) -> StationRuntime:
     rt = StationRuntime.__new__(StationRuntime)  # the wait logic alone, no Zenoh session
     rt._arrivals = queue.SimpleQueue()
     rt.spin_ns = int(spin_us * 1e3)
-    rt.spin_max_ns = 2 * rt.spin_ns
+    rt.spin_max_ns = rt.spin_ns
     rt._oversleep_ns = []
     return rt
 
 
 def test_adaptive_spin_follows_the_measured_oversleep() -> None:
     rt = _bare_runtime(150.0)
-    rt._oversleep_ns = [40_000] * 95 + [90_000] * 5
+    rt._oversleep_ns = [40_000] * 95 + [300_000] * 5
     rt._adapt_spin()
     assert rt.spin_ns == 40_000 + SPIN_MARGIN_NS
     rt._oversleep_ns = [5_000] * 100
