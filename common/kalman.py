@@ -340,36 +340,80 @@ class FusionKalman:
         return self.state_si
 
     def _step_shared(self, rows: list[list[float]], present: list[bool]) -> np.ndarray:
-        """The numpy backend's maths with one covariance for all axes, in Python floats (C = [1, 0, 0])."""
-        A, W, R, I3 = self._A_rows, self._W_rows, self.preset.R, (0, 1, 2)
-        x = [[a[0] * v[0] + a[1] * v[1] + a[2] * v[2] for a in A] for v in self._x_rows]  # Eq. 3: X* = A X̂
-        P = self._P_shared
-        AP = [[a[0] * P[0][j] + a[1] * P[1][j] + a[2] * P[2][j] for j in I3] for a in A]
-        # Eq. 6, outer part: A P Aᵀ + W
-        P = [
-            [AP[i][0] * b[0] + AP[i][1] * b[1] + AP[i][2] * b[2] + W[i][j] for j, b in enumerate(A)]
-            for i in I3
+        """The numpy backend's maths with one covariance for all axes, written out in Python floats for
+        C = [1, 0, 0] (the same operations in the same order as the stacked path; ~4x faster at 3x3)."""
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = self._A_rows
+        (w00, w01, w02), (w10, w11, w12), (w20, w21, w22) = self._W_rows
+        R = self.preset.R
+        # Eq. 3: X* = A X̂, per axis
+        x = [
+            [a00 * v0 + a01 * v1 + a02 * v2, a10 * v0 + a11 * v1 + a12 * v2, a20 * v0 + a21 * v1 + a22 * v2]
+            for v0, v1, v2 in self._x_rows
         ]
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = self._P_shared
+        # Eq. 6, outer part: P = (A P) Aᵀ + W
+        q00, q01, q02 = (
+            a00 * p00 + a01 * p10 + a02 * p20,
+            a00 * p01 + a01 * p11 + a02 * p21,
+            a00 * p02 + a01 * p12 + a02 * p22,
+        )
+        q10, q11, q12 = (
+            a10 * p00 + a11 * p10 + a12 * p20,
+            a10 * p01 + a11 * p11 + a12 * p21,
+            a10 * p02 + a11 * p12 + a12 * p22,
+        )
+        q20, q21, q22 = (
+            a20 * p00 + a21 * p10 + a22 * p20,
+            a20 * p01 + a21 * p11 + a22 * p21,
+            a20 * p02 + a21 * p12 + a22 * p22,
+        )
+        p00, p01, p02 = (
+            q00 * a00 + q01 * a01 + q02 * a02 + w00,
+            q00 * a10 + q01 * a11 + q02 * a12 + w01,
+            q00 * a20 + q01 * a21 + q02 * a22 + w02,
+        )
+        p10, p11, p12 = (
+            q10 * a00 + q11 * a01 + q12 * a02 + w10,
+            q10 * a10 + q11 * a11 + q12 * a12 + w11,
+            q10 * a20 + q11 * a21 + q12 * a22 + w12,
+        )
+        p20, p21, p22 = (
+            q20 * a00 + q21 * a01 + q22 * a02 + w20,
+            q20 * a10 + q21 * a11 + q22 * a12 + w21,
+            q20 * a20 + q21 * a21 + q22 * a22 + w22,
+        )
         for row, has in zip(rows, present, strict=True):
             if not has:
                 continue
-            S = P[0][0] + R  # C P Cᵀ + R
-            K = [P[0][0] / S, P[1][0] / S, P[2][0] / S]  # Eq. 5
+            S = p00 + R  # C P Cᵀ + R
+            k0, k1, k2 = p00 / S, p10 / S, p20 / S  # Eq. 5
             for v, z in zip(x, row, strict=True):
-                innov = z - v[0]
-                v[0] += K[0] * innov  # Eq. 4
-                v[1] += K[1] * innov
-                v[2] += K[2] * innov
-            # Joseph form (I − K C) P (I − K C)ᵀ + K R Kᵀ, written out for C = [1, 0, 0]
-            MP = [[(1.0 - K[i]) * P[0][j] if i == 0 else P[i][j] - K[i] * P[0][j] for j in I3] for i in I3]
-            P = [
-                [
-                    (MP[i][0] * (1.0 - K[0]) if j == 0 else MP[i][j] - MP[i][0] * K[j]) + R * (K[i] * K[j])
-                    for j in I3
-                ]
-                for i in I3
-            ]
-        self._x_rows, self._P_shared = x, P
+                e = z - v[0]
+                v[0] += k0 * e  # Eq. 4
+                v[1] += k1 * e
+                v[2] += k2 * e
+            # Eq. 6, inner part, Joseph form: M = (I − K C) P, then P = M (I − K C)ᵀ + K R Kᵀ
+            m = 1.0 - k0
+            n00, n01, n02 = m * p00, m * p01, m * p02
+            n10, n11, n12 = p10 - k1 * p00, p11 - k1 * p01, p12 - k1 * p02
+            n20, n21, n22 = p20 - k2 * p00, p21 - k2 * p01, p22 - k2 * p02
+            p00, p01, p02 = (
+                n00 * m + R * (k0 * k0),
+                n01 - n00 * k1 + R * (k0 * k1),
+                n02 - n00 * k2 + R * (k0 * k2),
+            )
+            p10, p11, p12 = (
+                n10 * m + R * (k1 * k0),
+                n11 - n10 * k1 + R * (k1 * k1),
+                n12 - n10 * k2 + R * (k1 * k2),
+            )
+            p20, p21, p22 = (
+                n20 * m + R * (k2 * k0),
+                n21 - n20 * k1 + R * (k2 * k1),
+                n22 - n20 * k2 + R * (k2 * k2),
+            )
+        self._x_rows = x
+        self._P_shared = [[p00, p01, p02], [p10, p11, p12], [p20, p21, p22]]
         self._x = np.array(x)
         return self._x * self._si_scale
 

@@ -49,8 +49,12 @@ class SignalLog:
         if sig is None:
             sig = self.signals[name] = Signal()
         sig.t_ns.append(int(t_ns))
-        # Keep a float64 copy as it is; converting to lists happens once, when the file is written.
-        sig.values.append(np.array(values, dtype=np.float64).reshape(-1))
+        # Keep a float64 copy as it is; converting to lists happens once, when the file is written. The
+        # common case, an array, takes a fast path (a 1 kHz station records ~10 signals a tick).
+        if type(values) is np.ndarray:
+            sig.values.append(values.ravel().astype(np.float64))  # astype copies
+        else:
+            sig.values.append(np.array(values, dtype=np.float64).reshape(-1))
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] += 1
