@@ -40,6 +40,7 @@ REJECT_REASONS = (
     "duplicate_or_replay",  # seq not above the last accepted one of the same boot epoch
     "old_epoch",  # a message from a previous boot of a station that has since restarted
     "wrong_type",  # a valid message on a key that carries another type
+    "overloaded",  # dropped unread: the receiver's backlog on that key was full (a flood)
 )
 
 

@@ -57,6 +57,9 @@ def set_timer_slack_ns(ns: int = 1) -> bool:
         return False
 
 
+MAX_BACKLOG = 256
+"""Payloads one input may have queued, unread, before its callback drops new ones (`_make_callback`)."""
+
 START_MARGIN_S = 1.0
 """When the master announces t0 itself (compose), the run starts this long after all stations are alive."""
 
@@ -120,6 +123,9 @@ class StationRuntime:
         self._segments: queue.SimpleQueue[dict | None] = queue.SimpleQueue()
         self._arrivals: queue.SimpleQueue[tuple[int, bytes, int]] = queue.SimpleQueue()
         self._inboxes = [inbox for _, inbox in inputs]
+        self._queued = [0] * len(inputs)  # per input: written by the Zenoh callback thread only
+        self._dropped = [0] * len(inputs)  # per input: written by the Zenoh callback thread only
+        self._taken = [0] * len(inputs)  # per input: written by the loop thread only
         self._subs = []
         for idx, (key_expr, _inbox) in enumerate(inputs):
             self._subs.append(session.declare_subscriber(key_expr, self._make_callback(idx)))
@@ -141,9 +147,19 @@ class StationRuntime:
             )
 
     def _make_callback(self, idx: int):
-        q = self._arrivals
+        """Zenoh callback of input `idx`: queue the payload, unless that input's backlog is full.
+
+        The cap bounds the latency a flood on one key can add to the messages behind it (a full backlog
+        is ~MAX_BACKLOG decodes, a few ms) and keeps it from starving the other inputs; what it drops is
+        counted as `overloaded`. Each counter has one writer thread, so no lock is needed.
+        """
+        q, queued, taken, dropped = self._arrivals, self._queued, self._taken, self._dropped
 
         def on_sample(sample) -> None:
+            if queued[idx] - taken[idx] >= MAX_BACKLOG:
+                dropped[idx] += 1
+                return
+            queued[idx] += 1
             q.put((idx, sample.payload.to_bytes(), time.time_ns()))
 
         return on_sample
@@ -268,6 +284,10 @@ class StationRuntime:
         p95 = over[int(0.95 * (len(over) - 1))]
         self.spin_ns = min(max(p95 + SPIN_MARGIN_NS, SPIN_MIN_NS), self.spin_max_ns)
 
+    def _count_dropped(self) -> None:
+        if any(self._dropped):
+            self.signals.rejected["overloaded"] = sum(self._dropped)
+
     def _on_presence(self, sample) -> None:
         """Liveliness callback (Zenoh thread): queue (PRESENCE, (role, station, alive), time)."""
         rest = str(sample.key_expr).split("/alive/", 1)[-1].split("/")
@@ -284,6 +304,7 @@ class StationRuntime:
                 role, station_id, present = payload
                 self.station.presence(role, station_id, present, arrival_ns)
             else:
+                self._taken[idx] += 1
                 self._inboxes[idx].push_payload(payload, arrival_ns)
             try:
                 item = self._arrivals.get_nowait()
@@ -362,10 +383,12 @@ class StationRuntime:
             if step_start >= next_announce:
                 self._announce()
                 self._adapt_spin()
+                self._count_dropped()
                 next_announce += 1_000_000_000
             if self.run_dir is not None and step_end >= next_segment:
                 self._segments.put(self.signals.take_segment())  # slices only; the writer thread encodes
                 next_segment += int(SEGMENT_S * 1e9)
+        self._count_dropped()
         self.signals.meta["loop"] = {
             "ticks": self.stats.ticks,
             "overruns": self.stats.overruns,

@@ -63,10 +63,14 @@ def _time_calls(fn, n: int, repeats: int = 5) -> dict:
 
 def bench_parts(n: int = 400) -> dict:
     from common.assembly import master_operators
+    from common.control import ArbitrationInput
     from common.kalman import FusionKalman, make_preset
-    from common.messages import MasterCommand, decode, encode
+    from common.messages import MasterCommand, SlaveState, decode, encode
     from common.rerun_log import RunLog
     from common.signals import SignalLog
+    from master_station.config import MasterConfig
+    from master_station.station import MasterStation
+    from slave_station.config import SlaveConfig, make_arbitration, make_restoration
     from slave_station.robot import IiwaSim, RobotConfig
 
     s = load_scenario(SCENARIO)
@@ -89,20 +93,56 @@ def bench_parts(n: int = 400) -> dict:
     sig = SignalLog("bench")
     X = np.zeros((3, 3))
     out["signal_record"] = _time_calls(lambda: sig.record("x", 1, X), n)
-    for rate, substeps in ((100, 4), (1000, 1)):
-        robot = IiwaSim(RobotConfig(control_dt_s=1.0 / rate, substeps=substeps))
+    for rate in (100, 1000):
+        cfg = SlaveConfig(control_dt_s=1.0 / rate)  # the station's physics substeps and IK rate
+        robot = IiwaSim(
+            RobotConfig(
+                control_dt_s=cfg.control_dt_s,
+                substeps=cfg.physics_substeps,
+                ik_every_ticks=cfg.ik_every_ticks,
+            )
+        )
         robot.reset()
         home = robot.home_tool_pos_m()
         k = [0]
 
-        def ik_and_physics(robot=robot, home=home, k=k, rate=rate):
+        def target(k=k, rate=rate, home=home):
             k[0] += 1
-            target = home + np.array([0.05 * np.sin(k[0] / rate), 0.05 * np.cos(k[0] / rate) - 0.05, 0.0])
-            robot.command(target)
+            return home + np.array([0.05 * np.sin(k[0] / rate), 0.05 * np.cos(k[0] / rate) - 0.05, 0.0])
+
+        def ik_and_physics(robot=robot, target=target):
+            robot.command(target())
             robot.step()
 
         out[f"ik_physics_{rate}hz"] = _time_calls(ik_and_physics, n // 2)
+        out[f"physics_step_{rate}hz"] = _time_calls(robot.step, n // 2)  # substeps + sensors, no IK
         robot.close()
+    with IiwaSim(RobotConfig()) as robot:
+        q0 = robot.state().joint_pos_rad
+        home = robot.home_tool_pos_m()
+        out["ik_full_solve"] = _time_calls(lambda: robot._solve_ik(home + 0.01, q0), n // 2)
+    cfg = SlaveConfig()
+    restoration, arbitration = make_restoration(cfg), make_arbitration(cfg)
+    X = np.array([[0.55, 0.01, 0.0], [0.0, 0.06, -0.03], [0.2, 0.0, 0.0]])
+    inp = ArbitrationInput(X, X + 0.001, X[:, 0] + 0.002, 0.001)
+    out[f"restoration_{cfg.restoration}"] = _time_calls(lambda: restoration.restore(X, 0.5), n)
+    out[f"arbitration_{cfg.arbitration}"] = _time_calls(lambda: arbitration.weights(inp), n)
+    # The master's delay-free force: its KF over the predicted slave state, the features, the estimator.
+    master = MasterStation(MasterConfig.from_scenario(s), master_operators(s), t0_ns=0, epoch=1, signals=sig)
+    state = SlaveState(
+        station="slave",
+        epoch=1,
+        seq=0,
+        send_ns=1,
+        ee_pos_m=[0.55, 0.0, 0.199],
+        ee_vel_m_s=[0.0] * 3,
+        force_n=[0.0, 0.0, 1.0],
+        joint_pos_rad=[0.0] * 7,
+    )
+    master.step(1, lambda ch, m: None)
+    master.receive(state, 2)
+    x_mc = np.array([0.55, 0.0, 0.199])
+    out["force_estimate_master"] = _time_calls(lambda: master._estimated_force(x_mc), n)
     with tempfile.TemporaryDirectory() as tmp:
         viz = RunLog("bench", "bench", Path(tmp) / "b.rrd")
         tick = [1_000_000_000]

@@ -37,9 +37,10 @@ LIMITS = SafetyLimits()  # triple_pilot sets no [safety]
 PACED_RATE_HZ = 5000.0
 PHASES_S = {"paced": (1.0, 2.0), "full": (2.3, 3.3)}  # task time of each flood phase
 # Phase A (paced flood): the figure is what the issue asks to report; the bound only catches a collapse.
-# Measured 15 ms extra p99 in quiet runs and 237 ms in one fresh-clone `make test` (the slave's single loop
-# shares 2 cores with the flooding client, the router and the other stations); 0.5 s stays below the
-# 1 s staleness bound, so commands still execute.
+# Before the per-input backlog cap (common.runtime.MAX_BACKLOG) this measured 15 ms extra p99 in quiet runs,
+# 237 ms in one fresh-clone `make test` and 1.3 s on a machine busy with training jobs (the slave's single
+# loop shares 2 cores with the flooding client, the router and the other stations); with the cap, 11 ms on
+# that busy machine. 0.5 s stays below the 1 s staleness bound, so commands still execute.
 EXTRA_P99_BOUND_S = 0.5
 RECOVERED_FROM_S = 5.0  # phase B's backlog is cleared by then (measured ≈ 1 s after the flood)
 JUNK = b"\x00\xffnot a message"

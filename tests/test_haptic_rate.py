@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from common.rerun_log import RunLog
-from common.runtime import SPIN_MARGIN_NS, SPIN_MIN_NS, StationRuntime, set_timer_slack_ns
+from common.runtime import MAX_BACKLOG, SPIN_MARGIN_NS, SPIN_MIN_NS, StationRuntime, set_timer_slack_ns
 from slave_station.config import SlaveConfig
 from slave_station.robot import IiwaSim, RobotConfig
 
@@ -109,3 +109,45 @@ def test_wait_wakes_on_time_and_records_oversleep() -> None:
     assert min(late) >= 0  # never early
     assert np.median(late) < 1_000_000  # functional bound only; the bench measures the jitter
     assert len(rt._oversleep_ns) == 50
+
+
+class _Payload:
+    def __init__(self, data: bytes) -> None:
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class _Sample:
+    def __init__(self, data: bytes) -> None:
+        self.payload = _Payload(data)
+
+
+class _Inbox:
+    def __init__(self) -> None:
+        self.got: list[bytes] = []
+
+    def push_payload(self, payload: bytes, arrival_ns: int) -> None:
+        self.got.append(payload)
+
+
+def test_a_flooded_input_drops_beyond_its_backlog_and_spares_the_others() -> None:
+    """A flood on one key fills only that key's backlog; what it drops is counted as `overloaded`."""
+    from common.signals import SignalLog
+
+    rt = _bare_runtime(60.0)
+    rt._inboxes = [_Inbox(), _Inbox()]
+    rt._queued, rt._taken, rt._dropped = [0, 0], [0, 0], [0, 0]
+    rt.signals = SignalLog("slave")
+    flooded, other = rt._make_callback(0), rt._make_callback(1)
+    for _ in range(MAX_BACKLOG + 100):
+        flooded(_Sample(b"junk"))
+    other(_Sample(b"command"))
+    rt._accept(rt._arrivals.get_nowait())  # the loop drains every queued arrival
+    assert len(rt._inboxes[0].got) == MAX_BACKLOG and rt._inboxes[1].got == [b"command"]
+    rt._count_dropped()
+    assert rt.signals.rejected["overloaded"] == 100
+    flooded(_Sample(b"after"))  # drained: the key accepts again
+    rt._accept(rt._arrivals.get_nowait())
+    assert rt._inboxes[0].got[-1] == b"after"
