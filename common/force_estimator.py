@@ -6,26 +6,43 @@ Our simulated iiwa is stiff in position control, so its kinematic state is the s
 on; the environment therefore enters as a known context (the scenario names the surface, as it names the
 task), and one model serves all three materials. Output: the normal contact force F̂_se,z in newtons.
 
+Premise (antecedent) and consequent use different views of the same features (DESIGN.md §3):
+
+- Premise: z-score normalisation and LDA, as Algorithm 1 has it. LDA here keeps every direction (its ≤ 5
+  axes span the 5 independent feature directions); it only re-weights them so that materials and contact
+  phases separate (paper Fig. 6).
+- Consequent: each rule is a local spring–damper per material. The regressor is X̂*_s = e ⊗ [1, δ⁺, δ̇⁺,
+  z̈⁺] (`contact_regressors`): e the one-hot material code (so the augmenting 1 becomes one offset per
+  material), δ⁺ = max(0, z_top − ẑ) the indentation below the known surface top, δ̇⁺ = −ż while indenting
+  and z̈⁺ = z̈ while indenting (0 in free air). A consequent linear in the raw z-scored features would have
+  to bend a straight line around the contact kink; with δ⁺ the kink is in the regressor, as it is in the
+  physics, and the rules model what a single spring–damper on the filtered state cannot (the filter's lag
+  differs between pressing, holding and lifting).
+
 Fit (Algorithm 1):
 1. z-score normalisation (scikit-learn `StandardScaler`) and LDA (`LinearDiscriminantAnalysis`) whose
-   categories are material × contact phase (free / in contact), so its ≤ 5 discriminant axes separate
-   the environments and the contact phases (paper Fig. 6). LDA's within-class covariance is shrunk
+   categories are material × contact phase (free / in contact). LDA's within-class covariance is shrunk
    (Ledoit–Wolf, solver "eigen") because the one-hot code is constant within each category.
-2. Subtractive clustering (Chiu 1994) in the LDA space picks the number of rules p. It is O(N²), so it
-   runs on at most `max_cluster_samples` points drawn uniformly without replacement with a seeded
-   Generator (`common.fuzzy.bounded_subsample`).
+2. Subtractive clustering (Chiu 1994) in the LDA space picks the number of rules p for a radius r_a. It is
+   O(N²), so it runs on at most `max_cluster_samples` points drawn uniformly without replacement with a
+   seeded Generator (`common.fuzzy.bounded_subsample`).
 3. FCM (Eq. 15–19, standard Σωᵐ denominator) on all training points, started from the subtractive
    centres, gives the rule centres c_j.
 4. Interval type-2 firing strengths (Eq. 20): the memberships of Eq. 19 for the FCM centres evaluated with
-   two fuzzifiers m_a < m_b (1.15 and 1.5 by default: sharper partitions than FCM's m = 2 follow the
-   contact kink better); the lower membership is their element-wise minimum, the upper their maximum,
+   two fuzzifiers m_a < m_b; the lower membership is their element-wise minimum, the upper their maximum,
    so 0 ≤ ω̲ ≤ ω̄ ≤ 1.
-5. Type reduction (Eq. 24): ω̃_j = b̲ ω̲_j + b̄ ω̄_j with constant b̲ ∈ [0, 1], b̄ = 1 − b̲, chosen from a
-   small grid by training error.
+5. Type reduction (Eq. 24): ω̃_j = b̲ ω̲_j + b̄ ω̄_j with constant b̲ ∈ [0, 1], b̄ = 1 − b̲.
 6. Consequents M_j by weighted RLS with forgetting σ (standard form of Eq. 22–23), each sample weighted
-   by the rule's normalised firing strength λ_j = ω̃_j / Σ_k ω̃_k; regressor X̂*_s = [1, z-scored
-   features] (all features, not only the LDA axes, which drop within-category detail).
-7. Output (Eq. 21), normalised by the total firing strength: F̂ = Σ_j ω̃_j M_j X̂*_s / Σ_j ω̃_j.
+   by the rule's normalised firing strength λ_j = ω̃_j / Σ_k ω̃_k.
+7. Output (Eq. 21), normalised by the total firing strength and clipped at zero (a contact only pushes):
+   F̂ = max(0, Σ_j ω̃_j M_j X̂*_s / Σ_j ω̃_j).
+
+Model selection uses the training data only: r_a, the fuzzifier pair (m_a, m_b), b̲ and σ are chosen by
+leave-one-group-out cross-validation over the training trials (`groups`, one id per trial), scored by the
+mean over held-out trials and materials of the RMSE divided by that material's training force range. The
+scoring fits the consequents in batch (`common.fuzzy.weighted_ls`, exactly what WRLS reaches); the
+consequents kept are then fitted by WRLS (Eq. 22–23) in one pass over all training rows. The premise
+(scaler, LDA, centres) is fitted once on all training rows, not per fold.
 
 The class is pure (no I/O, no clocks); `to_arrays` / `from_arrays` give a plain dict of arrays, and the
 module-level `save_estimator` / `load_estimator` write and read it as one `.npz` file.
@@ -39,12 +56,24 @@ from pathlib import Path
 
 import numpy as np
 
-from common.fuzzy import bounded_subsample, fcm, fcm_memberships, subtractive_clustering, wrls_step
+from common.fuzzy import (
+    bounded_subsample,
+    fcm,
+    fcm_memberships,
+    subtractive_clustering,
+    weighted_ls,
+    wrls_step,
+)
+from common.scenario import SURFACE_TOP_Z_M
 
 MATERIAL_CODES = ("hard_silicon", "soft_silicon", "sponge")
 """Materials the estimator knows, in the order of the one-hot code."""
 FEATURE_NAMES = ("z_m", "z_dot_m_s", "z_ddot_m_s2", *(f"is_{m}" for m in MATERIAL_CODES))
-FORMAT_VERSION = 1
+CONTACT_TERMS = ("1", "indentation_mm", "indentation_rate_cm_s", "z_ddot_indenting_dm_s2")
+"""The per-material consequent terms [1, δ⁺, δ̇⁺, z̈⁺] of `contact_regressors`, with their units."""
+CONTACT_UNITS = (1e3, 1e2, 1e1)
+"""Scale of δ⁺ (m → mm), δ̇⁺ (m/s → cm/s) and z̈⁺ (m/s² → dm/s²): terms of order one at typical contacts."""
+FORMAT_VERSION = 2
 
 
 def material_one_hot(material: str) -> np.ndarray:
@@ -67,40 +96,77 @@ def state_features(X_s_hat: np.ndarray, material_codes: np.ndarray) -> np.ndarra
     return np.column_stack([X[:, 2, :], e])
 
 
+def contact_regressors(X: np.ndarray, surface_z_m: float) -> np.ndarray:
+    """The consequent regressor X̂*_s = e ⊗ [1, δ⁺, δ̇⁺, z̈⁺] (N, 3 · 4) for features X (N, d).
+
+    δ⁺ = max(0, z_top − ẑ) in mm, δ̇⁺ = −ż in cm/s and z̈⁺ = z̈ in dm/s² while ẑ < z_top (0 otherwise);
+    e is the material's one-hot code, so each rule holds one local spring–damper per material (Eq. 21's
+    augmentation by 1 becomes one offset per material)."""
+    X = np.asarray(X, dtype=np.float64)
+    delta = surface_z_m - X[:, 0]
+    on = delta > 0.0
+    h = np.column_stack(
+        [
+            np.ones(len(X)),
+            np.where(on, delta, 0.0) * CONTACT_UNITS[0],
+            np.where(on, -X[:, 1], 0.0) * CONTACT_UNITS[1],
+            np.where(on, X[:, 2], 0.0) * CONTACT_UNITS[2],
+        ]
+    )
+    e = X[:, 3 : 3 + len(MATERIAL_CODES)]
+    return (e[:, :, None] * h[:, None, :]).reshape(len(X), -1)
+
+
 @dataclass(frozen=True)
 class EstimatorSettings:
-    """Hyper-parameters of the fit; defaults are the shipped model's."""
+    """Hyper-parameters of the fit and the candidates cross-validation chooses from; defaults ship."""
 
-    radius: float = 0.45
-    """Subtractive clustering radius r_a in the unit box of the LDA space."""
+    radii: tuple[float, ...] = (0.3, 0.45, 0.6)
+    """Candidate subtractive-clustering radii r_a in the unit box of the LDA space (they set p)."""
     max_cluster_samples: int = 1500
     """Bound on the points subtractive clustering sees (its cost is quadratic)."""
     m_fcm: float = 2.0
     """FCM fuzzifier for the centres (Eq. 15–19)."""
-    m_lower: float = 1.15
-    m_upper: float = 1.5
-    """The two fuzzifiers whose memberships bound the IT2 firing interval (Eq. 20)."""
+    fuzzifier_pairs: tuple[tuple[float, float], ...] = ((1.15, 1.5), (1.3, 2.0), (1.5, 3.0))
+    """Candidate (m_a, m_b) whose memberships bound the IT2 firing interval (Eq. 20)."""
     b_grid: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
     """Candidates for b̲ (Eq. 24), b̄ = 1 − b̲."""
-    sigma: float = 1.0
-    """WRLS forgetting factor σ (Eq. 22–23) for the fit; 1 = no forgetting."""
+    sigma_grid: tuple[float, ...] = (1.0, 0.9995, 0.998)
+    """Candidate WRLS forgetting factors σ (Eq. 22–23) for the fit; 1 = no forgetting."""
+    sigma_tolerance: float = 0.02
+    """σ < 1 is kept only if it lowers the cross-validated error by more than this fraction: the contact
+    does not change between training trials, so forgetting needs clear evidence, not fold noise."""
+    type1_m_grid: tuple[float, ...] = (1.15, 1.3, 1.5, 2.0, 3.0)
+    """Fuzzifiers the type-1 baseline chooses from by the same cross-validation."""
     online_sigma: float = 0.999
     """Forgetting factor for `update` (online adaptation)."""
     s0: float = 1e3
     """Initial WRLS covariance S_0 = s0 · I."""
+    surface_z_m: float = SURFACE_TOP_Z_M
+    """The surface top the indentation δ⁺ is measured from (known geometry, like the material)."""
+    cv_folds: int = 3
+    """Folds when no trial groups are given (contiguous blocks)."""
     fcm_tol: float = 1e-5
     fcm_max_iter: int = 200
     lda_shrinkage: str | float = "auto"
 
     def __post_init__(self) -> None:
-        if not 1.0 < self.m_lower < self.m_upper:
-            raise ValueError(f"need 1 < m_lower < m_upper, got {self.m_lower!r}, {self.m_upper!r}")
-        if not 0.0 < self.sigma <= 1.0 or not 0.0 < self.online_sigma <= 1.0:
-            raise ValueError("sigma and online_sigma must lie in (0, 1]")
+        if not self.fuzzifier_pairs or not all(1.0 < a < b for a, b in self.fuzzifier_pairs):
+            raise ValueError(f"need 1 < m_a < m_b in every pair, got {self.fuzzifier_pairs!r}")
+        if not self.type1_m_grid or not all(m > 1.0 for m in self.type1_m_grid):
+            raise ValueError(f"type1_m_grid must hold values > 1, got {self.type1_m_grid!r}")
+        if not 0.0 <= self.sigma_tolerance < 1.0:
+            raise ValueError(f"sigma_tolerance must lie in [0, 1), got {self.sigma_tolerance!r}")
+        if not self.sigma_grid or not all(0.0 < v <= 1.0 for v in (*self.sigma_grid, self.online_sigma)):
+            raise ValueError("sigma_grid and online_sigma must lie in (0, 1]")
         if not all(0.0 <= b <= 1.0 for b in self.b_grid) or not self.b_grid:
             raise ValueError(f"b_grid must hold values in [0, 1], got {self.b_grid!r}")
+        if not self.radii or not all(r > 0.0 for r in self.radii):
+            raise ValueError(f"radii must be > 0, got {self.radii!r}")
         if self.max_cluster_samples < 2:
             raise ValueError(f"max_cluster_samples must be >= 2, got {self.max_cluster_samples}")
+        if self.cv_folds < 2:
+            raise ValueError(f"cv_folds must be >= 2, got {self.cv_folds}")
 
 
 @dataclass
@@ -115,8 +181,9 @@ class ForceEstimator:
     m_lower: float
     m_upper: float
     b_lower: float  # b̲ of Eq. 24 (b̄ = 1 − b̲)
-    theta: np.ndarray  # (p, n, 1) consequents M_jᵀ, n = d + 1
+    theta: np.ndarray  # (p, n, 1) consequents M_jᵀ over the n = 12 terms of `contact_regressors`
     S: np.ndarray  # (p, n, n) WRLS covariances
+    surface_z_m: float = SURFACE_TOP_Z_M
     online_sigma: float = 0.999
     feature_names: tuple[str, ...] = FEATURE_NAMES
     meta: dict = field(default_factory=dict)
@@ -131,8 +198,12 @@ class ForceEstimator:
         categories: np.ndarray,
         settings: EstimatorSettings | None = None,
         seed: int = 0,
+        groups: np.ndarray | None = None,
     ) -> ForceEstimator:
-        """Algorithm 1 on features X (N, d), measured normal force y (N,) and LDA categories (N,)."""
+        """Algorithm 1 on features X (N, d), measured normal force y (N,) and LDA categories (N,).
+
+        `groups` (N,) names each row's trial; settings are chosen by leaving one group out at a time
+        (module docstring). Without it the rows are cut into `cv_folds` contiguous blocks."""
         from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
         from sklearn.preprocessing import StandardScaler
 
@@ -141,6 +212,7 @@ class ForceEstimator:
         categories = np.asarray(categories)
         if categories.shape != (len(X),) or len(np.unique(categories)) < 2:
             raise ValueError("categories must give one label per row, at least two distinct")
+        folds = trial_folds(groups, X, s.cv_folds)
         scaler = StandardScaler().fit(X)  # z-score normalisation
         scale = np.where(scaler.scale_ > 0, scaler.scale_, 1.0)
         Xz = (X - scaler.mean_) / scale
@@ -149,33 +221,59 @@ class ForceEstimator:
         A = (lda.transform(np.eye(Xz.shape[1])) - a).T  # exact: LDA's transform is affine
         U = Xz @ A.T + a
         sub = bounded_subsample(len(U), s.max_cluster_samples, seed)
-        C0 = subtractive_clustering(U[sub], radius=s.radius)
-        U0 = fcm_memberships(U, C0, s.m_fcm)
-        C, _, fcm_iter = fcm(U, U0, m=s.m_fcm, tol=s.fcm_tol, max_iter=s.fcm_max_iter)  # Eq. 15–19
-        base = cls(
-            mean=scaler.mean_.copy(),
-            scale=scale,
-            lda_A=A,
-            lda_a=a,
-            centres=C,
-            m_lower=s.m_lower,
-            m_upper=s.m_upper,
-            b_lower=0.5,
-            theta=np.zeros((len(C), Xz.shape[1] + 1, 1)),
-            S=np.zeros((len(C), Xz.shape[1] + 1, Xz.shape[1] + 1)),
-            online_sigma=s.online_sigma,
-            meta={"fcm_iterations": fcm_iter, "cluster_samples": len(sub), "n_train": len(X)},
-        )
-        best: ForceEstimator | None = None
-        best_err = np.inf
-        for b in s.b_grid:
-            cand = base.refit_consequents(X, y, b_lower=b, sigma=s.sigma, s0=s.s0)
-            err = float(np.mean((cand.predict(X) - y) ** 2))
-            if err < best_err:
-                best, best_err = cand, err
+        R = contact_regressors(X, s.surface_z_m)  # Algorithm 1: state augmentation X̂*_s
+        n = R.shape[1]
+        mat = np.argmax(X[:, 3 : 3 + len(MATERIAL_CODES)], axis=1)
+        best: tuple[float, ForceEstimator] | None = None
+        for radius in s.radii:
+            C0 = subtractive_clustering(U[sub], radius=radius)
+            U0 = fcm_memberships(U, C0, s.m_fcm)
+            C, _, fcm_iter = fcm(U, U0, m=s.m_fcm, tol=s.fcm_tol, max_iter=s.fcm_max_iter)  # Eq. 15–19
+            base = cls(
+                mean=scaler.mean_.copy(),
+                scale=scale,
+                lda_A=A,
+                lda_a=a,
+                centres=C,
+                m_lower=s.fuzzifier_pairs[0][0],
+                m_upper=s.fuzzifier_pairs[0][1],
+                b_lower=0.5,
+                theta=np.zeros((len(C), n, 1)),
+                S=np.zeros((len(C), n, n)),
+                surface_z_m=s.surface_z_m,
+                online_sigma=s.online_sigma,
+                meta={
+                    "fcm_iterations": fcm_iter,
+                    "cluster_samples": len(sub),
+                    "n_train": len(X),
+                    "radius": radius,
+                },
+            )
+            for m_a, m_b in s.fuzzifier_pairs:
+                cand = base.with_fuzzifiers(m_a, m_b)
+                lower, upper = cand._interval(U)  # Eq. 20, shared by every b̲
+                for b in s.b_grid:
+                    w = b * lower + (1.0 - b) * upper  # Eq. 24
+                    lam = w / w.sum(axis=1, keepdims=True)
+                    err = _cv_error(R, y, lam, mat, folds, sigma=1.0, s0=s.s0)
+                    if best is None or err < best[0]:
+                        best = (err, replace(cand, b_lower=float(b)))
         assert best is not None
-        best.meta["train_rmse_n"] = float(np.sqrt(best_err))
-        return best
+        err, chosen = best
+        sigma, sigma_cv = 1.0, {}
+        for sg in s.sigma_grid:  # then σ, for the chosen premise
+            sigma_cv[sg] = chosen.cv_error(X, y, folds, sigma=sg, s0=s.s0)
+            if sigma_cv[sg] < (1.0 - s.sigma_tolerance) * err:
+                err, sigma = sigma_cv[sg], sg
+        est = chosen.refit_consequents(X, y, sigma=sigma, s0=s.s0)
+        est.meta |= {
+            "cv_error": err,
+            "sigma": sigma,
+            "sigma_cv_error": {str(k): v for k, v in sigma_cv.items()},
+            "cv_folds": len(folds),
+            "train_rmse_n": float(np.sqrt(np.mean((est.predict(X) - y) ** 2))),
+        }
+        return est
 
     def with_fuzzifiers(self, m_lower: float, m_upper: float) -> ForceEstimator:
         """Same preprocessing and rules, other fuzzifiers (m_lower == m_upper: a type-1 system);
@@ -183,6 +281,24 @@ class ForceEstimator:
         if not 1.0 < m_lower <= m_upper:
             raise ValueError(f"need 1 < m_lower <= m_upper, got {m_lower!r}, {m_upper!r}")
         return replace(self, m_lower=m_lower, m_upper=m_upper, meta=dict(self.meta))
+
+    def cv_error(
+        self,
+        X: np.ndarray,
+        y: np.ndarray,
+        folds: list[np.ndarray],
+        *,
+        sigma: float = 1.0,
+        s0: float = 1e3,
+    ) -> float:
+        """Cross-validated error of this premise (centres, fuzzifiers, b̲) with consequents fitted in
+        batch on the other folds (`weighted_ls`, the WRLS solution with forgetting σ): the mean over
+        held-out folds and materials of RMSE / (that material's force range over all rows X, y)."""
+        X, y = _check_xy(X, y)
+        R = contact_regressors(X, self.surface_z_m)
+        lam = self._normalised_strength(self._premise(X))
+        mat = np.argmax(X[:, 3 : 3 + len(MATERIAL_CODES)], axis=1)
+        return _cv_error(R, y, lam, mat, folds, sigma=sigma, s0=s0)
 
     def refit_consequents(
         self,
@@ -195,7 +311,7 @@ class ForceEstimator:
     ) -> ForceEstimator:
         """A copy whose consequents are fitted afresh by WRLS (Eq. 22–23) over (X, y) in order."""
         X, y = _check_xy(X, y)
-        n = X.shape[1] + 1
+        n = contact_regressors(X[:1], self.surface_z_m).shape[1]
         p = len(self.centres)
         est = replace(
             self,
@@ -209,14 +325,13 @@ class ForceEstimator:
 
     # --- inference ----------------------------------------------------------------------------------
 
-    def _regressors(self, X: np.ndarray) -> np.ndarray:
-        Xz = (X - self.mean) / self.scale
-        return np.column_stack([np.ones(len(Xz)), Xz]), Xz @ self.lda_A.T + self.lda_a
+    def _premise(self, X: np.ndarray) -> np.ndarray:
+        """Features → the LDA premise space u = A (x − μ)/s + a."""
+        return ((X - self.mean) / self.scale) @ self.lda_A.T + self.lda_a
 
     def firing_interval(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lower, upper) firing strengths (N, p) of Eq. 20 for features X (N, d)."""
-        _, U = self._regressors(np.atleast_2d(np.asarray(X, dtype=np.float64)))
-        return self._interval(U)
+        return self._interval(self._premise(np.atleast_2d(np.asarray(X, dtype=np.float64))))
 
     def _interval(self, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         wa = fcm_memberships(U, self.centres, self.m_lower)  # Eq. 19 with m_a
@@ -232,10 +347,10 @@ class ForceEstimator:
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """Estimated normal force F̂_se,z (N,) for features X (N, d)."""
-        Xa, U = self._regressors(np.atleast_2d(np.asarray(X, dtype=np.float64)))
-        lam = self._normalised_strength(U)
-        y_rules = np.einsum("in,pn->ip", Xa, self.theta[:, :, 0])  # M_j X̂*_s per rule
-        return np.sum(lam * y_rules, axis=1)  # Eq. 21, normalised by Σ ω̃
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        lam = self._normalised_strength(self._premise(X))
+        y_rules = contact_regressors(X, self.surface_z_m) @ self.theta[:, :, 0].T  # M_j X̂*_s per rule
+        return np.maximum(0.0, np.sum(lam * y_rules, axis=1))  # Eq. 21, normalised; contact only pushes
 
     def compile(self) -> CompiledEstimator:
         """A single-sample fast path with the affine maps folded together (same maths as `predict`)."""
@@ -249,10 +364,10 @@ class ForceEstimator:
         self._wrls(X, y, self.online_sigma)
 
     def _wrls(self, X: np.ndarray, y: np.ndarray, sigma: float) -> None:
-        Xa, U = self._regressors(X)
-        lam = self._normalised_strength(U)
-        for i in range(len(Xa)):  # Algorithm 1: augment, then update every rule (Eq. 22–23)
-            wrls_step(self.theta, self.S, Xa[i], y[i : i + 1], lam[i], sigma)
+        R = contact_regressors(X, self.surface_z_m)  # Algorithm 1: state augmentation X̂*_s
+        lam = self._normalised_strength(self._premise(X))
+        for i in range(len(R)):  # update every rule (Eq. 22–23)
+            wrls_step(self.theta, self.S, R[i], y[i : i + 1], lam[i], sigma)
 
     # --- persistence (pure: arrays in, arrays out) --------------------------------------------------
 
@@ -266,8 +381,10 @@ class ForceEstimator:
             "m_lower": self.m_lower,
             "m_upper": self.m_upper,
             "b_lower": self.b_lower,
+            "surface_z_m": self.surface_z_m,
             "online_sigma": self.online_sigma,
             "feature_names": list(self.feature_names),
+            "contact_terms": list(CONTACT_TERMS),
             "format_version": FORMAT_VERSION,
             "meta": self.meta,
         }
@@ -298,6 +415,7 @@ class ForceEstimator:
             b_lower=float(h["b_lower"]),
             theta=np.asarray(d["theta"], dtype=np.float64).copy(),
             S=np.asarray(d["S"], dtype=np.float64).copy(),
+            surface_z_m=float(h["surface_z_m"]),
             online_sigma=float(h["online_sigma"]),
             feature_names=tuple(h["feature_names"]),
             meta=dict(h["meta"]),
@@ -309,13 +427,15 @@ class CompiledEstimator:
 
     def __init__(self, est: ForceEstimator) -> None:
         inv = 1.0 / est.scale
-        # u = A ((x − μ)/s) + a = (A/s) x + (a − A μ/s); y_j = θ_j0 + θ_j,1: · (x − μ)/s likewise.
+        # u = A ((x − μ)/s) + a = (A/s) x + (a − A μ/s)
         self._A = est.lda_A * inv
         self._a = est.lda_a - self._A @ est.mean
-        th = est.theta[:, :, 0]
-        self._W = th[:, 1:] * inv  # (p, d)
-        self._w0 = th[:, 0] - self._W @ est.mean  # (p,)
+        k = len(MATERIAL_CODES)
+        self._Th = est.theta[:, :, 0].reshape(len(est.centres), k, -1).transpose(1, 0, 2).copy()  # (k, p, 4)
         self._C = est.centres
+        self._zs = est.surface_z_m
+        self._units = CONTACT_UNITS
+        self._k = k
         self._ea = -1.0 / (est.m_lower - 1.0)
         self._eb = -1.0 / (est.m_upper - 1.0)
         self._bl = est.b_lower
@@ -325,15 +445,66 @@ class CompiledEstimator:
         """F̂_se,z for one feature vector x (d,)."""
         u = self._A @ x + self._a
         d2 = np.maximum(((self._C - u) ** 2).sum(axis=1), 1e-24)
-        y = self._W @ x + self._w0  # M_j X̂*_s
+        delta = self._zs - x[0]
+        h = np.zeros(4)
+        h[0] = 1.0
+        if delta > 0.0:
+            h[1], h[2], h[3] = delta * self._units[0], -x[1] * self._units[1], x[2] * self._units[2]
+        e = x[3 : 3 + self._k]
+        y = e @ (self._Th @ h)  # M_j X̂*_s, X̂*_s = e ⊗ h
         wa = d2**self._ea
         wa /= wa.sum()  # Eq. 19, m_a
         if self._type1:
-            return float(wa @ y)
+            return max(0.0, float(wa @ y))
         wb = d2**self._eb
         wb /= wb.sum()  # Eq. 19, m_b
         w = self._bl * np.minimum(wa, wb) + (1.0 - self._bl) * np.maximum(wa, wb)  # Eq. 20, Eq. 24
-        return float(w @ y / w.sum())  # Eq. 21
+        return max(0.0, float(w @ y / w.sum()))  # Eq. 21, contact only pushes
+
+
+def _cv_error(
+    R: np.ndarray,
+    y: np.ndarray,
+    lam: np.ndarray,
+    mat: np.ndarray,
+    folds: list[np.ndarray],
+    *,
+    sigma: float,
+    s0: float,
+) -> float:
+    """`ForceEstimator.cv_error` on precomputed regressors R, strengths λ and material indices."""
+    span = {int(k): float(np.ptp(y[mat == k])) or 1.0 for k in np.unique(mat)}
+    errs = []
+    for held in folds:
+        fit_rows = ~held
+        age = np.cumsum(fit_rows[::-1])[::-1][fit_rows] - 1  # fitted samples after each fitted one
+        w = lam[fit_rows] * (sigma ** age.astype(np.float64))[:, None]
+        theta = weighted_ls(R[fit_rows], y[fit_rows], w, s0, prior_weight=sigma ** len(age))  # Eq. 22–23
+        pred = np.maximum(0.0, np.sum(lam[held] * (R[held] @ theta[:, :, 0].T), axis=1))  # Eq. 21
+        for k in np.unique(mat[held]):
+            sel = mat[held] == k
+            errs.append(float(np.sqrt(np.mean((pred[sel] - y[held][sel]) ** 2))) / span[int(k)])
+    return float(np.mean(errs))
+
+
+def trial_folds(groups: np.ndarray | None, X: np.ndarray, k: int) -> list[np.ndarray]:
+    """Held-out masks: one per distinct group id; without groups, k folds each made of one contiguous
+    block of every material's rows (so that every fold holds out some of each material)."""
+    n = len(X)
+    if groups is None:
+        mat = np.argmax(np.asarray(X)[:, 3 : 3 + len(MATERIAL_CODES)], axis=1)
+        g = np.zeros(n, dtype=np.int64)
+        for m in np.unique(mat):
+            rows = np.flatnonzero(mat == m)
+            g[rows] = np.arange(len(rows)) * min(k, len(rows)) // len(rows)
+    else:
+        g = np.asarray(groups)
+        if g.shape != (n,):
+            raise ValueError(f"groups must give one id per row, got shape {g.shape} for {n} rows")
+    labels = np.unique(g)
+    if len(labels) < 2:
+        raise ValueError("cross-validation needs at least two distinct groups")
+    return [g == v for v in labels]
 
 
 def _check_xy(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -341,6 +512,8 @@ def _check_xy(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     y = np.asarray(y, dtype=np.float64).ravel()
     if X.ndim != 2 or len(X) != len(y) or len(X) == 0:
         raise ValueError(f"X must be (N, d) and y (N,) with N > 0, got {X.shape} and {y.shape}")
+    if X.shape[1] != len(FEATURE_NAMES):
+        raise ValueError(f"X must have the {len(FEATURE_NAMES)} columns of state_features, got {X.shape[1]}")
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(y))):
         raise ValueError("X and y must be finite")
     return X, y
@@ -348,7 +521,11 @@ def _check_xy(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def settings_dict(s: EstimatorSettings) -> dict:
     """The settings as JSON-able values."""
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(s).items()}
+    return {k: _jsonable(v) for k, v in asdict(s).items()}
+
+
+def _jsonable(v):
+    return [_jsonable(x) for x in v] if isinstance(v, tuple) else v
 
 
 def save_estimator(est: ForceEstimator, path: str | Path) -> Path:

@@ -7,6 +7,8 @@
   this against scikit-fuzzy's `cmeans` on the same data and initial partition.
 - `fcm_memberships`: Eq. 19 for given centres.
 - `wrls_step`: weighted recursive least squares with forgetting factor σ, the standard form of Eq. 22–23.
+- `weighted_ls`: the batch solution WRLS reaches without forgetting (σ = 1) from θ_0 = 0, S_0 = s0 · I; the
+  estimator uses it to score candidate settings quickly and WRLS for the consequents it keeps.
 """
 
 from __future__ import annotations
@@ -49,7 +51,8 @@ def subtractive_clustering(
     lo, hi = X.min(axis=0), X.max(axis=0)
     span = np.where(hi > lo, hi - lo, 1.0)
     U = (X - lo) / span
-    d2 = np.sum((U[:, None, :] - U[None, :, :]) ** 2, axis=-1)
+    sq = np.sum(U**2, axis=1)
+    d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * (U @ U.T), 0.0)  # ‖u_i − u_k‖², by one matmul
     alpha, beta = 4.0 / radius**2, 4.0 / (squash * radius) ** 2
     potential = np.exp(-alpha * d2).sum(axis=1)
     first = float(potential.max())
@@ -142,3 +145,23 @@ def wrls_step(
     theta += K[:, :, None] * err[:, None, :]
     active = weights > 0.0
     S[active] = (S[active] - K[active][:, :, None] * Sx[active][:, None, :]) / sigma
+
+
+def weighted_ls(
+    R: np.ndarray, y: np.ndarray, weights: np.ndarray, s0: float, prior_weight: float = 1.0
+) -> np.ndarray:
+    """Every rule's consequent by batch weighted least squares; returns theta (p, n, 1) as `wrls_step`.
+
+    R: (N, n) regressors; y: (N,) targets; weights: (N, p) per-sample weights of each rule; s0: the WRLS
+    prior S_0 = s0 · I, counted `prior_weight` times. Per rule j it solves
+    (Σ_i w_ij r_i r_iᵀ + prior_weight · I / s0) θ_j = Σ_i w_ij r_i y_i, the minimiser of
+    Σ_i w_ij (y_i − θ_jᵀ r_i)² + prior_weight ‖θ_j‖² / s0. With w_ij = λ_ij σ^(N−1−i) and
+    prior_weight = σ^N this is exactly where Eq. 22–23 with forgetting σ, started from θ = 0,
+    S = s0 · I, end after one pass over the N samples (in exact arithmetic).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    W = np.asarray(weights, dtype=np.float64)
+    RW = W.T[:, :, None] * R[None, :, :]  # (p, N, n)
+    G = np.swapaxes(RW, 1, 2) @ R + (prior_weight / s0) * np.eye(R.shape[1])[None]  # (p, n, n)
+    b = np.swapaxes(RW, 1, 2) @ np.asarray(y, dtype=np.float64)  # (p, n)
+    return np.linalg.solve(G, b[:, :, None])

@@ -19,12 +19,13 @@ import argparse
 import json
 import logging
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 
 from common.force_estimator import (
+    CONTACT_TERMS,
     MATERIAL_CODES,
     EstimatorSettings,
     ForceEstimator,
@@ -32,6 +33,7 @@ from common.force_estimator import (
     save_estimator,
     settings_dict,
     state_features,
+    trial_folds,
 )
 
 log = logging.getLogger(__name__)
@@ -128,10 +130,23 @@ def train_mask(d: dict[str, np.ndarray], split: dict[str, np.ndarray]) -> np.nda
     return mask
 
 
+def cv_groups(d: dict[str, np.ndarray], train: np.ndarray) -> np.ndarray | None:
+    """Cross-validation fold of each training row: the rank of its trial among its material's training
+    trials, so that each fold holds out one trial per material (None with one training trial each)."""
+    rank = np.full(len(d["y"]), -1)
+    for k in range(len(TRIAL_MATERIALS)):
+        sel = train & (d["material"] == k)
+        trials = np.unique(d["trial"][sel])
+        rank[sel] = np.searchsorted(trials, d["trial"][sel])
+    groups = rank[train]
+    return groups if len(np.unique(groups)) >= 2 else None
+
+
 def fit_estimator(d: dict[str, np.ndarray], train: np.ndarray, seed: int) -> tuple[ForceEstimator, float]:
-    """The IT2 estimator on the training rows, and its fit time in seconds."""
+    """The IT2 estimator on the training rows, and its fit time in seconds (model selection included)."""
     t = time.perf_counter()
-    est = ForceEstimator.fit(d["X"][train], d["y"][train], d["category"][train], EstimatorSettings(), seed)
+    X, y, cat = d["X"][train], d["y"][train], d["category"][train]
+    est = ForceEstimator.fit(X, y, cat, EstimatorSettings(), seed, groups=cv_groups(d, train))
     fit_s = time.perf_counter() - t
     est.meta |= {
         "kalman_preset": KALMAN_PRESET,
@@ -183,18 +198,25 @@ class SpringDamper:
         return out
 
 
-def type1_baseline(est: ForceEstimator, X: np.ndarray, y: np.ndarray) -> ForceEstimator:
-    """Type-1 T–S system with the same preprocessing and rules; its fuzzifier is chosen by training error
-    from the IT2 pair and the FCM one (as much tuning as the IT2's b̲ gets)."""
+def type1_baseline(
+    est: ForceEstimator, X: np.ndarray, y: np.ndarray, groups: np.ndarray | None
+) -> ForceEstimator:
+    """Type-1 T–S system with the same preprocessing, rules and consequent terms; its fuzzifier is chosen
+    from `type1_m_grid` by the same cross-validation over the training trials as the IT2's settings."""
     s = EstimatorSettings()
-    best, best_err = None, np.inf
-    for m in (s.m_lower, s.m_upper, s.m_fcm):
-        cand = est.with_fuzzifiers(m, m).refit_consequents(X, y, sigma=s.sigma, s0=s.s0)
-        err = float(np.mean((cand.predict(X) - y) ** 2))
-        if err < best_err:
-            best, best_err = cand, err
-    assert best is not None
-    return best
+    folds = trial_folds(groups, X, s.cv_folds)
+    scored = [(est.with_fuzzifiers(m, m).cv_error(X, y, folds, s0=s.s0), m) for m in s.type1_m_grid]
+    cv, m = min(scored)
+    t1 = est.with_fuzzifiers(m, m).refit_consequents(X, y, sigma=est.meta.get("sigma", 1.0), s0=s.s0)
+    t1.meta["cv_error"] = cv
+    return t1
+
+
+def single_rule_baseline(est: ForceEstimator, X: np.ndarray, y: np.ndarray) -> ForceEstimator:
+    """The same consequent terms with one rule (firing strength 1 everywhere): one global spring–damper
+    per material over e ⊗ [1, δ⁺, δ̇⁺, z̈⁺], fitted by WRLS; what the fuzzy rules add is the difference."""
+    one = replace(est, centres=est.centres.mean(axis=0, keepdims=True), meta=dict(est.meta))
+    return one.refit_consequents(X, y, sigma=1.0, s0=EstimatorSettings().s0)
 
 
 # --- metrics ---------------------------------------------------------------------------------------------
@@ -212,6 +234,37 @@ def per_material_errors(d: dict[str, np.ndarray], pred: np.ndarray, test: np.nda
         rmse = float(np.mean(rmses))
         span = float(d["y"][sel].max() - d["y"][sel].min())
         out[m] = {"rmse_n": rmse, "nrmse": rmse / span if span > 0 else None}
+    return out
+
+
+def trial_rmses(d: dict[str, np.ndarray], pred: np.ndarray, test: np.ndarray, k: int) -> np.ndarray:
+    """Each test trial's RMSE of the normal force on material k, in trial order."""
+    sel = test & (d["material"] == k)
+    return np.array(
+        [np.sqrt(np.mean((pred[sel & (d["trial"] == i)] - d["y"][sel & (d["trial"] == i)]) ** 2))
+         for i in np.unique(d["trial"][sel])]
+    )  # fmt: skip
+
+
+def paired_comparison(
+    d: dict[str, np.ndarray], preds: dict[str, np.ndarray], test: np.ndarray, ref: str = "it2"
+) -> dict[str, dict[str, dict]]:
+    """Per baseline and material, the paired per-trial RMSE difference ref − baseline over the test
+    trials: its mean and standard error (N), and on how many trials ref is the lower (`wins`)."""
+    out: dict[str, dict[str, dict]] = {}
+    for name, p in preds.items():
+        if name == ref:
+            continue
+        out[name] = {}
+        for k, m in enumerate(TRIAL_MATERIALS):
+            diff = trial_rmses(d, preds[ref], test, k) - trial_rmses(d, p, test, k)
+            se = float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else None
+            out[name][m] = {
+                "mean_diff_n": float(diff.mean()),
+                "se_n": se,
+                "wins": int(np.sum(diff < 0)),
+                "trials": len(diff),
+            }
     return out
 
 
@@ -244,15 +297,17 @@ def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0)
     test = ~train
     X, y = d["X"], d["y"]
     est, fit_s = fit_estimator(d, train, seed)
-    t1 = type1_baseline(est, X[train], y[train])
+    t1 = type1_baseline(est, X[train], y[train], cv_groups(d, train))
     t1_m2 = est.with_fuzzifiers(2.0, 2.0).refit_consequents(X[train], y[train])  # the textbook m = 2
+    one = single_rule_baseline(est, X[train], y[train])
     lin = LinearRegression().fit(X[train], y[train])
     sd = SpringDamper().fit(X[train], y[train], d["material"][train])
     preds = {
         "it2": est.predict(X),
         "type1_fuzzy": t1.predict(X),
         "type1_fuzzy_m2": t1_m2.predict(X),
-        "linear_regression": lin.predict(X),
+        "single_rule": one.predict(X),
+        "linear_regression": np.maximum(0.0, lin.predict(X)),  # clipped like every other model
         "spring_damper": sd.predict(X, d["material"]),
     }
     compiled = est.compile()
@@ -268,6 +323,7 @@ def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0)
         "materials": materials,
         "rules": est.rules,
         "baselines": {name: per_material_errors(d, p, test) for name, p in preds.items() if name != "it2"},
+        "paired_vs_baselines": paired_comparison(d, preds, test),
         "fit_s": fit_s,
         "inference": bench,
         "estimator": {
@@ -275,6 +331,14 @@ def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0)
             "m_lower": est.m_lower,
             "m_upper": est.m_upper,
             "type1_m": t1.m_lower,
+            "radius": est.meta.get("radius"),
+            "sigma": est.meta.get("sigma"),
+            "sigma_cv_error": est.meta.get("sigma_cv_error"),
+            "cv_error": est.meta.get("cv_error"),
+            "type1_cv_error": t1.meta.get("cv_error"),
+            "cv_folds": est.meta.get("cv_folds"),
+            "consequent_terms": list(CONTACT_TERMS),
+            "surface_z_m": est.surface_z_m,
             "lda_axes": int(est.lda_A.shape[0]),
             "features": list(est.feature_names),
             "train_rows": int(train.sum()),
@@ -301,28 +365,38 @@ def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0)
 
 
 def plot_clustering(est: ForceEstimator, d: dict[str, np.ndarray], train: np.ndarray, path: Path) -> Path:
-    """Paper Fig. 6: training data in the first two LDA axes, coloured by dominant rule, with centres."""
+    """Paper Fig. 6: training data in the LDA premise space, coloured by dominant rule, with the centres.
+
+    Left: the first two LDA axes, which separate the materials (each material is nearly one point there).
+    Right: the two axes with the largest within-material spread, where the contact phases and the rules
+    inside each material show."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     X = d["X"][train]
+    mat = d["material"][train]
     U = ((X - est.mean) / est.scale) @ est.lda_A.T + est.lda_a
     lower, upper = est.firing_interval(X)
     rule = np.argmax(lower + upper, axis=1)
-    fig, ax = plt.subplots(figsize=(7, 5.5))
+    within = np.mean([U[mat == k].var(axis=0) for k in np.unique(mat)], axis=0)
+    inner = tuple(int(a) for a in np.sort(np.argsort(within)[::-1][:2])) if U.shape[1] > 2 else (0, 1)
+    fig, axs = plt.subplots(1, 2, figsize=(12, 5.5))
     markers = ("o", "s", "^")
-    for k, m in enumerate(TRIAL_MATERIALS):
-        sel = d["material"][train] == k
-        style = {"cmap": "tab10", "vmin": 0, "vmax": 9, "s": 6, "marker": markers[k], "alpha": 0.6}
-        ax.scatter(U[sel, 0], U[sel, 1], c=rule[sel], label=m.replace("_", " "), **style)
     C = est.centres
-    ax.scatter(C[:, 0], C[:, 1], c="k", marker="x", s=120, linewidths=2.5, label="rule centres")
-    ax.set_xlabel("LDA axis 1")
-    ax.set_ylabel("LDA axis 2")
-    ax.set_title(f"Fuzzy clustering of the training data: p = {est.rules} rules (colour: dominant rule)")
-    ax.legend(loc="best", fontsize=8)
+    for ax, (a, b) in zip(axs, ((0, 1), inner), strict=True):
+        for k, m in enumerate(TRIAL_MATERIALS):
+            sel = mat == k
+            style = {"cmap": "tab20", "vmin": 0, "vmax": 19, "s": 8, "marker": markers[k], "alpha": 0.6}
+            ax.scatter(U[sel, a], U[sel, b], c=rule[sel], label=m.replace("_", " "), **style)
+        ax.scatter(C[:, a], C[:, b], c="k", marker="x", s=90, linewidths=2, label="rule centres", zorder=3)
+        ax.set_xlabel(f"LDA axis {a + 1}")
+        ax.set_ylabel(f"LDA axis {b + 1}")
+    axs[0].set_title("materials (axes 1–2)", fontsize=10)
+    axs[1].set_title("within materials (largest within-material spread)", fontsize=10)
+    axs[1].legend(loc="best", fontsize=8)
+    fig.suptitle(f"Fuzzy clustering of the training data: p = {est.rules} rules (colour: dominant rule)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -364,7 +438,7 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
     """Markdown for the docs/results.md section, from force-eval (and optionally a run's) metrics."""
 
     def cell(e: dict) -> str:
-        return f"{e['rmse_n']:.3f} N ({100 * e['nrmse']:.1f} %)"
+        return f"{e['rmse_n']:.4f} N ({100 * e['nrmse']:.2f} %)"
 
     names = list(m["baselines"])
     lines = [
@@ -382,24 +456,86 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
         row = [mat.replace("_", " "), f"{m['paper_rmse'][mat]:.6g}", cell(e)]
         row += [cell(m["baselines"][n][mat]) for n in names]
         lines.append("| " + " | ".join(row) + " |")
-    inf = m["inference"]
+    paired = m.get("paired_vs_baselines")
+    if paired:
+        lines += [
+            "",
+            "Paired over the test trials: IT2 RMSE − baseline RMSE, mean ± standard error in mN, and the "
+            "number of trials on which IT2 is the lower.",
+            "",
+            "| material | " + " | ".join(n.replace("_", " ") for n in paired) + " |",
+            "|---|" + "---|" * len(paired),
+        ]
+        for mat in m["materials"]:
+            cells = []
+            for n in paired:
+                c = paired[n][mat]
+                se = "" if c["se_n"] is None else f" ± {1e3 * c['se_n']:.2f}"
+                cells.append(f"{1e3 * c['mean_diff_n']:+.2f}{se} ({c['wins']}/{c['trials']})")
+            lines.append(f"| {mat.replace('_', ' ')} | " + " | ".join(cells) + " |")
+    inf, e = m["inference"], m["estimator"]
     lines += [
         "",
-        f"Rules p = {m['rules']}; fit {m['fit_s']:.2f} s on {m['estimator']['train_rows']} samples; "
-        f"inference p50 {inf['p50_us']:.1f} µs, p99 {inf['p99_us']:.1f} µs per sample; type reduction "
-        f"b̲ = {m['estimator']['b_lower']:.2f} with fuzzifiers {m['estimator']['m_lower']}/"
-        f"{m['estimator']['m_upper']} (type-1 baseline m = {m['estimator']['type1_m']}).",
+        f"Rules p = {m['rules']} (subtractive radius {e.get('radius')}); fit {m['fit_s']:.2f} s on "
+        f"{e['train_rows']} samples, model selection included; inference p50 {inf['p50_us']:.1f} µs, p99 "
+        f"{inf['p99_us']:.1f} µs per sample; type reduction b̲ = {e['b_lower']:.2f} with fuzzifiers "
+        f"{e['m_lower']}/{e['m_upper']}, WRLS σ = {e.get('sigma')} (type-1 baseline m = {e['type1_m']}). "
+        "Radius, fuzzifiers, b̲ and σ are chosen by cross-validation over the training trials only (one "
+        f"trial per material held out per fold): IT2 {_pct(e.get('cv_error'))}, type-1 "
+        f"{_pct(e.get('type1_cv_error'))} (mean held-out RMSE / training force range). Consequents: a "
+        "local spring–damper per rule and material over "
+        f"{', '.join(e.get('consequent_terms', []))}; `single rule` is the same terms with one rule; every "
+        "model's output is clipped at 0 N.",
     ]
+    ratio = None
     if run is not None:
         f, b = run["force"], run["baselines"]["force_direct_reflection"]
-        ratio = f["rmse_n"] / b["rmse_n"] if b["rmse_n"] else float("nan")
+        ratio = f["rmse_n"] / b["rmse_n"] if b["rmse_n"] else None
         lines += [
             "",
             f"Force at the master on `{run['scenario']}` ({run['mode']}, {run['duration_s']:.0f} s): "
             f"{f['source']} RMSE {f['rmse_n']:.3f} N against delayed direct reflection "
-            f"{b['rmse_n']:.3f} N (ratio {ratio:.2f}).",
+            f"{b['rmse_n']:.3f} N (ratio {ratio if ratio is None else round(ratio, 2)}).",
         ]
+    lines += ["", "### Targets (issue 4)", "", "| target | measured | verdict |", "|---|---|---|"]
+    lines += [f"| {t} | {v} | {verdict} |" for t, v, verdict in targets(m, ratio)]
     return "\n".join(lines) + "\n"
+
+
+def targets(m: dict, master_ratio: float | None) -> list[tuple[str, str, str]]:
+    """(target, measured, verdict) rows of the issue's targets, from force-eval (and a run's) metrics.
+    A comparison with a baseline also says when the paired per-trial difference is within two standard
+    errors of zero (the ranking is then not settled by these test trials)."""
+    paired = m.get("paired_vs_baselines", {})
+
+    def verdict(ok: bool, pair: dict | None = None) -> str:
+        text = "met" if ok else "**missed**"
+        if pair and pair.get("se_n") is not None and abs(pair["mean_diff_n"]) < 2 * pair["se_n"]:
+            text += " (within 2 s.e.)"
+        return text
+
+    rows = []
+    for mat, e in m["materials"].items():
+        name = mat.replace("_", " ")
+        rows.append((f"{name}: NRMSE ≤ 5 %", f"{100 * e['nrmse']:.2f} %", verdict(e["nrmse"] <= 0.05)))
+        for base in ("type1_fuzzy", "spring_damper"):
+            if base in m["baselines"]:
+                ours, theirs = e["rmse_n"], m["baselines"][base][mat]["rmse_n"]
+                rel = 100 * (ours / theirs - 1)
+                measured = f"{ours:.4f} vs {theirs:.4f} N ({rel:+.1f} %)"
+                ok = verdict(ours < theirs, paired.get(base, {}).get(mat))
+                rows.append((f"{name}: IT2 below {base.replace('_', ' ')}", measured, ok))
+    rows.append(("fit ≤ 2 s", f"{m['fit_s']:.2f} s", verdict(m["fit_s"] <= 2.0)))
+    p99 = m["inference"]["p99_us"]
+    rows.append(("inference p99 ≤ 50 µs", f"{p99:.1f} µs", verdict(p99 <= 50.0)))
+    if master_ratio is not None:
+        target = "force at the master ≤ 0.5 × direct reflection"
+        rows.append((target, f"{master_ratio:.2f}", verdict(master_ratio <= 0.5)))
+    return rows
+
+
+def _pct(v: float | None) -> str:
+    return "n/a" if v is None else f"{100 * v:.2f} %"
 
 
 def write_section(results_path: Path, name: str, body: str) -> None:
@@ -426,7 +562,7 @@ def _summary(m: dict) -> str:
     rows.append(f"  {'NRMSE':<14}" + "".join(f"{n:>20}" for n in names))
     for mat in m["materials"]:
         vals = [m["materials"][mat]] + [m["baselines"][n][mat] for n in m["baselines"]]
-        cells = (f"{v['rmse_n']:>9.3f} N {100 * v['nrmse']:5.1f} %" for v in vals)
+        cells = (f"{v['rmse_n']:>9.4f} N {100 * v['nrmse']:5.2f} %" for v in vals)
         rows.append(f"  {mat:<14}" + "".join(cells))
     return "\n".join(rows)
 

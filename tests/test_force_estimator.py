@@ -9,12 +9,21 @@ from common.force_estimator import (
     MATERIAL_CODES,
     EstimatorSettings,
     ForceEstimator,
+    contact_regressors,
     load_estimator,
     material_one_hot,
     save_estimator,
     state_features,
+    trial_folds,
 )
-from common.fuzzy import bounded_subsample, fcm, fcm_memberships, subtractive_clustering, wrls_step
+from common.fuzzy import (
+    bounded_subsample,
+    fcm,
+    fcm_memberships,
+    subtractive_clustering,
+    weighted_ls,
+    wrls_step,
+)
 
 
 def blobs(seed: int = 0, n: int = 200) -> tuple[np.ndarray, np.ndarray]:
@@ -90,7 +99,49 @@ def test_wrls_forgetting_tracks_a_change() -> None:
     assert theta[0, 1, 0] == pytest.approx(3.0, abs=1e-3)
 
 
-def synthetic_contact(seed: int, n_per: int = 1200) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def test_batch_weighted_ls_is_where_wrls_with_forgetting_ends() -> None:
+    rng = np.random.default_rng(5)
+    n, d, p, sigma, s0 = 300, 3, 2, 0.99, 50.0
+    R = np.column_stack([np.ones(n), rng.standard_normal((n, d))])
+    y = R @ np.array([0.5, 2.0, -1.0, 0.3]) + 0.3 * rng.standard_normal(n)
+    lam = rng.uniform(0.05, 1.0, size=(n, p))
+    lam /= lam.sum(axis=1, keepdims=True)
+    theta, S = np.zeros((p, d + 1, 1)), np.repeat(s0 * np.eye(d + 1)[None], p, axis=0)
+    for i in range(n):
+        wrls_step(theta, S, R[i], y[i : i + 1], lam[i], sigma)  # Eq. 22–23
+    decay = sigma ** np.arange(n - 1, -1, -1.0)
+    batch = weighted_ls(R, y, lam * decay[:, None], s0, prior_weight=sigma**n)
+    np.testing.assert_allclose(batch, theta, rtol=1e-7, atol=1e-9)
+
+
+def test_contact_regressors_put_the_kink_at_the_surface() -> None:
+    z = np.array([0.2010, 0.2000, 0.1990, 0.1980])
+    state = np.zeros((4, 3, 3))
+    state[:, 2] = np.column_stack([z, [-0.01, -0.01, 0.02, 0.0], [0.5, 0.5, -0.3, 0.0]])
+    X = state_features(state, material_one_hot("soft_silicon"))
+    R = contact_regressors(X, 0.2).reshape(4, 3, 4)
+    assert np.all(R[:, [0, 2]] == 0.0)  # other materials' terms are off
+    np.testing.assert_allclose(R[:, 1, 0], 1.0)  # the material's offset
+    np.testing.assert_allclose(R[:2, 1, 1:], 0.0)  # in free air (or just touching) only the offset
+    np.testing.assert_allclose(R[2:, 1, 1], [1.0, 2.0])  # indentation in mm
+    np.testing.assert_allclose(R[2, 1, 2:], [-2.0, -3.0])  # −ż in cm/s, z̈ in dm/s²
+
+
+def test_folds_hold_out_every_material_and_need_two_groups() -> None:
+    X, _, _ = synthetic_contact(0, n_per=30)
+    folds = trial_folds(None, X, 3)
+    assert len(folds) == 3 and np.all(np.sum(folds, axis=0) == 1)
+    mat = np.argmax(X[:, 3:], axis=1)
+    for f in folds:
+        assert set(mat[f]) == {0, 1, 2}
+    assert len(trial_folds(np.arange(len(X)) % 2, X, 3)) == 2
+    with pytest.raises(ValueError):
+        trial_folds(np.zeros(len(X)), X, 3)
+
+
+def synthetic_contact(
+    seed: int, n_per: int = 1200, depth_m: float = 0.002
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Spring–damper contacts F = max(0, k δ − c ż), δ = 0.2 − z, on three materials (like the sim)."""
     rng = np.random.default_rng(seed)
     k = {"hard_silicon": 1e4, "soft_silicon": 2.5e3, "sponge": 5.5e2}
@@ -98,7 +149,7 @@ def synthetic_contact(seed: int, n_per: int = 1200) -> tuple[np.ndarray, np.ndar
     X, y, cat = [], [], []
     for mi, m in enumerate(MATERIAL_CODES):
         t = np.arange(n_per) * 0.01
-        z = 0.2005 - 0.002 * (1 - np.cos(2 * np.pi * t / rng.uniform(2.0, 3.0)))
+        z = 0.2005 - depth_m * (1 - np.cos(2 * np.pi * t / rng.uniform(2.0, 3.0)))
         zd = np.gradient(z, 0.01)
         zdd = np.gradient(zd, 0.01)
         f = np.where(z < 0.2, np.maximum(0.0, k[m] * (0.2 - z) - c[m] * zd), 0.0)
@@ -124,8 +175,24 @@ def test_fit_generalises_per_material(fitted) -> None:
     for mi in range(3):
         sl = slice(mi * n, (mi + 1) * n)
         nrmse = np.sqrt(np.mean((pred[sl] - y[sl]) ** 2)) / (y[sl].max() - y[sl].min())
-        assert nrmse < 0.08, (MATERIAL_CODES[mi], nrmse)  # the real trials are measured by force-eval
-    assert 2 <= est.rules <= 20
+        assert nrmse < 0.02, (MATERIAL_CODES[mi], nrmse)  # the real trials are measured by force-eval
+    assert 2 <= est.rules <= 30
+    assert np.all(pred >= 0.0)  # Eq. 21 clipped: contact only pushes
+    assert est.meta["cv_folds"] == 3 and est.meta["sigma"] == 1.0  # stationary data: no forgetting
+
+
+def test_consequents_extrapolate_to_deeper_presses_like_a_spring(fitted) -> None:
+    """Trained on ≤ 4 mm of stroke, tested on 6 mm: local spring–dampers extend linearly in depth."""
+    est, _, _ = fitted
+    X, y, _ = synthetic_contact(2, depth_m=0.003)
+    pred = est.predict(X)
+    n = len(y) // 3
+    for mi in range(3):
+        sl = slice(mi * n, (mi + 1) * n)
+        deep = y[sl] > 0.8 * y[sl].max()  # beyond what training saw
+        nrmse = np.sqrt(np.mean((pred[sl] - y[sl]) ** 2)) / np.ptp(y[sl])
+        assert nrmse < 0.03, (MATERIAL_CODES[mi], nrmse)
+        assert np.abs(pred[sl][deep] - y[sl][deep]).max() < 0.05 * y[sl].max()
 
 
 def test_firing_interval_is_ordered_and_type1_collapses_it(fitted) -> None:
@@ -164,7 +231,9 @@ def test_online_update_adapts_to_a_stiffer_surface(fitted) -> None:
 
 def test_bad_input_is_rejected() -> None:
     with pytest.raises(ValueError):
-        EstimatorSettings(m_lower=2.0, m_upper=1.5)
+        EstimatorSettings(fuzzifier_pairs=((2.0, 1.5),))
+    with pytest.raises(ValueError):
+        EstimatorSettings(sigma_grid=(1.2,))
     with pytest.raises(ValueError):
         material_one_hot("granite")
     X, y, cat = synthetic_contact(0, n_per=50)
@@ -172,3 +241,7 @@ def test_bad_input_is_rejected() -> None:
         ForceEstimator.fit(X, y[:-1], cat)
     with pytest.raises(ValueError):
         ForceEstimator.fit(X, y, np.zeros(len(y)))
+    with pytest.raises(ValueError):
+        ForceEstimator.fit(X, y, cat, groups=np.zeros(len(y)))
+    with pytest.raises(ValueError):
+        ForceEstimator.fit(X[:, :3], y, cat)  # not the state_features columns

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from common.force_estimator import EstimatorSettings
 from slave_station.trials import (
     TRIAL_MATERIALS,
     TrialSettings,
@@ -60,7 +61,15 @@ def test_force_eval_writes_the_contract(small_eval) -> None:
         assert e["n_train"] == 2 and e["n_test"] == 2
         assert e["rmse_n"] > 0 and 0 < e["nrmse"] < 0.5
     assert isinstance(m["rules"], int) and m["rules"] >= 2
-    assert {"type1_fuzzy", "linear_regression", "spring_damper"} <= set(m["baselines"])
+    assert {"type1_fuzzy", "single_rule", "linear_regression", "spring_damper"} <= set(m["baselines"])
+    # paired per-trial differences IT2 − baseline, over the same test trials
+    assert set(m["paired_vs_baselines"]) == set(m["baselines"])
+    for b in m["paired_vs_baselines"].values():
+        assert all(e["trials"] == 2 and 0 <= e["wins"] <= 2 for e in b.values())
+    # settings chosen by cross-validation over the training trials: one fold per training trial
+    est = m["estimator"]
+    assert est["cv_folds"] == 2 and est["cv_error"] > 0 and est["type1_cv_error"] > 0
+    assert est["m_lower"] < est["m_upper"] and est["sigma"] in EstimatorSettings().sigma_grid
     for b in m["baselines"].values():
         assert set(b) == set(TRIAL_MATERIALS) and all("rmse_n" in e and "nrmse" in e for e in b.values())
     assert m["inference"]["p99_us"] > 0 and m["fit_s"] > 0
@@ -90,7 +99,8 @@ def test_force_report_replaces_only_its_section(small_eval, tmp_path) -> None:
         force_eval.write_section(results, "force-estimation", force_eval.results_section(m, None, str(out)))
     text = results.read_text()
     assert "keep me" in text and text.count("<!-- BEGIN force-estimation -->") == 1
-    assert "0.097904" in text and f"{m['materials']['sponge']['rmse_n']:.3f} N" in text
+    assert "0.097904" in text and f"{m['materials']['sponge']['rmse_n']:.4f} N" in text
+    assert "IT2 RMSE − baseline RMSE" in text
 
 
 def test_cli_rejects_bad_split(tmp_path, capsys) -> None:
@@ -122,3 +132,25 @@ def test_master_feels_contact_before_the_delayed_force_arrives(tmp_path, monkeyp
     direct = m["baselines"]["force_direct_reflection"]["rmse_n"]
     assert m["force"]["rmse_n"] <= 0.5 * direct, (m["force"], direct)
     assert m["rmse_3d"]["slave_ee_vs_final"] <= 0.010
+
+
+def test_targets_say_missed_and_when_a_ranking_is_within_noise() -> None:
+    def err(r: float) -> dict:
+        return {"hard_silicon": {"rmse_n": r, "nrmse": r / 10.0}}
+
+    m = {
+        "materials": err(0.30),
+        "baselines": {"type1_fuzzy": err(0.40), "spring_damper": err(0.29)},
+        "paired_vs_baselines": {
+            "type1_fuzzy": {"hard_silicon": {"mean_diff_n": -0.1, "se_n": 0.01}},
+            "spring_damper": {"hard_silicon": {"mean_diff_n": 0.01, "se_n": 0.02}},
+        },
+        "fit_s": 2.5,
+        "inference": {"p99_us": 20.0},
+    }
+    rows = {t: v for t, _, v in force_eval.targets(m, 0.6)}
+    assert rows["hard silicon: NRMSE ≤ 5 %"] == "met"
+    assert rows["hard silicon: IT2 below type1 fuzzy"] == "met"
+    assert rows["hard silicon: IT2 below spring damper"] == "**missed** (within 2 s.e.)"
+    assert rows["fit ≤ 2 s"] == "**missed**" and rows["inference p99 ≤ 50 µs"] == "met"
+    assert rows["force at the master ≤ 0.5 × direct reflection"] == "**missed**"
