@@ -427,38 +427,45 @@ class CompiledEstimator:
 
     def __init__(self, est: ForceEstimator) -> None:
         inv = 1.0 / est.scale
-        # u = A ((x − μ)/s) + a = (A/s) x + (a − A μ/s)
-        self._A = est.lda_A * inv
-        self._a = est.lda_a - self._A @ est.mean
+        # u = A ((x − μ)/s) + a = (A/s) x + (a − A μ/s); ‖u − c_j‖² = ‖A' x − (c_j − a')‖²
+        A = est.lda_A * inv
+        self._A = A
+        self._Ca = est.centres - (est.lda_a - A @ est.mean)  # centres shifted by the affine offset
         k = len(MATERIAL_CODES)
-        self._Th = est.theta[:, :, 0].reshape(len(est.centres), k, -1).transpose(1, 0, 2).copy()  # (k, p, 4)
-        self._C = est.centres
-        self._zs = est.surface_z_m
-        self._units = CONTACT_UNITS
         self._k = k
+        p = len(est.centres)
+        self._p = p
+        # M_j over e ⊗ h as (k, p · 4): e @ T gives each rule's spring–damper row for the material
+        self._T = est.theta[:, :, 0].reshape(p, k, -1).transpose(1, 0, 2).reshape(k, -1).copy()
+        self._zs = est.surface_z_m
+        self._units = np.array([0.0, *CONTACT_UNITS])
+        self._free = np.array([1.0, 0.0, 0.0, 0.0])  # h in free air: only the offset
         self._ea = -1.0 / (est.m_lower - 1.0)
         self._eb = -1.0 / (est.m_upper - 1.0)
-        self._bl = est.b_lower
+        # Eq. 24 with min/max written out: b̲ min(a, b) + (1 − b̲) max(a, b) = (a + b)/2 + (1/2 − b̲) |a − b|
+        self._half_gap = 0.5 - est.b_lower
         self._type1 = est.m_lower == est.m_upper
 
     def __call__(self, x: np.ndarray) -> float:
         """F̂_se,z for one feature vector x (d,)."""
-        u = self._A @ x + self._a
-        d2 = np.maximum(((self._C - u) ** 2).sum(axis=1), 1e-24)
+        diff = self._Ca - self._A @ x
+        d2 = np.maximum((diff * diff).sum(axis=1), 1e-24)
         delta = self._zs - x[0]
-        h = np.zeros(4)
-        h[0] = 1.0
-        if delta > 0.0:
-            h[1], h[2], h[3] = delta * self._units[0], -x[1] * self._units[1], x[2] * self._units[2]
-        e = x[3 : 3 + self._k]
-        y = e @ (self._Th @ h)  # M_j X̂*_s, X̂*_s = e ⊗ h
+        if delta > 0.0:  # X̂*_s = e ⊗ [1, δ⁺, δ̇⁺, z̈⁺]
+            h = self._units * (1.0, delta, -x[1], x[2])
+            h[0] = 1.0
+        else:
+            h = self._free
+        y = (x[3 : 3 + self._k] @ self._T).reshape(self._p, -1) @ h  # M_j X̂*_s per rule
         wa = d2**self._ea
         wa /= wa.sum()  # Eq. 19, m_a
         if self._type1:
             return max(0.0, float(wa @ y))
         wb = d2**self._eb
         wb /= wb.sum()  # Eq. 19, m_b
-        w = self._bl * np.minimum(wa, wb) + (1.0 - self._bl) * np.maximum(wa, wb)  # Eq. 20, Eq. 24
+        w = 0.5 * (wa + wb)  # Eq. 20 and Eq. 24 (see __init__)
+        if self._half_gap != 0.0:
+            w += self._half_gap * np.abs(wa - wb)
         return max(0.0, float(w @ y / w.sum()))  # Eq. 21, contact only pushes
 
 

@@ -109,6 +109,7 @@ def dataset(table: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         "trial": np.asarray(table["trial"], dtype=np.int64),
         "category": codes * 2 + (y > CONTACT_THRESHOLD_N),
         "t_s": np.asarray(table["t_s"], dtype=np.float64),
+        "ee_z_m": np.asarray(table["ee_z_m"], dtype=np.float64),
     }
 
 
@@ -198,6 +199,18 @@ class SpringDamper:
         return out
 
 
+def true_tip_features(d: dict[str, np.ndarray]) -> np.ndarray:
+    """The features with X̂_s's z and ż replaced by the simulator's true tip height and its (central,
+    per-trial) difference: not available to any estimator, only to measure what the filter costs."""
+    X = d["X"].copy()
+    X[:, 0] = d["ee_z_m"]
+    for k in np.unique(d["material"]):
+        for i in np.unique(d["trial"][d["material"] == k]):
+            rows = np.flatnonzero((d["material"] == k) & (d["trial"] == i))
+            X[rows, 1] = np.gradient(d["ee_z_m"][rows], CONTROL_DT_S) if len(rows) > 1 else 0.0
+    return X
+
+
 def type1_baseline(
     est: ForceEstimator, X: np.ndarray, y: np.ndarray, groups: np.ndarray | None
 ) -> ForceEstimator:
@@ -268,20 +281,38 @@ def paired_comparison(
     return out
 
 
-def benchmark_inference(est: ForceEstimator, X: np.ndarray, n: int = 5000) -> dict[str, float]:
-    """Per-sample latency of the compiled single-sample path (the master's per-tick call), in µs."""
+def benchmark_inference(
+    est: ForceEstimator, X: np.ndarray, n: int = 5000, rounds: int = 5
+) -> dict[str, float | list[float] | None]:
+    """Per-sample latency of the compiled single-sample path (the master's per-tick call), in µs.
+
+    `p50_us` / `p99_us` are wall-clock (perf_counter) over all `rounds` × `n` calls, the figure the target
+    is judged on. On a shared machine they include time the process was preempted, so the result also
+    gives each round's p99 (`round_p99_us`), this thread's CPU time per call (`cpu_p50_us`, `cpu_p99_us`,
+    CLOCK_THREAD_CPUTIME_ID) and the 1-minute load average at the end (`load_1min`)."""
+    import os
+
     f = est.compile()
     rows = X[np.arange(n) % len(X)]
     for x in rows[:200]:  # warm-up
         f(x)
-    times = np.empty(n)
-    clock = time.perf_counter_ns
-    for i, x in enumerate(rows):
-        t = clock()
-        f(x)
-        times[i] = clock() - t
-    us = times / 1e3
-    return {"p50_us": float(np.percentile(us, 50)), "p99_us": float(np.percentile(us, 99)), "samples": n}
+    wall, cpu = np.empty((rounds, n)), np.empty((rounds, n))
+    clock, cpu_clock = time.perf_counter_ns, time.thread_time_ns
+    for r in range(rounds):
+        for i, x in enumerate(rows):
+            c, t = cpu_clock(), clock()
+            f(x)
+            wall[r, i], cpu[r, i] = clock() - t, cpu_clock() - c
+    wall, cpu = wall / 1e3, cpu / 1e3
+    return {
+        "p50_us": float(np.percentile(wall, 50)),
+        "p99_us": float(np.percentile(wall, 99)),
+        "round_p99_us": [float(v) for v in np.percentile(wall, 99, axis=1)],
+        "cpu_p50_us": float(np.percentile(cpu, 50)),
+        "cpu_p99_us": float(np.percentile(cpu, 99)),
+        "load_1min": float(os.getloadavg()[0]) if hasattr(os, "getloadavg") else None,
+        "samples": n * rounds,
+    }
 
 
 def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0) -> dict:
@@ -310,6 +341,9 @@ def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0)
         "linear_regression": np.maximum(0.0, lin.predict(X)),  # clipped like every other model
         "spring_damper": sd.predict(X, d["material"]),
     }
+    Xt = true_tip_features(d)  # reference only: the same spring–damper fitted on the true tip state
+    true_sd = SpringDamper().fit(Xt[train], y[train], d["material"][train])
+    true_tip = per_material_errors(d, true_sd.predict(Xt, d["material"]), test)
     compiled = est.compile()
     sample = X[test][:: max(1, test.sum() // 200)]
     if not np.allclose([compiled(x) for x in sample], est.predict(sample), atol=1e-9):
@@ -345,6 +379,7 @@ def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0)
             "cluster_samples": est.meta.get("cluster_samples"),
             "fcm_iterations": est.meta.get("fcm_iterations"),
         },
+        "reference_spring_damper_true_tip": true_tip,
         "spring_damper_params": {
             TRIAL_MATERIALS[k]: {"k_n_m": float(p[0]), "c_n_s_m": float(p[1]), "z0_m": float(p[2])}
             for k, p in sd.params.items()
@@ -478,7 +513,8 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
         "",
         f"Rules p = {m['rules']} (subtractive radius {e.get('radius')}); fit {m['fit_s']:.2f} s on "
         f"{e['train_rows']} samples, model selection included; inference p50 {inf['p50_us']:.1f} µs, p99 "
-        f"{inf['p99_us']:.1f} µs per sample; type reduction b̲ = {e['b_lower']:.2f} with fuzzifiers "
+        f"{inf['p99_us']:.1f} µs per sample wall-clock ({_cpu(inf)}); type reduction "
+        f"b̲ = {e['b_lower']:.2f} with fuzzifiers "
         f"{e['m_lower']}/{e['m_upper']}, WRLS σ = {e.get('sigma')} (type-1 baseline m = {e['type1_m']}). "
         "Radius, fuzzifiers, b̲ and σ are chosen by cross-validation over the training trials only (one "
         f"trial per material held out per fold): IT2 {_pct(e.get('cv_error'))}, type-1 "
@@ -487,6 +523,15 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
         f"{', '.join(e.get('consequent_terms', []))}; `single rule` is the same terms with one rule; every "
         "model's output is clipped at 0 N.",
     ]
+    ref = m.get("reference_spring_damper_true_tip")
+    if ref:
+        cells = ", ".join(f"{mat.replace('_', ' ')} {100 * e['nrmse']:.2f} %" for mat, e in ref.items())
+        lines += [
+            "",
+            "What the filter costs: the same spring–damper fitted on the simulator's true tip height and "
+            f"speed (no estimator has them) reaches NRMSE {cells}. Every model above sees X̂_s, the "
+            "Kalman-filtered state, whose tracking error during the moves is what their errors are made of.",
+        ]
     ratio = None
     if run is not None:
         f, b = run["force"], run["baselines"]["force_direct_reflection"]
@@ -532,6 +577,23 @@ def targets(m: dict, master_ratio: float | None) -> list[tuple[str, str, str]]:
         target = "force at the master ≤ 0.5 × direct reflection"
         rows.append((target, f"{master_ratio:.2f}", verdict(master_ratio <= 0.5)))
     return rows
+
+
+def _cpu(inf: dict) -> str:
+    if "cpu_p99_us" not in inf:
+        return "CPU time not measured"
+    load = (
+        f", load average {inf['load_1min']:.1f} on {_cpus()} CPUs" if inf.get("load_1min") is not None else ""
+    )
+    rounds = inf.get("round_p99_us")
+    spread = f", p99 per round {min(rounds):.1f}–{max(rounds):.1f} µs" if rounds else ""
+    return f"thread CPU time p50 {inf['cpu_p50_us']:.1f} µs, p99 {inf['cpu_p99_us']:.1f} µs{spread}{load}"
+
+
+def _cpus() -> int:
+    import os
+
+    return os.cpu_count() or 1
 
 
 def _pct(v: float | None) -> str:
