@@ -16,8 +16,9 @@ Premise (antecedent) and consequent use different views of the same features (DE
   material), δ⁺ = max(0, z_top − ẑ) the indentation below the known surface top, δ̇⁺ = −ż while indenting
   and z̈⁺ = z̈ while indenting (0 in free air). A consequent linear in the raw z-scored features would have
   to bend a straight line around the contact kink; with δ⁺ the kink is in the regressor, as it is in the
-  physics, and the rules model what a single spring–damper on the filtered state cannot (the filter's lag
-  differs between pressing, holding and lifting).
+  physics, and the rules let the local stiffness and damping differ where the filter's lag differs
+  (pressing, holding, lifting). Measured, that adds a few per cent over one rule on hard silicon and
+  almost nothing on sponge (docs/results.md): the filter's tracking error itself is not in X̂_s.
 
 Fit (Algorithm 1):
 1. z-score normalisation (scikit-learn `StandardScaler`) and LDA (`LinearDiscriminantAnalysis`) whose
@@ -38,7 +39,8 @@ Fit (Algorithm 1):
    F̂ = max(0, Σ_j ω̃_j M_j X̂*_s / Σ_j ω̃_j).
 
 Model selection uses the training data only: r_a, the fuzzifier pair (m_a, m_b), b̲ and σ are chosen by
-leave-one-group-out cross-validation over the training trials (`groups`, one id per trial), scored by the
+leave-one-group-out cross-validation over the training trials (`groups`: each row's fold, e.g. its
+trial; teleop.force_eval holds out one trial per material per fold), scored by the
 mean over held-out trials and materials of the RMSE divided by that material's training force range. The
 scoring fits the consequents in batch (`common.fuzzy.weighted_ls`, exactly what WRLS reaches); the
 consequents kept are then fitted by WRLS (Eq. 22–23) in one pass over all training rows. The premise
