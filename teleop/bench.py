@@ -499,6 +499,55 @@ TARGETS = {
 }
 
 
+def miss_bounds(res: dict, cpu_total: float) -> list[str]:
+    """One sentence per missed target on what bounds it, from the figures of this bench run."""
+    out = []
+    parts, k1k, n_cpu = res["parts_us"], res["up_1khz"]["loop"], res["provenance"]["cpus"]
+    L = res["loop_1khz"]
+    roles = ("master", "copilot", "slave")
+    wall = {r: (k1k.get(r) or {}).get("step_us_p99") for r in roles}
+    cpu = {r: (k1k.get(r) or {}).get("step_cpu_us_p99") for r in roles}
+    if any(v is None or v > 300 for v in wall.values()):
+        out.append(
+            "Step p99 at 1 kHz: wall "
+            + " / ".join(f"{r} {wall[r]:.0f}" for r in roles if wall[r] is not None)
+            + " µs against CPU time "
+            + " / ".join(f"{r} {cpu[r]:.0f}" for r in roles if cpu[r] is not None)
+            + f" µs. The three stations use {cpu_total:.0f} % CPU of {n_cpu}00 %, beside the router,"
+            " the launcher, the bare loop and the Zenoh threads; what the wall figure adds to the CPU"
+            " figure is time spent preempted. Where the CPU figure itself is above 300 µs it is the"
+            " step's own work: a full IK solve takes"
+            f" {parts['ik_full_solve']['p50']:.0f} µs at once (spread over two ticks here), the"
+            f" slave's 1 kHz physics step {parts['physics_step_1000hz']['p50']:.0f} µs."
+        )
+    bare = max(L["bare_overrun_ratio"], 1e-4)
+    if L["overrun_ratio"] > 2 * bare or L["max_consecutive_overruns"] >= 20:
+        out.append(
+            f"Overruns at 1 kHz: worst station {L['overrun_ratio']:.4f} (longest run"
+            f" {L['max_consecutive_overruns']}) against the bare loop's"
+            f" {L['bare_overrun_ratio']:.4f}: an overrun is a step ending a whole period late, so"
+            " these are the same preemptions as above, which the bare loop, doing no work, mostly escapes."
+        )
+    d = res["delay_error_ms"]
+    if d["p99"] is not None and d["p99"] > 1.0:
+        out.append(
+            f"Delay error p99 {d['p99']:.2f} ms (p50 {d['p50']:.2f} ms): a link release is met by a"
+            " timed wait without spinning, so its error is the machine's wake-up latency, which"
+            " preemption stretches."
+        )
+    o = res["offline"]
+    if o["realtime_factor"] is not None and o["realtime_factor"] < 50:
+        robot_us = parts["ik_physics_100hz"]["p50"]
+        out.append(
+            f"Offline speed {o['realtime_factor']:.1f}×: at the paper's 100 Hz the slave's IK (every"
+            f" tick) and four 2.5 ms physics steps take {robot_us:.0f} µs of each 10 ms tick on their"
+            f" own, so with every other part free the offline runner could not pass"
+            f" {1e4 / robot_us:.0f}×; the stations' Python work is the rest. Fewer physics steps or a"
+            " slower IK would change the experiment itself."
+        )
+    return out
+
+
 def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
     """docs/benchmarks.md from a bench result, with a latency and a jitter plot."""
     import matplotlib
@@ -607,6 +656,7 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
     loops = "\n".join(
         f"| {role} | {f(k100[role]['step_us_p50'], 0)} / {f(k100[role]['step_us_p99'], 0)} | "
         f"{f(k1k[role]['step_us_p50'], 0)} / {f(k1k[role]['step_us_p99'], 0)} | "
+        f"{f(k1k[role].get('step_cpu_us_p50'), 0)} / {f(k1k[role].get('step_cpu_us_p99'), 0)} | "
         f"{f(k1k[role]['rate_hz'], 0)} | "
         f"{f(k1k[role]['overrun_ratio'], 4)} | {k1k[role]['max_consecutive_overruns']} | "
         f"{f(res['up_1khz']['cpu_percent'].get(role), 0)} |"
@@ -625,6 +675,7 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
         for r in res["scaling"]
     )
     cpu_total = sum(v for v in res["up_1khz"]["cpu_percent"].values() if v)
+    bounds = "\n".join(f"- {b}" for b in miss_bounds(res, cpu_total)) or "Every target above is met."
     train = ", ".join(
         f"{k} {f(v)} s" if v is not None else f"{k}: not recorded"
         for k, v in s["train_s"].items()
@@ -648,9 +699,14 @@ The bench took {res["bench_wall_s"]:.0f} s.
 
 ## Station loops inside a full `teleop up` (step compute µs p50 / p99)
 
-| station | 100 Hz | 1 kHz | rate at 1 kHz (Hz) | overrun ratio | longest overrun run | CPU % at 1 kHz |
-|---|---|---|---|---|---|---|
+| station | 100 Hz | 1 kHz | 1 kHz, CPU time | rate at 1 kHz (Hz) | overrun ratio | longest run | CPU % |
+|---|---|---|---|---|---|---|---|
 {loops}
+
+Step compute is wall time from the tick's start to the end of the station's step; "CPU time" is the
+loop thread's own CPU time over the same step (`time.thread_time_ns`), so the difference is time the step
+spent preempted or waiting for the GIL. "Longest run" is the longest run of consecutive overruns, "CPU %"
+the station process's CPU use at 1 kHz.
 
 Bare loop at 1 kHz beside it (same sleep-then-spin, no work): overrun ratio
 {f(res["up_1khz"]["bare"]["overrun_ratio"], 4)}, start jitter p50 / p99
@@ -702,18 +758,7 @@ p99 {f(res["delay_error_ms"]["p99"], 3)} ms.
 
 ## What bounds the misses
 
-At 1 kHz the three stations alone used {f(cpu_total, 0)} % CPU (of {res["provenance"]["cpus"]}00 % on this
-machine), beside the router, the launcher and the bare loop: the loops are preempted, so the wall-clock
-step p99 (several ms) is mostly time spent waiting for a core, while the step p50 stays near the sum of its
-parts above (the slave's IK and physics alone take {f(res["parts_us"]["ik_physics_1000hz"]["p50"], 0)} µs at
-1 kHz). The offline speed is bounded the same way: IK and physics at 100 Hz take
-{f(res["parts_us"]["ik_physics_100hz"]["p50"], 0)} µs of the 10 ms tick on their own, so even with every
-other part free the offline runner could not pass
-{f(1e4 / res["parts_us"]["ik_physics_100hz"]["p50"], 0)}× real time.
-The measured delay's p99 error is the wake-up latency of a loaded machine (p50 is
-{f(res["delay_error_ms"]["p50"], 2)} ms). What would close the gaps: IK at a lower rate than the haptic loop
-with joint-space interpolation between solutions, the master and co-pilot loops in one process, and C-level
-loops for the 1 kHz part.
+{bounds}
 """
     )
     DOC.write_text(text)
