@@ -237,8 +237,8 @@ class RunLog:
             raise ValueError(f"max_rate_hz must be > 0, got {max_rate_hz}")
         self.run_id = run_id
         self.station = station
-        self._due_interval_ns = int(0.95e9 / max_rate_hz)  # 5 % short: tick times jitter around the grid
-        self._next_due_ns: dict[str, int] = {}
+        self._due_interval_ns = int(round(1e9 / max_rate_hz))
+        self._due_anchor_ns: dict[str, int] = {}  # per key: the ideal time of the last logged tick
         self.path = Path(path) if path is not None else None
         self.enabled = self.path is not None or spawn_viewer or serve
         self.grpc_url: str | None = None  # where a viewer can connect when `serve` is on
@@ -347,13 +347,22 @@ class RunLog:
 
         A viewer gains nothing from 1 kHz samples, and logging them would cost a 1 kHz loop ~30 µs a tick
         and the recording ten times its size; metrics come from the signals, which keep every tick.
+
+        The schedule is anchored on ideal times one interval apart, and a tick is due from half an
+        interval before its slot: tick times that jitter by up to that much (a loaded machine's late
+        wake-ups) neither skip nor double a slot, so at 100 Hz every tick is logged.
         """
         if self._rec is None:
             return False
-        nxt = self._next_due_ns.get(key)
-        if nxt is not None and t_ns < nxt:
+        interval = self._due_interval_ns
+        anchor = self._due_anchor_ns.get(key)
+        if anchor is None:
+            self._due_anchor_ns[key] = t_ns
+            return True
+        slot = anchor + interval
+        if t_ns < slot - interval // 2:
             return False
-        self._next_due_ns[key] = t_ns + self._due_interval_ns
+        self._due_anchor_ns[key] = slot if t_ns - slot < interval else t_ns  # far behind: start afresh
         return True
 
     def set_t0_ns(self, t0_ns: int) -> None:

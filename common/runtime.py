@@ -38,7 +38,7 @@ PRESENCE = -1
 SEGMENT_S = 1.0
 """Signals are written as an append-only segment this often, so a killed station loses at most this much."""
 
-SPIN_MIN_NS = 20_000
+SPIN_MIN_NS = 30_000
 SPIN_MARGIN_NS = 20_000
 """Bounds of the adaptive spin before each deadline (`StationRuntime._adapt_spin`)."""
 
@@ -52,9 +52,11 @@ def set_timer_slack_ns(ns: int = 1) -> bool:
     """Linux: let this thread's timed waits end within `ns` of their deadline rather than the default
     50 µs slack (halves the oversleep of a 1 kHz loop here). False where it is not available."""
     try:
-        return ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, ns, 0, 0, 0) == 0
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
     except (OSError, AttributeError):
         return False
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    return prctl(PR_SET_TIMERSLACK, ns, 0, 0, 0) == 0
 
 
 MAX_BACKLOG = 256
@@ -101,7 +103,7 @@ class StationRuntime:
         required_roles: set[str] | None = None,
         stop: threading.Event | None = None,
         on_start: Callable[[int], object] | None = None,
-        spin_us: float = 60.0,
+        spin_us: float = 150.0,
         run_dir: Path | None = None,
     ) -> None:
         self.session = session
@@ -116,8 +118,9 @@ class StationRuntime:
         self.stop = stop or threading.Event()
         self.on_start = on_start
         self.stats = LoopStats()
-        self.spin_ns = int(spin_us * 1e3)
-        self.spin_max_ns = self.spin_ns  # adapts down only: on a busy machine a longer spin adds to the load
+        # At most 10 % of a period spinning (adapts down only: on a busy machine a longer spin adds load).
+        self.spin_max_ns = min(int(spin_us * 1e3), self.period_ns // 10)
+        self.spin_ns = self.spin_max_ns
         self._oversleep_ns: list[int] = []
         self.run_dir = run_dir  # where signal segments go while running (None: only at the end)
         self._segments: queue.SimpleQueue[dict | None] = queue.SimpleQueue()
@@ -127,8 +130,11 @@ class StationRuntime:
         self._dropped = [0] * len(inputs)  # per input: written by the Zenoh callback thread only
         self._taken = [0] * len(inputs)  # per input: written by the loop thread only
         self._subs = []
+        self._running = False  # set when the loop starts draining the arrival queue
+        estop_key = keys.estop(run_id)
         for idx, (key_expr, _inbox) in enumerate(inputs):
-            self._subs.append(session.declare_subscriber(key_expr, self._make_callback(idx)))
+            callback = self._make_callback(idx, capped=key_expr != estop_key)
+            self._subs.append(session.declare_subscriber(key_expr, callback))
         self._pubs = {
             ch: session.declare_publisher(
                 key,
@@ -146,17 +152,21 @@ class StationRuntime:
                 keys.alive_all(run_id), self._on_presence, history=True
             )
 
-    def _make_callback(self, idx: int):
+    def _make_callback(self, idx: int, capped: bool = True):
         """Zenoh callback of input `idx`: queue the payload, unless that input's backlog is full.
 
-        The cap bounds the latency a flood on one key can add to the messages behind it (a full backlog
-        is ~MAX_BACKLOG decodes, a few ms) and keeps it from starving the other inputs; what it drops is
-        counted as `overloaded`. Each counter has one writer thread, so no lock is needed.
+        Once the loop runs, the cap bounds the latency a flood on one subscribed key expression can add to
+        the messages behind it (a full backlog is ~MAX_BACKLOG decodes, a few ms) and keeps it from starving
+        the station's other inputs; what it drops is counted as `overloaded`. Before the loop starts nothing
+        drains the queue, so nothing is dropped; the emergency stop is never capped (`capped=False`).
+        Each counter has one writer thread (a client session delivers one subscriber's samples on one
+        Zenoh task), so no lock is needed.
         """
         q, queued, taken, dropped = self._arrivals, self._queued, self._taken, self._dropped
+        cap = MAX_BACKLOG if capped else None
 
         def on_sample(sample) -> None:
-            if queued[idx] - taken[idx] >= MAX_BACKLOG:
+            if cap is not None and self._running and queued[idx] - taken[idx] >= cap:
                 dropped[idx] += 1
                 return
             queued[idx] += 1
@@ -274,15 +284,15 @@ class StationRuntime:
             return
 
     def _adapt_spin(self) -> None:
-        """Spin for the 95th percentile of the recent timed waits' oversleep plus a margin, within bounds:
+        """Spin for the 99th percentile of the recent timed waits' oversleep plus a margin, within bounds:
         a fixed spin either wastes a core's time on a quiet machine or wakes late on a busy one."""
         over = [d for d in self._oversleep_ns if d > 0]  # a wait cut short by an arrival is not an oversleep
         self._oversleep_ns.clear()
         if len(over) < 50:
             return
         over.sort()
-        p95 = over[int(0.95 * (len(over) - 1))]
-        self.spin_ns = min(max(p95 + SPIN_MARGIN_NS, SPIN_MIN_NS), self.spin_max_ns)
+        p99 = over[int(0.99 * (len(over) - 1))]
+        self.spin_ns = min(max(p99 + SPIN_MARGIN_NS, SPIN_MIN_NS), self.spin_max_ns)
 
     def _count_dropped(self) -> None:
         if any(self._dropped):
@@ -331,7 +341,6 @@ class StationRuntime:
         self.signals.meta["t0_ns"] = t0
         end_ns = t0 + self.duration_ns
         log.info("t0 = %d; running %.1f s at %.0f Hz", t0, self.duration_ns * 1e-9, 1e9 / self.period_ns)
-        next_tick = t0
         next_announce = t0
         next_segment = t0 + int(SEGMENT_S * 1e9)
         writer = None
@@ -345,19 +354,33 @@ class StationRuntime:
         set_timer_slack_ns(1)
         # A thread holding the GIL (the segment writer encoding a second of signals, a Zenoh callback) keeps
         # it until the switch interval ends when the loop asks for it: 5 ms by default, 0.2 ms here.
+        switch_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+        self._running = True
+        try:
+            self._loop(t0, end_ns, writer, next_announce, next_segment)
+        finally:
+            self._running = False
+            sys.setswitchinterval(switch_interval_s)  # process-wide: give it back
+        return self.stats
+
+    def _loop(self, t0: int, end_ns: int, writer, next_announce: int, next_segment: int) -> None:
+        """The wall-clock loop of `run` (and its end: loop stats, peak RSS, the last signal segment)."""
+        next_tick = t0
         rec = self.signals.record
         viz = getattr(self.station, "viz", None)
         while not self.stop.is_set():
             now = time.time_ns()
             if now >= end_ns:
                 break
-            wake, is_tick = next_tick, True
+            wake = next_tick
             for inbox in self._inboxes:
                 r = inbox.next_release_ns()
                 if r is not None and r < wake:
-                    wake, is_tick = r, False
-            self._wait_until(wake, spin=is_tick)
+                    wake = r
+            # A release only sleeps, unless the tick follows within the spin: then waking late would
+            # make the tick late too.
+            self._wait_until(wake, spin=next_tick - wake <= self.spin_ns)
             self._release()
             now = time.time_ns()
             if now < next_tick:
@@ -399,7 +422,6 @@ class StationRuntime:
         if writer is not None:
             self._segments.put(None)
             writer.join(timeout=10)
-        return self.stats
 
     def _write_segments(self) -> None:
         """Writer thread: one append-only signal segment per second, so a killed station loses ≤ 1 s."""

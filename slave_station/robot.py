@@ -44,8 +44,6 @@ _IK_MAX_AIM_OFFSET_M = 0.005
 """Largest re-aim offset (the bias is below 1 mm where the target is reachable)."""
 
 
-_ZERO_VEL_7 = [[0.0]] * 7
-
 JOINT_SPEED_MARGIN = 0.99
 """Fraction of the joint velocity limits the joint targets may use per tick."""
 
@@ -59,9 +57,9 @@ class RobotConfig:
     substeps: int = 4
     """Physics steps per control tick."""
     ik_every_ticks: int = 1
-    """Control ticks per full IK solve. Above 1 (a 1 kHz loop), the ticks in between move the joints by the
-    position Jacobian's damped pseudo-inverse from the last solve: the target moves well under a millimetre
-    between solves, where the first-order step is exact to micrometres, at ~5 % of a solve's cost."""
+    """Control ticks per full IK solve. Above 1 (a 1 kHz loop), the ticks in between follow the solutions'
+    trend plus a first-order Jacobian step that keeps the pen's orientation: the target moves well under a
+    millimetre between solves, where that step is exact to micrometres, at a fraction of a solve's cost."""
     gui: bool = False
     """Open PyBullet's GUI instead of DIRECT (only one GUI per process)."""
     surface: str = "soft_silicon"
@@ -162,6 +160,7 @@ class IiwaSim:
             raise ValueError(f"{self.urdf_path.name} lacks joints {missing}")
         arm = [by_name[n] for n in self.JOINT_NAMES]
         self._joint_ids = [int(info[0]) for info in arm]
+        self._zero_vel = [[0.0] for _ in self._joint_ids]
         self.lower_rad = np.array([info[8] for info in arm])
         self.upper_rad = np.array([info[9] for info in arm])
         self.effort_limit_n_m = np.array([info[10] for info in arm])
@@ -370,7 +369,7 @@ class IiwaSim:
             self._twin,
             self._joint_ids,
             [[x] for x in q.tolist()],
-            _ZERO_VEL_7,
+            self._zero_vel,
             physicsClientId=self._ik_client,
         )
 
@@ -445,20 +444,28 @@ class IiwaSim:
             self._ik_q, self._ik_x, self._ik_J_pinv = q_sol, x_raw, J_pinv
             self._ik_tick = 1
         elif self._ik_tick >= N:  # one IK call for this tick's target, refined next tick
-            self._ik_pending = (self._ik_call(x_target + self._ik_aim_offset_m, q_now), x_target.copy())
+            self._ik_pending = (
+                self._ik_call(x_target, q_now),
+                x_target.copy(),
+            )  # refinement removes the bias
         frac = self._ik_tick / N
         self._ik_tick += 1
         x_trend = self._ik_x + self._ik_dx * frac
         return self._ik_q + self._ik_dq * frac + self._ik_J_pinv @ (x_target - x_trend)
 
     def _position_jacobian_pinv(
-        self, q: np.ndarray, damping_m: float = 1e-3, twin_at_q: bool = False
+        self, q: np.ndarray, damping: float = 1e-3, twin_at_q: bool = False
     ) -> np.ndarray:
-        """(7, 3) damped pseudo-inverse Jᵀ (J Jᵀ + λ² I)⁻¹ of the tool-tip position Jacobian at q."""
+        """(7, 3): joint motion per tool-tip displacement that keeps the tool's orientation, to first order.
+
+        The position columns of the damped pseudo-inverse Jᵀ (J Jᵀ + λ² I)⁻¹ of the full 6×7 tool-tip
+        Jacobian (linear over angular rows) at q: a displacement asked with zero rotation, so the pen stays
+        vertical between IK solves.
+        """
         if not twin_at_q:
             self._set_twin(q)
         zeros = [0.0] * len(self._joint_ids)
-        J_lin, _ = pb.calculateJacobian(
+        J_lin, J_ang = pb.calculateJacobian(
             self._twin,
             self._tip_link,
             [0.0, 0.0, 0.0],
@@ -467,8 +474,8 @@ class IiwaSim:
             zeros,
             physicsClientId=self._ik_client,
         )
-        J = np.asarray(J_lin)
-        return J.T @ np.linalg.inv(J @ J.T + damping_m**2 * np.eye(3))
+        J = np.vstack([np.asarray(J_lin), np.asarray(J_ang)])
+        return (J.T @ np.linalg.inv(J @ J.T + damping**2 * np.eye(6)))[:, :3]
 
     def _environment_force_n(self) -> np.ndarray:
         """F_se from the flange sensor with the pen's weight and inertia removed, world frame.

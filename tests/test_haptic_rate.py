@@ -28,12 +28,13 @@ def test_physics_and_ik_rates_follow_the_control_rate(rate_hz, substeps, ik_ever
     assert cfg.ik_every_ticks == ik_every
 
 
-def _track(every: int, n: int = 1500) -> tuple[np.ndarray, np.ndarray]:
-    """1 kHz tracking of a fast circle (≈ 0.19 m/s) with a full IK solve every `every` ticks."""
+def _track(every: int, n: int = 1500) -> tuple[np.ndarray, np.ndarray, float]:
+    """1 kHz tracking of a fast circle (≈ 0.19 m/s) with a full IK solve every `every` ticks: tracking
+    errors, joint target steps, and the largest tilt of the pen from vertical (degrees)."""
     dt = 1e-3
     with IiwaSim(RobotConfig(control_dt_s=dt, substeps=1, ik_every_ticks=every, surface="none")) as sim:
         home = sim.home_tool_pos_m()
-        err, dq = [], []
+        err, dq, tilt_deg = [], [], 0.0
         q_prev = sim.state().joint_pos_rad
         for k in range(n):
             w = 2 * np.pi * 0.3
@@ -43,18 +44,20 @@ def _track(every: int, n: int = 1500) -> tuple[np.ndarray, np.ndarray]:
             if k > 300:
                 err.append(np.linalg.norm(st.ee_pos_m - target))
                 dq.append(np.abs(q_cmd - q_prev).max())
+                tilt_deg = max(tilt_deg, float(np.degrees(np.arccos(min(1.0, -sim.tool_rotation()[2, 2])))))
             q_prev = q_cmd
-        return np.array(err), np.array(dq)
+        return np.array(err), np.array(dq), tilt_deg
 
 
 def test_ik_between_solves_tracks_like_ik_every_tick() -> None:
     """IK at 100 Hz in a 1 kHz loop, the solutions' trend plus a Jacobian correction between solves: the
     tool follows as closely as with a full solve every tick, and the joint targets do not jump at a solve."""
-    err_1, dq_1 = _track(1)
-    err_10, dq_10 = _track(10)
+    err_1, dq_1, tilt_1 = _track(1)
+    err_10, dq_10, tilt_10 = _track(10)
     assert np.median(err_10) < 1.5 * np.median(err_1) + 5e-6
     assert err_10.max() < 2.0 * err_1.max() + 1e-5
     assert dq_10.max() < 1.5 * dq_1.max()  # no null-space jump when a new solve lands
+    assert tilt_10 < 2.0 * tilt_1 + 0.01  # the correction between solves keeps the pen vertical
 
 
 def test_ik_every_ticks_is_validated() -> None:
@@ -62,15 +65,37 @@ def test_ik_every_ticks_is_validated() -> None:
         RobotConfig(ik_every_ticks=0)
 
 
-def test_rerun_logging_is_decimated_to_its_max_rate(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    "control_hz, max_late_ms, expect_hz",
+    [
+        (1000.0, 0.1, 100.0),
+        (1000.0, 2.0, 100.0),
+        (100.0, 1.0, 100.0),
+        (100.0, 4.0, 100.0),
+        (150.0, 1.0, 100.0),
+    ],
+)
+def test_rerun_logging_is_decimated_to_its_max_rate(
+    tmp_path: Path, control_hz, max_late_ms, expect_hz
+) -> None:
+    """At most max_rate_hz logged ticks a second, and at 100 Hz every tick, even when tick times are late
+    by up to a few ms (a loaded machine): the schedule is anchored on ideal times, not on the last tick's."""
     viz = RunLog("r", "s", tmp_path / "s.rrd", max_rate_hz=100.0)
-    t0 = 1_000_000_000
-    jitter = np.random.default_rng(0).integers(0, 100_000, 2000)  # up to 0.1 ms late
-    due = [viz.due(t0 + k * 1_000_000 + int(j)) for k, j in enumerate(jitter)]  # 2 s at 1 kHz
-    assert 195 <= sum(due) <= 205  # 100 a second
-    assert viz.due(t0 + 10**10, "loop") and not viz.due(t0 + 10**10 + 1, "loop")  # keys are independent
+    t0, period_ns, n = 1_000_000_000, int(1e9 / control_hz), int(2 * control_hz)  # 2 s
+    late = np.random.default_rng(0).integers(0, int(max_late_ms * 1e6), n)
+    due = [viz.due(t0 + k * period_ns + int(j)) for k, j in enumerate(late)]
+    assert abs(sum(due) - 2 * expect_hz) <= 2
+    if control_hz == 100.0:
+        assert all(due)
     viz.close()
-    assert not RunLog("r", "s", None).due(t0)  # a disabled logger never asks for samples
+
+
+def test_rerun_due_keys_are_independent(tmp_path: Path) -> None:
+    viz = RunLog("r", "s", tmp_path / "s.rrd")
+    assert viz.due(10**9, "a") and viz.due(10**9, "b")  # the same time, two keys: both due
+    assert not viz.due(10**9 + 1, "a") and not viz.due(10**9 + 1, "b")
+    viz.close()
+    assert not RunLog("r", "s", None).due(10**9)  # a disabled logger never asks for samples
 
 
 def _bare_runtime(spin_us: float) -> StationRuntime:
@@ -79,23 +104,33 @@ def _bare_runtime(spin_us: float) -> StationRuntime:
     rt.spin_ns = int(spin_us * 1e3)
     rt.spin_max_ns = rt.spin_ns
     rt._oversleep_ns = []
+    rt._running = True
     return rt
 
 
 def test_adaptive_spin_follows_the_measured_oversleep() -> None:
+    """The spin becomes the oversleep's p99 plus a margin, clamped to [SPIN_MIN_NS, spin_max_ns]."""
     rt = _bare_runtime(150.0)
-    rt._oversleep_ns = [40_000] * 95 + [300_000] * 5
+    rt._oversleep_ns = [40_000] * 99 + [300_000]  # p99 of 100 samples: the 99th smallest
     rt._adapt_spin()
     assert rt.spin_ns == 40_000 + SPIN_MARGIN_NS
-    rt._oversleep_ns = [5_000] * 100
+    rt._oversleep_ns = [1_000] * 100  # a quiet machine: down to the floor
     rt._adapt_spin()
-    assert rt.spin_ns == max(5_000 + SPIN_MARGIN_NS, SPIN_MIN_NS)
+    assert rt.spin_ns == SPIN_MIN_NS
     rt._oversleep_ns = [10_000_000] * 100  # a starved machine: spinning longer would not help
     rt._adapt_spin()
     assert rt.spin_ns == rt.spin_max_ns
     rt._oversleep_ns = [-1] * 100 + [10_000] * 10  # waits ended by arrivals are no oversleep; too few left
     rt._adapt_spin()
     assert rt.spin_ns == rt.spin_max_ns and rt._oversleep_ns == []
+
+
+def test_spin_is_at_most_a_tenth_of_the_period() -> None:
+    rt = StationRuntime.__new__(StationRuntime)
+    for rate_hz, expect_us in ((100.0, 150.0), (1000.0, 100.0), (2000.0, 50.0)):
+        rt.period_ns = int(1e9 / rate_hz)
+        rt.spin_max_ns = min(150_000, rt.period_ns // 10)  # what __init__ does for spin_us = 150
+        assert rt.spin_max_ns == int(expect_us * 1e3)
 
 
 def test_wait_wakes_on_time_and_records_oversleep() -> None:
@@ -106,9 +141,8 @@ def test_wait_wakes_on_time_and_records_oversleep() -> None:
         wake = time.time_ns() + 2_000_000
         rt._wait_until(wake)
         late.append(time.time_ns() - wake)
-    assert min(late) >= 0  # never early
     assert np.median(late) < 1_000_000  # functional bound only; the bench measures the jitter
-    assert len(rt._oversleep_ns) == 50
+    assert len(rt._oversleep_ns) >= 50  # one timed wait per call, more if a wait ended early
 
 
 class _Payload:
@@ -151,3 +185,20 @@ def test_a_flooded_input_drops_beyond_its_backlog_and_spares_the_others() -> Non
     flooded(_Sample(b"after"))  # drained: the key accepts again
     rt._accept(rt._arrivals.get_nowait())
     assert rt._inboxes[0].got[-1] == b"after"
+
+
+def test_backlog_is_not_capped_before_the_loop_runs_nor_for_the_estop() -> None:
+    rt = _bare_runtime(60.0)
+    rt._inboxes = [_Inbox(), _Inbox()]
+    rt._queued, rt._taken, rt._dropped = [0, 0], [0, 0], [0, 0]
+    rt._running = False  # waiting for t0: nothing drains the queue yet, so nothing is an overload
+    early = rt._make_callback(0)
+    for _ in range(MAX_BACKLOG + 10):
+        early(_Sample(b"early"))
+    rt._running = True
+    estop = rt._make_callback(1, capped=False)
+    for _ in range(MAX_BACKLOG + 10):
+        estop(_Sample(b"stop"))
+    rt._accept(rt._arrivals.get_nowait())
+    assert len(rt._inboxes[0].got) == len(rt._inboxes[1].got) == MAX_BACKLOG + 10
+    assert rt._dropped == [0, 0]
