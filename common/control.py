@@ -112,7 +112,9 @@ class FixedArbitration:
 
 class LearnedArbitration:
     """DDPG2: the actor's tanh output → absolute co-pilot weight in `weight_bounds` (Remark 3), applied from
-    `initial_copilot_weight` through a rate limiter. Needs the task target (the paper's premise)."""
+    `initial_copilot_weight` through a rate limiter. Needs the task target (the paper's premise); the
+    observation (`common.ddpg.arbitration_obs`) carries the per-step least-squares weight and both errors'
+    magnitudes against it."""
 
     name = "ddpg"
 
@@ -146,7 +148,12 @@ class UnknownTargetArbitration:
     each source's acceleration energy E_s = EMA_τ(ẍ_s²) (from its Kalman state, τ = `window_s`) sets the
     co-pilot weight w = E_m^p / (E_m^p + E_c^p): ½ when both are alike, toward the co-pilot when the master
     is the rougher, mapped into `weight_bounds` and applied through the rate limiter from
-    `initial_copilot_weight`. `floor_m_s2` keeps the ratio defined when both are at rest.
+    `initial_copilot_weight`. `floor_m_s2` keeps the ratio defined when both are at rest; set between the
+    task's own acceleration and an excursion's, it also keeps the weight near ½ until one source is clearly
+    the rougher. Defaults (τ 0.15 s, p 8, floor 0.08 m/s²; were 0.25 s, 2, 0.02) chosen on replicate seeds
+    101–106 of the dual- and triple-pilot scenarios, not the reported seeds 0–4: against `fixed_half` there
+    0.94× (dual) and 0.79× (triple), against 1.00× and 0.88× before. Slow co-pilot errors (5 cm over 5 s)
+    add too little acceleration to be seen, which bounds what this cue can do on the dual-pilot run.
     """
 
     name = "unknown_target"
@@ -156,9 +163,9 @@ class UnknownTargetArbitration:
         weight_bounds: tuple[float, float],
         initial_copilot_weight: float,
         max_weight_rate_per_s: float,
-        window_s: float = 0.25,
-        power: float = 2.0,
-        floor_m_s2: float = 0.02,
+        window_s: float = 0.15,
+        power: float = 8.0,
+        floor_m_s2: float = 0.08,
     ) -> None:
         weight_from_action(0.0, weight_bounds)
         if window_s <= 0 or power <= 0 or floor_m_s2 <= 0:

@@ -11,15 +11,26 @@ Agents, per Cartesian axis with weights shared across axes (DESIGN.md §2):
   (ẋ_d·age / D_SCALE, ½ẍ_d·age² / D_SCALE, age / 1 s) with age = the measured message age. The products are
   the kinematic displacements over the age, so the paper-sized actor (3 ReLU units) can express an
   age-dependent gain, which it could not do from (ẋ_d, ẍ_d, age) with one hidden layer of three.
-- DDPG2 arbitration, Eq. 13–14. Observation (|x_mf − x_ref| / E_SCALE, |x_cpf − x_ref| / E_SCALE): the
-  magnitudes of each source's error against the known target (which source to trust does not depend on the
-  error's sign). The agent picks the weight it wants now; the rate limiter that follows (from
-  `initial_copilot_weight`) is a safety shell outside its loop. Trained with the limiter inside the loop
-  (and the applied weight in the observation), one action moves one step's reward 50× less than it moves
-  the target, and DDPG learned nothing better than `fixed_half` (measured: 18.0 mm held-out against
-  19.2 mm). The actor's tanh output maps to an absolute co-pilot weight
-  w = lo + (hi − lo)·(tanh(u) + 1)/2 in `weight_bounds` = [lo, hi], so Remark 3's bounds change without
-  retraining.
+- DDPG2 arbitration, Eq. 13–14. Observation per axis: φ = atanh(2·w_ls − 1) in ±LOGIT_CLIP, with
+  w_ls = clip(e_m / (e_m − e_c), 0, 1), e_m = x_mf − x_ref, e_c = x_cpf − x_ref against the known target:
+  Eq. 13 solved for the weight that zeroes X_e2 this tick, or the nearer source when the target does not
+  lie between them. Why: the earlier observation (|e_m|, |e_c|) threw the errors' signs away, so the agent
+  could only follow the better source; when the sources miss the target on opposite sides (the restored
+  master leads, the co-pilot's filter lags) a blend cancels most of the error, and that is where the
+  windowed oracle gained its factor of 2 on the triple-pilot run. Measured on development seeds of that
+  run (not the reported ones), fitting the actor directly on the blend error: magnitudes only, the best
+  3-unit actor stays at 1.6× the oracle; signed errors need a wide actor (two layers of 16: 1.0×); φ makes
+  the per-step optimum one straight line in the actor's tanh space (u = φ), which the paper's
+  one hidden layer of three represents (1.0×). Adding |e_m|, |e_c| beside φ let DDPG drift from that line
+  (2.1× in one trial), so φ is the whole observation. The agent thus learns a monotone map from a
+  closed-form weight; the training table reports that closed form as the baseline `least_squares`.
+  The agent picks the weight it wants now; the rate limiter that follows (from `initial_copilot_weight`)
+  is a safety shell outside its loop. Trained with the limiter inside the loop (and the applied weight in
+  the observation), one action moves one step's reward 50× less than it moves the target, and DDPG
+  learned nothing better than `fixed_half` (measured: 18.0 mm held-out against 19.2 mm). The actor's
+  tanh output maps to an absolute co-pilot weight w = lo + (hi − lo)·(tanh(u) + 1)/2 in
+  `weight_bounds` = [lo, hi], so Remark 3's bounds change without retraining (w_ls is computed on [0, 1];
+  the bounds only rescale the output).
 
 Rewards use |X_e| (DESIGN.md §3): `paper` is Eq. 12/14 with the magnitude fix, `dense` is −|X_e| in metres.
 """
@@ -37,12 +48,14 @@ A_SCALE_M_S2 = 0.5  # acceleration feature scale
 D_SCALE_M = 0.05  # displacement feature scale (ddpg_age)
 AGE_SCALE_S = 1.0
 E_SCALE_M = 0.05  # arbitration error feature scale
+LOGIT_CLIP = 3.0  # arbitration: atanh(2·w_ls − 1) clipped to ±3 (w_ls within [0.0025, 0.9975])
+LS_MIN_GAP_M = 1e-5  # sources closer than this: the weight does not matter, φ = 0 (w_ls = ½)
 FEATURE_CLIP = 5.0  # restoration features are clipped to ±5 (about 8 σ of what training episodes show)
 DENSE_REWARD_SCALE_M = 1.0  # dense reward: −|X_e| in metres
 
 RESTORATION_MODES = ("ddpg", "ddpg_age")
 REWARDS = ("paper", "dense")
-OBS_DIM = {"ddpg": 2, "ddpg_age": 3, "arbitration": 2}
+OBS_DIM = {"ddpg": 2, "ddpg_age": 3, "arbitration": 1}
 MODEL_FORMAT = 1
 WIDE_CRITIC_HIDDEN = (64, 64)
 """The critic we train with by default. The paper's 5-5-5-2 ReLU critic dies on these tasks (measured: 10 %
@@ -89,16 +102,16 @@ def paper_reward(error_m: np.ndarray | float) -> np.ndarray:
     return np.where(e > 0.1, -10.0 * e, np.where(e > 0.01, 2.0, 10.0))
 
 
-def dense_reward(error_m: np.ndarray | float) -> np.ndarray:
-    """The dense variant: −|X_e| in metres."""
-    return -np.abs(np.asarray(error_m, dtype=np.float64)) / DENSE_REWARD_SCALE_M
+def dense_reward(error_m: np.ndarray | float, scale_m: float = DENSE_REWARD_SCALE_M) -> np.ndarray:
+    """The dense variant: −|X_e| / scale (default: in metres)."""
+    return -np.abs(np.asarray(error_m, dtype=np.float64)) / scale_m
 
 
-def reward(kind: str, error_m: np.ndarray | float) -> np.ndarray:
+def reward(kind: str, error_m: np.ndarray | float, dense_scale_m: float = DENSE_REWARD_SCALE_M) -> np.ndarray:
     if kind == "paper":
         return paper_reward(error_m)
     if kind == "dense":
-        return dense_reward(error_m)
+        return dense_reward(error_m, dense_scale_m)
     raise ValueError(f"unknown reward {kind!r}; expected one of {REWARDS}")
 
 
@@ -133,14 +146,22 @@ def restoration_obs(mode: str, X_d: np.ndarray, age_s: float | np.ndarray) -> np
 
 
 def arbitration_obs(x_mf_m: np.ndarray, x_cpf_m: np.ndarray, x_ref_m: np.ndarray) -> np.ndarray:
-    """Observation rows (n_axes, 2): |e_m| / E_SCALE, |e_c| / E_SCALE, clipped to FEATURE_CLIP."""
-    x_mf_m = np.asarray(x_mf_m, dtype=np.float64)
-    obs = np.empty((*x_mf_m.shape, 2))
-    np.subtract(x_mf_m, x_ref_m, out=obs[..., 0])
-    np.subtract(x_cpf_m, x_ref_m, out=obs[..., 1])
-    np.abs(obs, out=obs)
-    obs *= 1.0 / E_SCALE_M
-    return np.minimum(obs, FEATURE_CLIP, out=obs)
+    """Observation rows (n_axes, 1) (a scalar axis: (1, 1)): φ = atanh(2·w_ls − 1), within ±LOGIT_CLIP.
+
+    With e_m, e_c the sources' errors, 2·w_ls − 1 = (e_m + e_c) / (e_m − e_c) before the clip to [0, 1],
+    which the clip to ±tanh(LOGIT_CLIP) includes; sources closer than LS_MIN_GAP_M give φ = 0 (w_ls = ½).
+    Few numpy calls: this runs on every slave tick."""
+    x_mf_m = np.array(x_mf_m, dtype=np.float64, ndmin=1)  # a scalar axis gives one row
+    gap = x_mf_m - x_cpf_m  # e_m − e_c
+    q = x_mf_m + x_cpf_m  # e_m + e_c, after subtracting 2·x_ref
+    q -= x_ref_m
+    q -= x_ref_m
+    near = np.abs(gap) <= LS_MIN_GAP_M
+    np.divide(q, gap, out=q, where=~near)  # Eq. 13 solved for X_e2 = 0
+    q[near] = 0.0
+    lim = np.tanh(LOGIT_CLIP)
+    np.clip(q, -lim, lim, out=q)
+    return np.arctanh(q, out=q)[..., None]
 
 
 def weight_from_action(action: np.ndarray, weight_bounds: tuple[float, float]) -> np.ndarray:

@@ -24,7 +24,8 @@ of them (see `EpisodeSpec`).
   0–2 % (TCP-like).
 - `teleop/Arbitration-v0` (`ArbitrationEnv`, DDPG2). X_mf is the received master state restored by linear
   extrapolation over the measured age (the agent must not depend on one restoration model), X_cpf comes over
-  the LAN. Observation: `common.ddpg.arbitration_obs` (|x_mf − x_ref| / 5 cm, |x_cpf − x_ref| / 5 cm).
+  the LAN. Observation: `common.ddpg.arbitration_obs`, Box[−3, 3]: φ = atanh(2·w_ls − 1), the per-step
+  least-squares weight w_ls = clip(e_m / (e_m − e_c), 0, 1) (e = source − x_ref) in the actor's tanh space.
   Action: tanh-space u in Box[−1, 1], mapped to the absolute co-pilot weight in `weight_bounds`
   (`common.ddpg.weight_from_action`). With `max_weight_rate_per_s` set, the weight moves from
   `initial_copilot_weight` through `common.control.RateLimiter` inside the loop; training leaves it out
@@ -41,6 +42,8 @@ from gymnasium import spaces
 
 from common.control import RateLimiter, blend, extrapolate
 from common.ddpg import (
+    DENSE_REWARD_SCALE_M,
+    LOGIT_CLIP,
     OBS_DIM,
     RESTORATION_MODES,
     REWARDS,
@@ -286,13 +289,15 @@ class ArbitrationEnv(_EpisodeEnv):
         initial_copilot_weight: float = 0.5,
         max_weight_rate_per_s: float | None = None,
         kalman_preset: str = "paper",
+        dense_scale_m: float = DENSE_REWARD_SCALE_M,
     ) -> None:
         super().__init__(reward_kind, episode_steps, True, 0.5, kalman_preset)
+        self.dense_scale_m = float(dense_scale_m)
         self.weight_bounds = (float(weight_bounds[0]), float(weight_bounds[1]))
         self.initial_copilot_weight = float(initial_copilot_weight)
         self.max_weight_rate_per_s = max_weight_rate_per_s  # None: no limiter in the agent's loop
-        n = OBS_DIM["arbitration"]  # |e_m|, |e_c| (scaled)
-        self.observation_space = spaces.Box(0.0, OBS_LIMIT, shape=(n,), dtype=np.float32)
+        n = OBS_DIM["arbitration"]  # φ, the least-squares weight in the actor's tanh space
+        self.observation_space = spaces.Box(-LOGIT_CLIP, LOGIT_CLIP, shape=(n,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)  # tanh(u)
         self._X_mf: np.ndarray | None = None
         self.limiter = self._new_limiter()
@@ -304,8 +309,9 @@ class ArbitrationEnv(_EpisodeEnv):
     def _obs(self) -> np.ndarray:
         k = min(self.k, self.episode_steps - 1)
         s = self.sig
-        o = arbitration_obs(self._X_mf[k, 0], s.X_cpf[k, 0], s.x_ref_m[k])
-        return np.asarray(o, dtype=np.float32).reshape(-1)
+        o = np.asarray(arbitration_obs(self._X_mf[k, 0], s.X_cpf[k, 0], s.x_ref_m[k]), dtype=np.float32)
+        sp = self.observation_space
+        return np.clip(o.reshape(-1), sp.low, sp.high)  # float32 rounding stays inside the space
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self._start(seed, options)
@@ -320,7 +326,7 @@ class ArbitrationEnv(_EpisodeEnv):
         w = float(self.limiter.step(target, DT_S)[0])
         x_sc = blend(np.array([w]), s.X_cpf[k][None], self._X_mf[k][None])[0, 0]  # Eq. 13
         e2 = x_sc - s.x_ref_m[k]  # X_e2 = X_sc − X_ref
-        r = float(reward(self.reward_kind, e2))
+        r = float(reward(self.reward_kind, e2, self.dense_scale_m))
         terminated, truncated = self._advance()
         return self._obs(), r, terminated, truncated, {"error_m": e2, "weight": w}
 

@@ -35,6 +35,12 @@ DELAYS_S = (0.0, 0.1, 0.25, 0.5, 0.75, 1.0)
 NO_ERRORS = "no operator errors (tremor and filters only)"
 
 
+def _stale(worst_age_s: float) -> float:
+    """`safety.stale_after_s` for a run whose commands may be `worst_age_s` old: the shipped 1 s unless the
+    link makes commands older (a 1 s delay would otherwise leave every command stale, nothing to measure)."""
+    return max(1.0, worst_age_s + 0.25)
+
+
 def variant(s: Scenario, **changes) -> Scenario:
     """A copy of `s` with dotted keys replaced, e.g. variant(s, **{"link.forward_delay_s": 0.2})."""
     d = s.to_dict()
@@ -320,7 +326,8 @@ def generate(
         vals: dict[str, list[float]] = {k: [] for k in curve}
         for seed in seeds[:curve_seeds]:
             for mode in ("ddpg", "ddpg_age"):
-                s = variant(replicate(triple0, seed), **{"link.forward_delay_s": d, "restoration.mode": mode})
+                changes = {"link.forward_delay_s": d, "restoration.mode": mode}
+                s = variant(replicate(triple0, seed), **changes, **{"safety.stale_after_s": _stale(d)})
                 m = run(s, out / "delay" / f"{mode}_{d:.2f}_seed{seed}")
                 vals[mode].append(m["rmse_x"]["restored_vs_master_fused"])
             b = m["baselines"]["restored_vs_master_fused_x"]
@@ -353,7 +360,13 @@ def generate(
         "radius 0.15 m, period 7 s": lambda s: variant(s, **{"task.radius_m": 0.15, "task.period_s": 7.0}),
         "figure-eight, period 14 s": lambda s: variant(s, **{"task.shape": "figure8", "task.period_s": 14.0}),
         "delay 0.8 s, jitter 50 ms, loss 2 %": lambda s: variant(
-            s, **{"link.forward_delay_s": 0.8, "link.jitter_s": 0.05, "link.loss": 0.02}
+            s,
+            **{
+                "link.forward_delay_s": 0.8,
+                "link.jitter_s": 0.05,
+                "link.loss": 0.02,
+                "safety.stale_after_s": _stale(0.8 + 0.05 + 2 * 0.2),  # two retransmissions
+            },
         ),
         "Kalman preset consistent (agents trained on paper)": lambda s: variant(
             s, **{"kalman.preset": "consistent"}
@@ -438,10 +451,14 @@ def generate(
         f"floor. Even the windowed oracle reaches only {mean(oracle) / mean(t_mf):.3f}. Our operators' "
         f"errors are smaller than the paper's (master fused {mf_mm:.1f} mm here, "
         f"{PAPER['triple']['master_fused'] * 1e3:.1f} mm there), which shrinks the denominator.",
-        f"- Triple pilot, ddpg = {mean(t_final) / mean(oracle):.2f}× the oracle (target 1.25×): the "
-        "oracle blends both sources inside each 0.5 s window and so cancels part of the filters' lag; "
-        "a weight chosen from the error magnitudes follows the better source instead. While the co-pilot "
-        "errs at the start, the master's restored command, restoration error included, is followed.",
+        f"- Triple pilot, ddpg = {mean(t_final) / mean(oracle):.2f}× the oracle (target 1.25×, "
+        f"{'met' if mean(t_final) <= 1.25 * mean(oracle) else 'missed'}): the oracle blends both sources "
+        "inside each 0.5 s window and so cancels part of the filters' lag where the target lies between "
+        "them (the restored master leads, the co-pilot's filter lags). A weight chosen from the errors' "
+        "magnitudes alone can only follow the better source; DDPG2's observation therefore carries the "
+        "per-step least-squares weight (Eq. 13 solved for X_e2 = 0, common/ddpg.py), and the agent learns "
+        "the map from it to the weight. Against the closed-form least-squares weight itself (training "
+        "table, baseline `least_squares`) the learned actor is an approximation, not an improvement.",
         f"- Restoration at 0.5 s = {best_rest / mean(r_none):.2f}× none (target 0.3×): the masters' "
         "scheduled errors are excursions of 4–6 cm over 2–2.5 s that begin after the received state was "
         "sent, which no causal restoration can foresee (compare the generalisation rows with other or no "
@@ -493,6 +510,7 @@ def _training_section() -> list[str]:
         return ["### Training", "", "models/ddpg_training.json is missing: run `teleop train`.", ""]
     meta = json.loads(path.read_text())
     rows = []
+    notes: list[str] = []
     for name, e in meta.items():
         for rw, r in e["rewards"].items():
             shipped = "✓" if rw == e["shipped_reward"] else ""
@@ -501,15 +519,34 @@ def _training_section() -> list[str]:
             )
         base = ", ".join(f"{k} {v * 1e3:.2f}" for k, v in e["eval"]["baselines_rmse_m"].items())
         rows.append([name, "baselines", "", "", base, ""])
+        changed = e.get("paper_settings_changed", [])
+        if changed or e.get("n_seeds", 1) > 1:
+            what = ", ".join(f"{k} = {e['settings'][k]}" for k in changed) or "none"
+            line = f"- {name}: paper settings changed: {what}."
+            if e.get("n_seeds", 1) > 1:
+                total = sum(r.get("wall_s_all_seeds", r["wall_s"]) for r in e["rewards"].values())
+                per = "; ".join(
+                    f"{rw}: " + ", ".join(f"{v * 1e3:.2f}" for v in r["eval_rmse_m_per_seed"].values())
+                    for rw, r in e["rewards"].items()
+                )
+                line += (
+                    f" {e['n_seeds']} training seeds per reward, the best on the held-out episodes kept "
+                    f"(held-out RMSE per seed, mm: {per}; so the shipped row's held-out figure is a "
+                    f"selection, not an unbiased estimate); wall time of all seeds {total:.0f} s."
+                )
+            notes.append(line)
     return [
         "### Training (`teleop train`, held-out episodes of the training environments)",
         "",
         "stable-baselines3 DDPG, paper settings (actor 1×3 ReLU + tanh, γ 0.99, minibatch 100, buffer 10⁴, "
         "OU noise 0.01 decaying by 10⁻⁵ per step, 20 episodes × 2000 steps of 0.01 s), critic widened to "
-        "64-64 (the paper's 5-5-5-2 critic dies; see common/ddpg.py). One torch thread.",
+        "64-64 (the paper's 5-5-5-2 critic dies; see common/ddpg.py). One torch thread. The wall time is "
+        "that of the shipped seed's run.",
         "",
         _table(["agent", "reward", "steps", "wall s", "held-out RMSE (mm)", "shipped"], rows),
         "",
+        *notes,
+        *([""] if notes else []),
     ]
 
 

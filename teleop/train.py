@@ -16,6 +16,7 @@ import json
 import logging
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from common.ddpg import (
     ActorParams,
     PaperDdpgSettings,
     actor_forward,
+    arbitration_obs,
     save_actor,
     settings_dict,
 )
@@ -36,6 +38,17 @@ log = logging.getLogger(__name__)
 EVAL_SEED = 10_000  # held-out evaluation episodes use seeds EVAL_SEED + k (training uses --seed)
 EVAL_EPISODES = 6
 AGE_STEPS_FACTOR = 1  # the ddpg_age extension trains at the paper's budget too (20 episodes × 2000 steps)
+ARB_OVERRIDES: dict = {"gamma": 0.0, "noise_variance": 0.2}
+"""Where DDPG2's training leaves the paper's settings (an extension), and why. γ = 0: the arbitration action
+does not change the agent's next observation (the rate limiter is outside its loop, common/ddpg.py), so the
+only action-dependent part of the return is this step's reward; with γ = 0.99 the critic also fits about
+100 steps of other states' rewards, noise 100× the size of the action's own effect. OU scale 0.2 instead of
+0.01: with 0.01 the critic sees actions only in a narrow band around the actor's and one training seed of
+two stayed on a constant weight over half of φ's range. Development trials (one seed each, paper reward,
+held-out RMSE; the per-step least-squares weight reaches 6.01 mm): γ 0.99 / OU 0.01 7.33 mm, γ 0 / OU 0.01
+6.14 mm (seed 0) and 9.86 mm (seed 1), γ 0 / OU 0.2 6.24 mm (seed 1). DDPG still fails on some seeds
+(seed 2: 10.6 mm with the dense reward), hence several seeds and the held-out choice."""
+ARB_SEEDS = 3  # DDPG2 training seeds per reward; the best on the held-out episodes is kept
 
 
 def decaying_ou_noise(settings: PaperDdpgSettings, dt_s: float):
@@ -187,24 +200,38 @@ def _train_variants(
     baselines: dict[str, Callable],
     extra_meta: dict,
     critic: str = "wide",
+    overrides: dict | None = None,
+    n_seeds: int = 1,
 ) -> dict:
-    """Train one agent per reward, evaluate each and the baselines, ship the better as `<name>.npz`."""
-    settings = PaperDdpgSettings().trained(critic)
+    """Train one agent per reward (and per seed: `seed` … `seed + n_seeds − 1`), evaluate each on the held-out
+    episodes and the baselines, ship the best as `<name>.npz`. `overrides` replace paper settings
+    (an extension; recorded in the JSON)."""
+    settings = replace(PaperDdpgSettings().trained(critic), **(overrides or {}))
     results: dict[str, dict] = {}
     curves: dict[str, list[float]] = {}
     eval_env = env_factory("dense")
     for rw in rewards:
-        model, returns, wall_s = train_one(
-            lambda rw=rw: env_factory(rw), settings, steps, seed, f"{name}/{rw}"
-        )
-        meta = {"kind": kind, "reward": rw, "seed": seed, "steps": steps} | extra_meta
-        actor = export_actor(model, low, high, meta)
+        runs = []
+        for sd in range(seed, seed + n_seeds):
+            model, returns, wall_s = train_one(
+                lambda rw=rw: env_factory(rw), settings, steps, sd, f"{name}/{rw}/seed{sd}"
+            )
+            meta = {"kind": kind, "reward": rw, "seed": sd, "steps": steps} | extra_meta
+            actor = export_actor(model, low, high, meta)
+            rmse = evaluate(eval_env, actor)
+            log.info("%s/%s seed %d: %.1f s, held-out RMSE %.2f mm", name, rw, sd, wall_s, rmse * 1e3)
+            runs.append((rmse, sd, wall_s, returns, model, actor))
+        rmse, sd, wall_s, returns, model, actor = min(runs, key=lambda r: r[0])
         model.save(out / f"{name}_{rw}.zip")
         save_actor(out / f"{name}_{rw}.npz", actor)
-        rmse = evaluate(eval_env, actor)
         results[rw] = {"wall_s": wall_s, "eval_rmse_m": rmse, "episodes": len(returns), "returns": returns}
+        if n_seeds > 1:
+            results[rw] |= {
+                "seed": sd,
+                "wall_s_all_seeds": sum(r[2] for r in runs),
+                "eval_rmse_m_per_seed": {str(r[1]): r[0] for r in runs},
+            }
         curves[rw] = returns
-        log.info("%s/%s: %.1f s, held-out RMSE %.2f mm", name, rw, wall_s, rmse * 1e3)
     best = min(results, key=lambda r: results[r]["eval_rmse_m"])
     (out / f"{name}.npz").write_bytes((out / f"{name}_{best}.npz").read_bytes())
     plot_curves(out / f"{name}_learning_curve.png", curves, f"{name} ({kind}): episode returns")
@@ -216,10 +243,12 @@ def _train_variants(
         "sha256": sha256_file(out / f"{name}.npz"),
         "steps": steps,
         "seed": seed,
+        "n_seeds": n_seeds,
         "eval": {"episodes": EVAL_EPISODES, "seed0": EVAL_SEED, "baselines_rmse_m": base},
         "rewards": results,
         "settings": settings_dict(settings),
         "critic": critic,
+        "paper_settings_changed": sorted(overrides or {}),
     } | extra_meta
 
 
@@ -309,9 +338,23 @@ def train_ddpg2(args: argparse.Namespace) -> int:
         better_c = abs(s.X_cpf[k, 0] - s.x_ref_m[k]) < abs(env._X_mf[k, 0] - s.x_ref_m[k])
         return np.array([1.0 if better_c else -1.0])
 
+    def least_squares(env) -> np.ndarray:  # the per-step weight φ encodes (common.ddpg.arbitration_obs)
+        s, k = env.sig, env.k
+        phi = arbitration_obs(env._X_mf[k, 0], s.X_cpf[k, 0], s.x_ref_m[k])
+        return np.tanh(phi).reshape(1)
+
     baselines = {"fixed_half": fixed(0.5), "master_only": fixed(0.0), "copilot_only": fixed(1.0)}
     baselines["best_source"] = best_source  # the better source at each step (knows the target)
+    baselines["least_squares"] = least_squares
     rewards = REWARDS if args.reward == "both" else (args.reward,)
+    overrides = dict(ARB_OVERRIDES)
+    if args.gamma is not None:
+        overrides["gamma"] = args.gamma
+    if args.actor_hidden is not None:
+        overrides["actor_hidden"] = tuple(args.actor_hidden)
+    if args.noise is not None:
+        overrides["noise_variance"] = args.noise
+    overrides = {k: v for k, v in overrides.items() if getattr(PaperDdpgSettings(), k) != v}
     entries = {
         "arbitration": _train_variants(
             "arbitration_ddpg",
@@ -326,6 +369,8 @@ def train_ddpg2(args: argparse.Namespace) -> int:
             baselines,
             {"mode": "ddpg", "kalman_preset": preset, "weight_bounds_trained": [0.0, 1.0]},
             args.critic,
+            overrides,
+            args.n_seeds or ARB_SEEDS,
         )
     }
     _write_meta(out, entries)
@@ -368,6 +413,10 @@ def register(subparsers) -> None:
     tr.add_argument("--reward", choices=(*REWARDS, "both"), default="both")
     tr.add_argument("--mode", choices=("ddpg", "ddpg_age", "both"), default="both", help="ddpg1 only")
     tr.add_argument("--critic", choices=("wide", "paper"), default="wide", help="see common.ddpg")
+    tr.add_argument("--gamma", type=float, default=None, help="ddpg2 only (default: ARB_OVERRIDES)")
+    tr.add_argument("--noise", type=float, default=None, help="ddpg2 only: OU noise scale")
+    tr.add_argument("--actor-hidden", type=int, nargs="+", default=None, help="ddpg2 only")
+    tr.add_argument("--n-seeds", type=int, default=None, help="ddpg2 only: seeds per reward, best kept")
     for add in EXTRA_ARGS.values():
         add(tr)
     tr.set_defaults(func=cmd_train)

@@ -10,9 +10,11 @@ from common.control import (
     UnknownTargetArbitration,
 )
 from common.ddpg import (
+    LOGIT_CLIP,
     ActorParams,
     ModelError,
     actor_forward,
+    arbitration_obs,
     dense_reward,
     load_actor,
     paper_reward,
@@ -97,13 +99,29 @@ def _inp(e_m: float, e_c: float, acc_m=0.0, acc_c=0.0, ref=True) -> ArbitrationI
 
 
 def test_learned_arbitration_rate_limits_from_the_initial_weight_within_bounds():
-    p = ActorParams((np.array([[1.0, 0.0]]),), (np.array([10.0]),), -1.0, 1.0, {"kind": "arbitration"})
+    p = ActorParams((np.array([[1.0]]),), (np.array([10.0]),), -1.0, 1.0, {"kind": "arbitration"})
     arb = LearnedArbitration(p, (0.0, 0.5), 0.2, max_weight_rate_per_s=2.0)  # the actor says "co-pilot"
     w = [arb.weights(_inp(0.05, 0.0))[0] for _ in range(30)]
     assert w[0] == pytest.approx(0.22) and np.all(np.diff(w) <= 0.02 + 1e-12)
     assert w[-1] == pytest.approx(0.5)  # the upper bound, reached through the limiter
     with pytest.raises(ValueError, match="task target"):
         arb.weights(_inp(0.0, 0.0, ref=False))
+
+
+def test_arbitration_obs_keeps_the_sign_the_least_squares_weight_needs():
+    ref = np.zeros(4)
+    e_m = np.array([0.004, -0.002, 0.03, 0.01])
+    e_c = np.array([-0.002, 0.006, 0.01, 0.03])
+    obs = arbitration_obs(e_m, e_c, ref)
+    assert obs.shape == (4, 1) and np.all(np.abs(obs) <= LOGIT_CLIP + 1e-9)  # float rounding of atanh
+    w = 0.5 * (np.tanh(obs[:, 0]) + 1.0)  # an actor with u = φ applies w_ls
+    # target between the sources: the blend that zeroes the error; both on one side: the nearer source
+    assert np.allclose(w[:2], [2 / 3, 0.25])
+    assert w[2] == pytest.approx(1.0, abs=0.003) and w[3] == pytest.approx(0.0, abs=0.003)
+    blended = w[:2] * e_c[:2] + (1 - w[:2]) * e_m[:2]
+    assert np.allclose(blended, 0.0)
+    same = arbitration_obs(np.array([0.01]), np.array([0.01]), np.zeros(1))
+    assert same[0, 0] == 0.0  # sources agree: the weight does not matter (w_ls = ½)
 
 
 def test_unknown_target_trusts_the_smoother_source_without_the_target():

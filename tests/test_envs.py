@@ -89,3 +89,19 @@ def test_a_short_training_run_saves_actors_that_load_and_act_within_bounds(tmp_p
     for Xk in X:
         w = arb.weights(ArbitrationInput(Xk, -Xk, np.zeros(3), 0.01))
         assert np.all((w >= 0.0) & (w <= 0.5))
+
+
+def test_train_ddpg2_command_keeps_the_best_seed_and_records_the_changed_settings(tmp_path):
+    import json
+
+    from teleop.cli import main
+
+    out = tmp_path / "models"
+    argv = ["train", "ddpg2", "--out", str(out), "--steps", "200", "--reward", "dense", "--n-seeds", "2"]
+    assert main(argv) == 0
+    e = json.loads((out / "ddpg_training.json").read_text())["arbitration"]
+    per_seed = e["rewards"]["dense"]["eval_rmse_m_per_seed"]
+    assert sorted(per_seed) == ["0", "1"] and e["rewards"]["dense"]["eval_rmse_m"] == min(per_seed.values())
+    assert e["settings"]["gamma"] == 0.0 and e["paper_settings_changed"] == ["gamma", "noise_variance"]
+    assert "least_squares" in e["eval"]["baselines_rmse_m"]
+    assert load_actor(out / "arbitration_ddpg.npz", kind="arbitration").obs_dim == OBS_DIM["arbitration"]
