@@ -84,6 +84,26 @@ def run(s: Scenario, out: Path, plots: bool = False) -> dict:
     return m
 
 
+def failover_share(run_dir: Path) -> tuple[int, float, float]:
+    """Measured ticks where the slave's safety fail-over, not the arbitration, chose the command (authority
+    other than blend), the share of final_vs_ref's squared x error on them, and the x RMSE on the others."""
+    from common.metrics import zoh
+    from common.signals import read_signals
+    from common.task import TaskPath
+
+    slave = read_signals(run_dir)["slave"]
+    s = scenario_from_dict(slave.meta["scenario"])
+    ticks, final = slave.get("final")
+    at = ticks[ticks >= int(slave.get("delayed")[0][0]) + int(s.warmup_s * 1e9)]
+    ref = TaskPath.from_config(s.task).position_m((at - int(slave.meta["t0_ns"])) * 1e-9)[:, 0]
+    x = zoh(ticks, final, at).reshape(len(at), 3, -1)[:, 0, 0]
+    t_a, auth = slave.get("authority")
+    other = zoh(t_a, auth, at)[:, 0] != 0  # 0: Authority.BLEND (slave_station.safety_layer)
+    e2 = (x - ref) ** 2
+    blended = float(np.sqrt(np.mean(e2[~other]))) if (~other).any() else float("nan")
+    return int(other.sum()), float(e2[other].sum() / e2.sum()) if e2.sum() > 0 else 0.0, blended
+
+
 def ms(values: list[float | None]) -> str:
     """mean ± std in millimetres over seeds."""
     v = np.array([x for x in values if x is not None], dtype=np.float64) * 1e3
@@ -390,8 +410,11 @@ def generate(
     base_ratio: tuple[float, float] | None = None
     for label, fn in variants.items():
         r_rest, r_none_v, r_fin, r_orc, r_half = [], [], [], [], []
+        fo: list[tuple[int, float, float]] = []
         for seed in seeds[:general_seeds]:
-            m = run(fn(replicate(triple0, seed)), out / "general" / f"{len(rows)}_seed{seed}")
+            run_dir = out / "general" / f"{len(rows)}_seed{seed}"
+            m = run(fn(replicate(triple0, seed)), run_dir)
+            fo.append(failover_share(run_dir))
             if label == NO_ERRORS:
                 floor_cop.append(m["rmse_x"]["copilot_vs_ref"])
                 floor_mf.append(m["rmse_x"]["master_fused_vs_ref"])
@@ -405,7 +428,18 @@ def generate(
             base_ratio = (rr, ra)
         for what, rel in (("restoration", rr / base_ratio[0]), ("arbitration", ra / base_ratio[1])):
             if rel > 1.5:
-                over.append(f"{what} on *{label}* ({rel:.2f}×)")
+                note = f"{what} on *{label}* ({rel:.2f}×)"
+                if what == "arbitration" and sum(f[0] for f in fo) > 0:
+                    blended = mean([f[2] for f in fo])
+                    note += (
+                        f": the slave's safety fail-over, not the agent, chose the command on "
+                        f"{np.mean([f[0] for f in fo]):.0f} measured ticks per run (authority not blend: the "
+                        f"masters' stream held up by retransmissions), {np.mean([f[1] for f in fo]):.0%} of "
+                        f"final's squared error; over the blended ticks final is {blended * 1e3:.2f} mm, "
+                        f"{blended / mean(r_orc):.2f}× the oracle (which blends the recorded sources "
+                        "throughout)"
+                    )
+                over.append(note)
         rows.append(
             [
                 label,
