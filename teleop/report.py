@@ -35,6 +35,12 @@ DELAYS_S = (0.0, 0.1, 0.25, 0.5, 0.75, 1.0)
 NO_ERRORS = "no operator errors (tremor and filters only)"
 
 
+def _stale(worst_age_s: float) -> float:
+    """`safety.stale_after_s` for a run whose commands may be `worst_age_s` old: the shipped 1 s unless the
+    link makes commands older (a 1 s delay would otherwise leave every command stale, nothing to measure)."""
+    return max(1.0, worst_age_s + 0.25)
+
+
 def variant(s: Scenario, **changes) -> Scenario:
     """A copy of `s` with dotted keys replaced, e.g. variant(s, **{"link.forward_delay_s": 0.2})."""
     d = s.to_dict()
@@ -76,6 +82,26 @@ def run(s: Scenario, out: Path, plots: bool = False) -> dict:
 
         plot_run(out)
     return m
+
+
+def failover_share(run_dir: Path) -> tuple[int, float, float]:
+    """Measured ticks where the slave's safety fail-over, not the arbitration, chose the command (authority
+    other than blend), the share of final_vs_ref's squared x error on them, and the x RMSE on the others."""
+    from common.metrics import zoh
+    from common.signals import read_signals
+    from common.task import TaskPath
+
+    slave = read_signals(run_dir)["slave"]
+    s = scenario_from_dict(slave.meta["scenario"])
+    ticks, final = slave.get("final")
+    at = ticks[ticks >= int(slave.get("delayed")[0][0]) + int(s.warmup_s * 1e9)]
+    ref = TaskPath.from_config(s.task).position_m((at - int(slave.meta["t0_ns"])) * 1e-9)[:, 0]
+    x = zoh(ticks, final, at).reshape(len(at), 3, -1)[:, 0, 0]
+    t_a, auth = slave.get("authority")
+    other = zoh(t_a, auth, at)[:, 0] != 0  # 0: Authority.BLEND (slave_station.safety_layer)
+    e2 = (x - ref) ** 2
+    blended = float(np.sqrt(np.mean(e2[~other]))) if (~other).any() else float("nan")
+    return int(other.sum()), float(e2[other].sum() / e2.sum()) if e2.sum() > 0 else 0.0, blended
 
 
 def ms(values: list[float | None]) -> str:
@@ -320,7 +346,8 @@ def generate(
         vals: dict[str, list[float]] = {k: [] for k in curve}
         for seed in seeds[:curve_seeds]:
             for mode in ("ddpg", "ddpg_age"):
-                s = variant(replicate(triple0, seed), **{"link.forward_delay_s": d, "restoration.mode": mode})
+                changes = {"link.forward_delay_s": d, "restoration.mode": mode}
+                s = variant(replicate(triple0, seed), **changes, **{"safety.stale_after_s": _stale(d)})
                 m = run(s, out / "delay" / f"{mode}_{d:.2f}_seed{seed}")
                 vals[mode].append(m["rmse_x"]["restored_vs_master_fused"])
             b = m["baselines"]["restored_vs_master_fused_x"]
@@ -353,7 +380,13 @@ def generate(
         "radius 0.15 m, period 7 s": lambda s: variant(s, **{"task.radius_m": 0.15, "task.period_s": 7.0}),
         "figure-eight, period 14 s": lambda s: variant(s, **{"task.shape": "figure8", "task.period_s": 14.0}),
         "delay 0.8 s, jitter 50 ms, loss 2 %": lambda s: variant(
-            s, **{"link.forward_delay_s": 0.8, "link.jitter_s": 0.05, "link.loss": 0.02}
+            s,
+            **{
+                "link.forward_delay_s": 0.8,
+                "link.jitter_s": 0.05,
+                "link.loss": 0.02,
+                "safety.stale_after_s": _stale(0.8 + 0.05 + 2 * 0.2),  # two retransmissions
+            },
         ),
         "Kalman preset consistent (agents trained on paper)": lambda s: variant(
             s, **{"kalman.preset": "consistent"}
@@ -377,8 +410,11 @@ def generate(
     base_ratio: tuple[float, float] | None = None
     for label, fn in variants.items():
         r_rest, r_none_v, r_fin, r_orc, r_half = [], [], [], [], []
+        fo: list[tuple[int, float, float]] = []
         for seed in seeds[:general_seeds]:
-            m = run(fn(replicate(triple0, seed)), out / "general" / f"{len(rows)}_seed{seed}")
+            run_dir = out / "general" / f"{len(rows)}_seed{seed}"
+            m = run(fn(replicate(triple0, seed)), run_dir)
+            fo.append(failover_share(run_dir))
             if label == NO_ERRORS:
                 floor_cop.append(m["rmse_x"]["copilot_vs_ref"])
                 floor_mf.append(m["rmse_x"]["master_fused_vs_ref"])
@@ -392,7 +428,18 @@ def generate(
             base_ratio = (rr, ra)
         for what, rel in (("restoration", rr / base_ratio[0]), ("arbitration", ra / base_ratio[1])):
             if rel > 1.5:
-                over.append(f"{what} on *{label}* ({rel:.2f}×)")
+                note = f"{what} on *{label}* ({rel:.2f}×)"
+                if what == "arbitration" and sum(f[0] for f in fo) > 0:
+                    blended = mean([f[2] for f in fo])
+                    note += (
+                        f": the slave's safety fail-over, not the agent, chose the command on "
+                        f"{np.mean([f[0] for f in fo]):.0f} measured ticks per run (authority not blend: the "
+                        f"masters' stream held up by retransmissions), {np.mean([f[1] for f in fo]):.0%} of "
+                        f"final's squared error; over the blended ticks final is {blended * 1e3:.2f} mm, "
+                        f"{blended / mean(r_orc):.2f}× the oracle (which blends the recorded sources "
+                        "throughout)"
+                    )
+                over.append(note)
         rows.append(
             [
                 label,
@@ -438,10 +485,14 @@ def generate(
         f"floor. Even the windowed oracle reaches only {mean(oracle) / mean(t_mf):.3f}. Our operators' "
         f"errors are smaller than the paper's (master fused {mf_mm:.1f} mm here, "
         f"{PAPER['triple']['master_fused'] * 1e3:.1f} mm there), which shrinks the denominator.",
-        f"- Triple pilot, ddpg = {mean(t_final) / mean(oracle):.2f}× the oracle (target 1.25×): the "
-        "oracle blends both sources inside each 0.5 s window and so cancels part of the filters' lag; "
-        "a weight chosen from the error magnitudes follows the better source instead. While the co-pilot "
-        "errs at the start, the master's restored command, restoration error included, is followed.",
+        f"- Triple pilot, ddpg = {mean(t_final) / mean(oracle):.2f}× the oracle (target 1.25×, "
+        f"{'met' if mean(t_final) <= 1.25 * mean(oracle) else 'missed'}): the oracle blends both sources "
+        "inside each 0.5 s window and so cancels part of the filters' lag where the target lies between "
+        "them (the restored master leads, the co-pilot's filter lags). A weight chosen from the errors' "
+        "magnitudes alone can only follow the better source; DDPG2's observation therefore carries the "
+        "per-step least-squares weight (Eq. 13 solved for X_e2 = 0, common/ddpg.py), and the agent learns "
+        "the map from it to the weight. Against the closed-form least-squares weight itself (training "
+        "table, baseline `least_squares`) the learned actor is an approximation, not an improvement.",
         f"- Restoration at 0.5 s = {best_rest / mean(r_none):.2f}× none (target 0.3×): the masters' "
         "scheduled errors are excursions of 4–6 cm over 2–2.5 s that begin after the received state was "
         "sent, which no causal restoration can foresee (compare the generalisation rows with other or no "
@@ -493,6 +544,7 @@ def _training_section() -> list[str]:
         return ["### Training", "", "models/ddpg_training.json is missing: run `teleop train`.", ""]
     meta = json.loads(path.read_text())
     rows = []
+    notes: list[str] = []
     for name, e in meta.items():
         for rw, r in e["rewards"].items():
             shipped = "✓" if rw == e["shipped_reward"] else ""
@@ -501,15 +553,34 @@ def _training_section() -> list[str]:
             )
         base = ", ".join(f"{k} {v * 1e3:.2f}" for k, v in e["eval"]["baselines_rmse_m"].items())
         rows.append([name, "baselines", "", "", base, ""])
+        changed = e.get("paper_settings_changed", [])
+        if changed or e.get("n_seeds", 1) > 1:
+            what = ", ".join(f"{k} = {e['settings'][k]}" for k in changed) or "none"
+            line = f"- {name}: paper settings changed: {what}."
+            if e.get("n_seeds", 1) > 1:
+                total = sum(r.get("wall_s_all_seeds", r["wall_s"]) for r in e["rewards"].values())
+                per = "; ".join(
+                    f"{rw}: " + ", ".join(f"{v * 1e3:.2f}" for v in r["eval_rmse_m_per_seed"].values())
+                    for rw, r in e["rewards"].items()
+                )
+                line += (
+                    f" {e['n_seeds']} training seeds per reward, the best on the held-out episodes kept "
+                    f"(held-out RMSE per seed, mm: {per}; so the shipped row's held-out figure is a "
+                    f"selection, not an unbiased estimate); wall time of all seeds {total:.0f} s."
+                )
+            notes.append(line)
     return [
         "### Training (`teleop train`, held-out episodes of the training environments)",
         "",
         "stable-baselines3 DDPG, paper settings (actor 1×3 ReLU + tanh, γ 0.99, minibatch 100, buffer 10⁴, "
         "OU noise 0.01 decaying by 10⁻⁵ per step, 20 episodes × 2000 steps of 0.01 s), critic widened to "
-        "64-64 (the paper's 5-5-5-2 critic dies; see common/ddpg.py). One torch thread.",
+        "64-64 (the paper's 5-5-5-2 critic dies; see common/ddpg.py). One torch thread. The wall time is "
+        "that of the shipped seed's run.",
         "",
         _table(["agent", "reward", "steps", "wall s", "held-out RMSE (mm)", "shipped"], rows),
         "",
+        *notes,
+        *([""] if notes else []),
     ]
 
 
