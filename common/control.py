@@ -10,7 +10,14 @@ from typing import Protocol
 
 import numpy as np
 
-from common.ddpg import ActorParams, actor_forward, arbitration_obs, restoration_obs, weight_from_action
+from common.ddpg import (
+    ActorParams,
+    actor_forward_rows,
+    arbitration_obs_rows,
+    restoration_obs,
+    restoration_obs_rows,
+    weight_from_action,
+)
 
 # ---------------------------------------------------------------- restoration: X_d → X_mf
 
@@ -71,7 +78,8 @@ class LearnedRestoration:
 
     def restore(self, X_d: np.ndarray, age_s: float) -> np.ndarray:
         X_mf = np.array(X_d, dtype=np.float64)
-        a = actor_forward(self.actor, restoration_obs(self.name, X_mf, age_s))[:, 0]
+        rows = X_mf.tolist()
+        a = actor_forward_rows(self.actor, restoration_obs_rows(self.name, rows, float(age_s)))
         X_mf[:, 0] += a  # Eq. 11
         return X_mf
 
@@ -135,8 +143,8 @@ class LearnedArbitration:
     def weights(self, inp: ArbitrationInput) -> np.ndarray:
         if inp.x_ref_m is None:
             raise ValueError("arbitration 'ddpg' needs the task target; use 'unknown_target' without one")
-        obs = arbitration_obs(inp.X_mf[:, 0], inp.X_cpf[:, 0], np.asarray(inp.x_ref_m))
-        target = weight_from_action(actor_forward(self.actor, obs)[:, 0], self.weight_bounds)
+        obs = arbitration_obs_rows(inp.X_mf[:, 0].tolist(), inp.X_cpf[:, 0].tolist(), list(inp.x_ref_m))
+        target = weight_from_action(np.array(actor_forward_rows(self.actor, obs)), self.weight_bounds)
         return self.limiter.step(target, inp.dt_s)
 
 

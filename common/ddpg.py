@@ -37,7 +37,9 @@ Rewards use |X_e| (DESIGN.md §3): `paper` is Eq. 12/14 with the magnitude fix, 
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -164,6 +166,52 @@ def arbitration_obs(x_mf_m: np.ndarray, x_cpf_m: np.ndarray, x_ref_m: np.ndarray
     return np.arctanh(q, out=q)[..., None]
 
 
+def _clip(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
+def restoration_obs_rows(mode: str, X_d: list[list[float]], age_s: float) -> list[list[float]]:
+    """`restoration_obs` for one tick's axes in Python floats (the live path: 3 axes, where numpy's per-call
+    cost is most of the work); the same expressions, equal to the array version (tests/test_ddpg.py)."""
+    c = FEATURE_CLIP
+    if mode == "ddpg":
+        kv, ka = 1.0 / V_SCALE_M_S, 1.0 / A_SCALE_M_S2
+        return [[_clip(v * kv, -c, c), _clip(a * ka, -c, c)] for _, v, a in X_d]
+    if mode == "ddpg_age":
+        kv, ka, kt = age_s / D_SCALE_M, 0.5 * age_s**2 / D_SCALE_M, _clip(age_s / AGE_SCALE_S, -c, c)
+        return [[_clip(v * kv, -c, c), _clip(a * ka, -c, c), kt] for _, v, a in X_d]
+    raise ValueError(f"unknown restoration mode {mode!r}; expected one of {RESTORATION_MODES}")
+
+
+def arbitration_obs_rows(
+    x_mf_m: list[float], x_cpf_m: list[float], x_ref_m: list[float]
+) -> list[list[float]]:
+    """`arbitration_obs` for one tick's axes in Python floats (the live path)."""
+    lim = math.tanh(LOGIT_CLIP)
+    out = []
+    for m, c, r in zip(x_mf_m, x_cpf_m, x_ref_m, strict=True):
+        gap = m - c
+        q = 0.0 if abs(gap) <= LS_MIN_GAP_M else (m + c - r - r) / gap  # Eq. 13 solved for X_e2 = 0
+        out.append([math.atanh(_clip(q, -lim, lim))])
+    return out
+
+
+def actor_forward_rows(p: ActorParams, rows: list[list[float]]) -> list[float]:
+    """`actor_forward` for a few observation rows in Python floats, first action component of each."""
+    layers = p.layer_rows
+    last = len(layers) - 1
+    out = []
+    for h in rows:
+        for k, (W, b) in enumerate(layers):
+            z = [
+                sum(w * x for w, x in zip(w_row, h, strict=True)) + b_k
+                for w_row, b_k in zip(W, b, strict=True)
+            ]
+            h = [math.tanh(v) for v in z] if k == last else [v if v > 0.0 else 0.0 for v in z]
+        out.append(p.low + 0.5 * (h[0] + 1.0) * (p.high - p.low))
+    return out
+
+
 def weight_from_action(action: np.ndarray, weight_bounds: tuple[float, float]) -> np.ndarray:
     """Absolute co-pilot weight w = lo + (hi − lo)·(tanh(u) + 1)/2 from the actor's tanh output."""
     lo, hi = weight_bounds
@@ -198,6 +246,11 @@ class ActorParams:
     @property
     def obs_dim(self) -> int:
         return int(self.weights[0].shape[1])
+
+    @functools.cached_property
+    def layer_rows(self) -> tuple[tuple[list[list[float]], list[float]], ...]:
+        """The layers as Python lists, for `actor_forward_rows`."""
+        return tuple((W.tolist(), b.tolist()) for W, b in zip(self.weights, self.biases, strict=True))
 
     @property
     def act_dim(self) -> int:

@@ -13,9 +13,11 @@ from __future__ import annotations
 import ctypes
 import gc
 import logging
+import os
 import queue
 import resource
 import signal
+import struct
 import sys
 import threading
 import time
@@ -62,6 +64,32 @@ def set_timer_slack_ns(ns: int = 1) -> bool:
 MAX_BACKLOG = 256
 """Payloads one input may have queued, unread, before its callback drops new ones (`_make_callback`)."""
 
+CPU_DMA_LATENCY = Path("/dev/cpu_dma_latency")
+LOW_LATENCY_IDLE_FROM_HZ = 500.0
+"""From this loop rate up the runtime asks the kernel to keep idle CPUs in their polling state."""
+
+
+def hold_cpu_dma_latency(us: int = 0) -> int | None:
+    """Linux PM QoS: ask that no CPU idle state with a wake-up latency above `us` be used while the
+    returned descriptor stays open (close it to release). None where not permitted (not root, a container
+    without the device), which only costs speed.
+
+    Why: on this 2-vCPU VM an idle vCPU halts between ticks, and a 1 kHz step then runs ~2x slower from
+    cold caches and wakes ~30 µs later (co-pilot step after a 0.9 ms sleep: 67–92 µs p50 without, 40 µs
+    with; 23–25 µs back to back). The usual real-time setting (tuned's latency-performance profile)."""
+    try:
+        fd = os.open(CPU_DMA_LATENCY, os.O_WRONLY)
+    except OSError as exc:
+        log.info("cannot hold %s (%s): idle CPUs may halt between ticks", CPU_DMA_LATENCY, exc.strerror)
+        return None
+    try:
+        os.write(fd, struct.pack("i", int(us)))
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
 START_MARGIN_S = 1.0
 """When the master announces t0 itself (compose), the run starts this long after all stations are alive."""
 
@@ -105,6 +133,7 @@ class StationRuntime:
         on_start: Callable[[int], object] | None = None,
         spin_us: float = 150.0,
         run_dir: Path | None = None,
+        low_latency_idle: bool | None = None,
     ) -> None:
         self.session = session
         self.station = station
@@ -123,6 +152,11 @@ class StationRuntime:
         self.spin_ns = self.spin_max_ns
         self._oversleep_ns: list[int] = []
         self.run_dir = run_dir  # where signal segments go while running (None: only at the end)
+        rate_hz = 1e9 / self.period_ns
+        self.low_latency_idle = (
+            rate_hz >= LOW_LATENCY_IDLE_FROM_HZ if low_latency_idle is None else low_latency_idle
+        )
+        """Hold /dev/cpu_dma_latency at 0 while the loop runs (`hold_cpu_dma_latency`); default: 500 Hz up."""
         self._segments: queue.SimpleQueue[dict | None] = queue.SimpleQueue()
         self._arrivals: queue.SimpleQueue[tuple[int, bytes, int]] = queue.SimpleQueue()
         self._inboxes = [inbox for _, inbox in inputs]
@@ -356,12 +390,16 @@ class StationRuntime:
         # it until the switch interval ends when the loop asks for it: 5 ms by default, 0.2 ms here.
         switch_interval_s = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+        qos_fd = hold_cpu_dma_latency(0) if self.low_latency_idle else None
+        self.signals.meta["low_latency_idle"] = qos_fd is not None
         self._running = True
         try:
             self._loop(t0, end_ns, writer, next_announce, next_segment)
         finally:
             self._running = False
             sys.setswitchinterval(switch_interval_s)  # process-wide: give it back
+            if qos_fd is not None:
+                os.close(qos_fd)  # releases the PM QoS request
         return self.stats
 
     def _loop(self, t0: int, end_ns: int, writer, next_announce: int, next_segment: int) -> None:

@@ -150,3 +150,33 @@ def test_report_writes_its_section_and_leaves_the_others(tmp_path):
     assert (docs / "figures" / "restoration_vs_delay.png").stat().st_size > 1000
     assert (docs / "figures" / "triple_pilot_weight.png").is_file()
     assert (tmp_path / "runs" / "triple_ddpg" / "seed0" / "profile_arbitration.png").is_file()
+
+
+def test_live_row_paths_equal_the_array_paths() -> None:
+    """The slave's per-tick Python-float observations and actor give the array versions' numbers."""
+    from common.ddpg import actor_forward_rows, arbitration_obs_rows, restoration_obs_rows
+    from slave_station.config import model_path
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        X = rng.normal(0.0, [0.3, 0.2, 1.5], (3, 3))
+        X[rng.random(3) < 0.1, 1] = 40.0  # beyond the feature clip
+        age = float(rng.uniform(0.0, 1.2))
+        for mode in ("ddpg", "ddpg_age"):
+            np.testing.assert_allclose(
+                restoration_obs_rows(mode, X.tolist(), age), restoration_obs(mode, X, age), rtol=1e-15, atol=0
+            )
+        m, c, r = X[:, 0], X[:, 0] + rng.normal(0, 0.01, 3), X[:, 0] + rng.normal(0, 0.01, 3)
+        c[0] = m[0] + 1e-7  # sources closer than LS_MIN_GAP_M
+        np.testing.assert_allclose(
+            arbitration_obs_rows(m.tolist(), c.tolist(), r.tolist()),
+            arbitration_obs(m, c, r),
+            rtol=1e-12,
+            atol=1e-15,
+        )
+    for kind in ("ddpg", "ddpg_age", "arbitration"):
+        p = load_actor(model_path(None, kind), kind=kind)
+        obs = rng.normal(0.0, 1.0, (5, p.obs_dim))
+        np.testing.assert_allclose(
+            actor_forward_rows(p, obs.tolist()), actor_forward(p, obs)[:, 0], rtol=1e-12, atol=1e-15
+        )
