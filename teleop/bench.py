@@ -143,6 +143,7 @@ def bench_parts(n: int = 400) -> dict:
     master.receive(state, 2)
     x_mc = np.array([0.55, 0.0, 0.199])
     out["force_estimate_master"] = _time_calls(lambda: master._estimated_force(x_mc), n)
+    out["thread_handoff"] = bench_thread_handoff()
     with tempfile.TemporaryDirectory() as tmp:
         viz = RunLog("bench", "bench", Path(tmp) / "b.rrd")
         tick = [1_000_000_000]
@@ -157,6 +158,29 @@ def bench_parts(n: int = 400) -> dict:
         out["rerun_log_tick_4pos_1vec"] = _time_calls(log_tick, n)
         viz.close()
     return out
+
+
+def bench_thread_handoff(n: int = 2000, period_s: float = 1e-3) -> dict:
+    """µs from a producer thread's `put` to a consumer thread blocked in `SimpleQueue.get(timeout)` waking
+    with it: the hand-off our input path adds to the raw Zenoh callback (callback thread → loop thread)."""
+    import queue
+    import threading
+
+    q: queue.SimpleQueue[int] = queue.SimpleQueue()
+    lat: list[int] = []
+
+    def consume() -> None:
+        for _ in range(n):
+            sent = q.get(timeout=5.0)
+            lat.append(time.perf_counter_ns() - sent)
+
+    t = threading.Thread(target=consume)
+    t.start()
+    for _ in range(n):
+        time.sleep(period_s)  # the consumer is blocked, as the loop is between ticks
+        q.put(time.perf_counter_ns())
+    t.join()
+    return pct(lat, 1e-3)
 
 
 # ---------------------------------------------------------------- transport
@@ -527,6 +551,16 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
             f" {L['max_consecutive_overruns']}) against the bare loop's"
             f" {L['bare_overrun_ratio']:.4f}: an overrun is a step ending a whole period late, so"
             " these are the same preemptions as above, which the bare loop, doing no work, mostly escapes."
+        )
+    tr = res["transport"]
+    if tr["ratio_p50"] is not None and tr["ratio_p50"] > 1.5:
+        h = parts["thread_handoff"]
+        out.append(
+            f"Transport ratio {tr['ratio_p50']:.2f} at p50: ours adds"
+            f" {tr['ours_us_p50'] - tr['raw_us_p50']:.0f} µs to raw's {tr['raw_us_p50']:.0f} µs. Our path"
+            " hands each sample from the Zenoh callback thread to the station's loop thread, and that"
+            f" hand-off alone (`thread_handoff`, timed here) costs {h['p50']:.0f} µs p50 /"
+            f" {h['p99']:.0f} µs p99 on this machine; decoding, validation and the link add the rest."
         )
     d = res["delay_error_ms"]
     if d["p99"] is not None and d["p99"] > 1.0:
