@@ -65,8 +65,9 @@ MAX_BACKLOG = 256
 """Payloads one input may have queued, unread, before its callback drops new ones (`_make_callback`)."""
 
 CPU_DMA_LATENCY = Path("/dev/cpu_dma_latency")
-LOW_LATENCY_IDLE_FROM_HZ = 500.0
-"""From this loop rate up the runtime asks the kernel to keep idle CPUs in their polling state."""
+LOW_LATENCY_IDLE_FROM_HZ = float(os.environ.get("TELEOP_LOW_LATENCY_IDLE_FROM_HZ", "500"))
+"""From this loop rate up the runtime asks the kernel to keep idle CPUs in their polling state
+(environment `TELEOP_LOW_LATENCY_IDLE_FROM_HZ`; `inf` turns it off)."""
 
 
 def hold_cpu_dma_latency(us: int = 0) -> int | None:
