@@ -18,6 +18,7 @@ from common.ddpg import (
     restoration_obs_rows,
     weight_from_action,
 )
+from common.history import HistoryPredictor, SentHistory
 
 # ---------------------------------------------------------------- restoration: X_d → X_mf
 
@@ -31,8 +32,19 @@ class Restoration(Protocol):
         """X_d (3, 3) as received; `age_s` = consume time − the sender's send_ns (a measurement)."""
         ...
 
+    def observe(self, X: np.ndarray, send_s: float) -> None:
+        """Every accepted master state with its sender's send time (s); only history strategies keep it."""
+        ...
 
-class NoRestoration:
+
+class _Memoryless:
+    """Restorations that look at the latest received state only."""
+
+    def observe(self, X: np.ndarray, send_s: float) -> None:
+        return None
+
+
+class NoRestoration(_Memoryless):
     """Use the delayed command as it is: X_mf = X_d."""
 
     name = "none"
@@ -41,7 +53,7 @@ class NoRestoration:
         return X_d.copy()
 
 
-class LinearExtrapolation:
+class LinearExtrapolation(_Memoryless):
     """X_mf = x_d + ẋ_d·age, from the received state and the measured message age (no delay knowledge)."""
 
     name = "linear_extrapolation"
@@ -66,7 +78,7 @@ def extrapolate(X: np.ndarray, age_s: float | np.ndarray, order: int) -> np.ndar
     return out
 
 
-class LearnedRestoration:
+class LearnedRestoration(_Memoryless):
     """DDPG1 (Eq. 7–11): x_mf = x_d + a per axis, a from the trained actor; `ddpg` sees (ẋ_d, ẍ_d), `ddpg_age`
     also the measured message age (common/ddpg.py). Numpy inference, weights shared across axes."""
 
@@ -81,6 +93,27 @@ class LearnedRestoration:
         rows = X_mf.tolist()
         a = actor_forward_rows(self.actor, restoration_obs_rows(self.name, rows, float(age_s)))
         X_mf[:, 0] += a  # Eq. 11
+        return X_mf
+
+
+class HistoryRestoration:
+    """`history_lstsq`: x_mf = x_d + a, a from the received history by the least-squares predictor
+    (common/history.py). Before any history is kept the lags read as the latest sample."""
+
+    name = "history_lstsq"
+
+    def __init__(self, predictor: HistoryPredictor, model_path: str | None = None) -> None:
+        self.predictor = predictor
+        self.model_path = model_path
+        self.history = SentHistory()
+
+    def observe(self, X: np.ndarray, send_s: float) -> None:
+        self.history.push(send_s, X[:, 0])
+
+    def restore(self, X_d: np.ndarray, age_s: float) -> np.ndarray:
+        X_mf = np.array(X_d, dtype=np.float64)
+        lagged = self.history.lagged() if len(self.history) else None
+        X_mf[:, 0] += self.predictor.correction_rows(X_mf.tolist(), lagged, float(age_s))
         return X_mf
 
 

@@ -282,20 +282,29 @@ class ModelError(ValueError):
     """A model file is missing or does not fit what the caller needs; the message names the file."""
 
 
-def load_actor(path: str | Path, *, kind: str | None = None) -> ActorParams:
-    """Read an actor written by `save_actor`; check its format, `kind` (e.g. "ddpg_age") and shapes."""
+def read_model_npz(path: str | Path, what: str, how_to_make: str) -> tuple[dict, dict[str, np.ndarray]]:
+    """The JSON `meta` and float64 arrays of a shipped .npz model; ModelError naming the file otherwise."""
     path = Path(path)
     if not path.is_file():
-        raise ModelError(
-            f"model file not found: {path} (train it with `teleop train`, or ship it in models/)"
-        )
+        raise ModelError(f"model file not found: {path} ({how_to_make}, or ship it in models/)")
     try:
         with np.load(path, allow_pickle=False) as z:
             meta = json.loads(str(z["meta"]))
-            n = int(meta["n_layers"])
-            weights = tuple(np.asarray(z[f"W{k}"], dtype=np.float64) for k in range(n))
-            biases = tuple(np.asarray(z[f"b{k}"], dtype=np.float64) for k in range(n))
+            arrays = {k: np.asarray(z[k], dtype=np.float64) for k in z.files if k != "meta"}
     except (OSError, KeyError, ValueError) as exc:
+        raise ModelError(f"model file {path} is not a {what}: {exc}") from None
+    return meta, arrays
+
+
+def load_actor(path: str | Path, *, kind: str | None = None) -> ActorParams:
+    """Read an actor written by `save_actor`; check its format, `kind` (e.g. "ddpg_age") and shapes."""
+    path = Path(path)
+    meta, z = read_model_npz(path, "teleop actor", "train it with `teleop train`")
+    try:
+        n = int(meta["n_layers"])
+        weights = tuple(z[f"W{k}"] for k in range(n))
+        biases = tuple(z[f"b{k}"] for k in range(n))
+    except (KeyError, ValueError) as exc:
         raise ModelError(f"model file {path} is not a teleop actor: {exc}") from None
     if meta.get("format") != MODEL_FORMAT:
         raise ModelError(f"model file {path} has format {meta.get('format')}, expected {MODEL_FORMAT}")

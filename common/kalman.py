@@ -40,6 +40,7 @@ model_dt_s = control_dt_s and s = 1.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -232,6 +233,17 @@ def update_scalar(
     return _fp_update(x, P, float(z), float(R), C)
 
 
+@functools.cache
+def _note_rescale(model_dt_s: float, control_dt_s: float, time_scale: float) -> None:
+    """Say once per process (training builds thousands of filters) that the paper preset is rescaled."""
+    logger.info(
+        "Kalman preset 'paper' assumes a %.3g s step, control at %.3g s: output rescaled by %.3g",
+        model_dt_s,
+        control_dt_s,
+        time_scale,
+    )
+
+
 class FusionKalman:
     """N operators' position commands → one fused state per axis (one observation row per operator,
     applied as sequential scalar updates; stacking identical rows with P0=1e15 makes S singular in float64).
@@ -274,12 +286,7 @@ class FusionKalman:
         self._W_rows = np.asarray(preset.W, dtype=np.float64).tolist()
         self._shared_ok = backend == "numpy" and np.array_equal(self._c, [1.0, 0.0, 0.0])
         if preset.name == "paper" and not np.isclose(self.time_scale, 1.0):
-            logger.info(
-                "Kalman preset 'paper' assumes a %.3g s step, control at %.3g s: output rescaled by %.3g",
-                preset.model_dt_s,
-                self.control_dt_s,
-                self.time_scale,
-            )
+            _note_rescale(preset.model_dt_s, self.control_dt_s, self.time_scale)
         self.reset()
 
     def reset(self) -> None:

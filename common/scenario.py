@@ -125,7 +125,7 @@ class KalmanConfig(_Base):
 class RestorationConfig(_Base):
     """How the slave restores the delayed master command X_d into X_mf."""
 
-    mode: Literal["none", "linear_extrapolation", "ddpg", "ddpg_age"] = "ddpg_age"
+    mode: Literal["none", "linear_extrapolation", "ddpg", "ddpg_age", "history_lstsq"] = "ddpg_age"
     model: str | None = None  # learned modes: model file (.npz, relative to the repo root); None = shipped
 
 
@@ -136,7 +136,7 @@ class ArbitrationConfig(_Base):
     weight_bounds: tuple[UnitFloat, UnitFloat] = (0.0, 1.0)
     initial_copilot_weight: UnitFloat = 0.5
     fixed_copilot_weight: UnitFloat = 0.5
-    max_weight_rate_per_s: PosFloat = 2.0  # rate limiter on the applied weight
+    max_weight_rate_per_s: PosFloat = 5.0  # rate limiter on the applied weight (sweep: docs/results.md)
     model: str | None = None  # mode "ddpg": model file (.npz, relative to the repo root); None = shipped
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 from common.control import (
     Arbitration,
     FixedArbitration,
+    HistoryRestoration,
     LearnedArbitration,
     LearnedRestoration,
     LinearExtrapolation,
@@ -18,6 +19,7 @@ from common.control import (
     UnknownTargetArbitration,
 )
 from common.ddpg import load_actor
+from common.history import HistoryPredictor
 from common.provenance import MODELS_DIR, REPO_ROOT
 from common.safety import SafetyLimits
 from common.scenario import SURFACE_TOP_Z_M, Scenario
@@ -25,6 +27,7 @@ from common.scenario import SURFACE_TOP_Z_M, Scenario
 SHIPPED_MODELS = {
     "ddpg": "restoration_ddpg.npz",
     "ddpg_age": "restoration_ddpg_age.npz",
+    "history_lstsq": "restoration_history_lstsq.npz",
     "arbitration": "arbitration_ddpg.npz",
 }
 
@@ -33,12 +36,12 @@ SHIPPED_MODELS = {
 class SlaveConfig:
     station_id: str = "slave"
     control_dt_s: float = 0.01  # control period
-    restoration: str = "ddpg_age"  # "none" | "linear_extrapolation" | "ddpg" | "ddpg_age"
+    restoration: str = "ddpg_age"  # "none" | "linear_extrapolation" | "ddpg" | "ddpg_age" | "history_lstsq"
     arbitration: str = "ddpg"  # "fixed" | "master_only" | "copilot_only" | "ddpg" | "unknown_target"
     fixed_copilot_weight: float = 0.5
     weight_bounds: tuple[float, float] = (0.0, 1.0)  # Remark 3
     initial_copilot_weight: float = 0.5
-    max_weight_rate_per_s: float = 2.0
+    max_weight_rate_per_s: float = 5.0  # at 2/s the limiter, not DDPG2, bounded the blend (docs/results.md)
     restoration_model: str | None = None  # None: the shipped model for the mode
     arbitration_model: str | None = None
     copilot_enabled: bool = True
@@ -116,9 +119,12 @@ def make_restoration(cfg: SlaveConfig) -> Restoration:
     if cfg.restoration in ("ddpg", "ddpg_age"):
         path = model_path(cfg.restoration_model, cfg.restoration)
         return LearnedRestoration(load_actor(path, kind=cfg.restoration), cfg.restoration, str(path))
+    if cfg.restoration == "history_lstsq":
+        path = model_path(cfg.restoration_model, cfg.restoration)
+        return HistoryRestoration(HistoryPredictor.load(path), str(path))
     raise ValueError(
         f"restoration mode {cfg.restoration!r} is not available; "
-        "use 'none', 'linear_extrapolation', 'ddpg' or 'ddpg_age'"
+        "use 'none', 'linear_extrapolation', 'ddpg', 'ddpg_age' or 'history_lstsq'"
     )
 
 

@@ -52,6 +52,7 @@ from common.ddpg import (
     reward,
     weight_from_action,
 )
+from common.history import HISTORY_LAGS_S
 from common.kalman import FusionKalman, make_preset
 from common.link import Link, LinkConfig
 from common.operators import OperatorSpec, SubjectiveError, SyntheticOperator
@@ -143,6 +144,7 @@ class EpisodeSignals:
     X_d: np.ndarray  # (n, 3) latest received master state
     age_s: np.ndarray  # (n,) measured message age of X_d
     X_cpf: np.ndarray  # (n, 3) latest received co-pilot state (LAN)
+    x_d_lagged: np.ndarray  # (n, len(HISTORY_LAGS_S)) received position τ before X_d's send time
 
 
 def _filtered(ops: list[SyntheticOperator], axis: int, t_s: np.ndarray, preset_name: str) -> np.ndarray:
@@ -173,6 +175,7 @@ def _received(link_cfg: LinkConfig, n: int) -> tuple[np.ndarray, np.ndarray]:
 def simulate_episode(spec: EpisodeSpec, n_steps: int) -> EpisodeSignals:
     """Operators → KFs → links → the slave's per-tick view, for one axis, `n_steps` ticks after settling."""
     task = TaskPath(shape=spec.shape, radius_m=spec.radius_m, period_s=spec.period_s)
+    lag_ticks = np.rint(np.asarray(HISTORY_LAGS_S) / DT_S).astype(np.int64)  # message k is sent at tick k
     n_lead = int(round((spec.delay_s + spec.jitter_s + SETTLE_S) / DT_S)) + 60  # room for loss / HOL
     n = n_lead + n_steps
     t = spec.t_offset_s + np.arange(n) * DT_S
@@ -187,6 +190,8 @@ def simulate_episode(spec: EpisodeSpec, n_steps: int) -> EpisodeSignals:
     first = int(np.argmax(latest >= 0))
     start = min(first + int(round(SETTLE_S / DT_S)), n - n_steps)
     sl = slice(start, start + n_steps)
+    # TCP-like: every message before the latest has arrived, so message (latest − L) is the history L back
+    # (after SETTLE_S the latest index exceeds the longest lag, so the clip at 0 never acts in training).
     return EpisodeSignals(
         t_s=t[sl],
         x_ref_m=task.position_m(t[sl])[:, spec.axis],
@@ -194,6 +199,7 @@ def simulate_episode(spec: EpisodeSpec, n_steps: int) -> EpisodeSignals:
         X_d=X_mc[latest[sl]],
         age_s=age[sl],
         X_cpf=X_cp[np.maximum(lan_latest[sl], 0)],
+        x_d_lagged=X_mc[np.maximum(latest[sl, None] - lag_ticks[None, :], 0), 0],
     )
 
 

@@ -138,19 +138,23 @@ def bench_inference(n: int = 20_000) -> dict:
 
     cfg = SlaveConfig()
     rest, arb = make_restoration(cfg), make_arbitration(cfg)
+    hist = make_restoration(SlaveConfig(restoration="history_lstsq"))
     rng = np.random.default_rng(0)
     X = rng.normal(scale=0.05, size=(256, 3, 3))
+    for k in range(256):  # a full second and more of history at 100 Hz
+        hist.observe(X[k], 0.01 * k)
     ref = np.zeros(3)
     out = {}
     for name, fn in (
         ("restoration_" + rest.name, lambda k: rest.restore(X[k % 256], 0.51)),
+        ("restoration_" + hist.name, lambda k: hist.restore(X[k % 256], 0.51)),
         (
             "arbitration_" + arb.name,
             lambda k: arb.weights(ArbitrationInput(X[k % 256], X[-k % 256], ref, 0.01)),
         ),
         (
-            "one tick: both",
-            lambda k: arb.weights(ArbitrationInput(rest.restore(X[k % 256], 0.51), X[-k % 256], ref, 0.01)),
+            f"one tick: {hist.name} + {arb.name} (as the scenarios ship)",
+            lambda k: arb.weights(ArbitrationInput(hist.restore(X[k % 256], 0.51), X[-k % 256], ref, 0.01)),
         ),
     ):
         t = np.empty(n)
@@ -185,6 +189,7 @@ def generate(
     t_start = time.perf_counter()
     scen = REPO_ROOT / "scenarios"
     dual0, triple0 = load_scenario(scen / "dual_pilot.toml"), load_scenario(scen / "triple_pilot.toml")
+    rest0 = triple0.restoration.mode  # the triple-pilot scenario's restoration
     if duration_s is not None:
         dual0 = variant(dual0, duration_s=duration_s)
         triple0 = variant(triple0, duration_s=duration_s)
@@ -202,6 +207,7 @@ def generate(
         collect("triple_ddpg", variant(triple0, **{"arbitration.mode": "ddpg"}), seed, plots=first)
         collect("triple_unknown", variant(triple0, **{"arbitration.mode": "unknown_target"}), seed)
         collect("triple_rest_ddpg", variant(triple0, **{"restoration.mode": "ddpg"}), seed)
+        collect("triple_rest_age", variant(triple0, **{"restoration.mode": "ddpg_age"}), seed)
 
     def rx(key: str, name: str) -> list[float | None]:
         return [m["rmse_x"][name] for m in runs[key]]
@@ -246,17 +252,21 @@ def generate(
     # ---- triple pilot
     t_mf, t_final = rx("triple_ddpg", "master_fused_vs_ref"), rx("triple_ddpg", "final_vs_ref")
     t_unk = rx("triple_unknown", "final_vs_ref")
+    t_final_age, t_final_pd = rx("triple_rest_age", "final_vs_ref"), rx("triple_rest_ddpg", "final_vs_ref")
     t_ratio = [f / m for f, m in zip(t_final, t_mf, strict=True)]
+    t_ratio_age = [f / m for f, m in zip(t_final_age, t_mf, strict=True)]
+    t_ratio_pd = [f / m for f, m in zip(t_final_pd, t_mf, strict=True)]
     oracle = bl("triple_ddpg", "final_vs_ref_x", "oracle")
     half = bl("triple_ddpg", "final_vs_ref_x", "fixed_half")
     rows = [
         ["master fused X_mc vs ref", ms(t_mf), f"{PAPER['triple']['master_fused'] * 1e3:.2f}"],
         [
-            "final X_sc vs ref, **ddpg_age + ddpg** (default)",
+            f"final X_sc vs ref, **{rest0} + ddpg** (scenario as shipped)",
             ms(t_final),
             f"{PAPER['triple']['final'] * 1e3:.2f}",
         ],
-        ["final X_sc vs ref, ddpg_age + unknown_target", ms(t_unk), ""],
+        [f"final X_sc vs ref, {rest0} + unknown_target", ms(t_unk), ""],
+        ["final X_sc vs ref, ddpg_age + ddpg", ms(t_final_age), ""],
         ["final X_sc vs ref, ddpg (paper DDPG1) + ddpg", ms(rx("triple_rest_ddpg", "final_vs_ref")), ""],
     ] + [
         [f"baseline {b}", ms(bl("triple_ddpg", "final_vs_ref_x", b)), ""]
@@ -264,8 +274,8 @@ def generate(
     ]
     rows.append(
         [
-            "ratio final / master fused",
-            f"{np.mean(t_ratio):.3f}",
+            f"ratio final / master fused: {rest0}, ddpg_age, ddpg (restoration; DDPG2 arbitration)",
+            f"{np.mean(t_ratio):.3f}, {np.mean(t_ratio_age):.3f}, {np.mean(t_ratio_pd):.3f}",
             f"{PAPER['triple']['final'] / PAPER['triple']['master_fused']:.3f}",
         ]
     )
@@ -279,13 +289,19 @@ def generate(
     md += ["![triple-pilot weight](figures/triple_pilot_weight.png)", ""]
 
     # ---- restoration at 0.5 s
-    r_age = rx("triple_ddpg", "restored_vs_master_fused")
+    r_ship = rx("triple_ddpg", "restored_vs_master_fused")
+    r_age = rx("triple_rest_age", "restored_vs_master_fused")
     r_ddpg = rx("triple_rest_ddpg", "restored_vs_master_fused")
     r_none = bl("triple_ddpg", "restored_vs_master_fused_x", "none")
     r_lin = bl("triple_ddpg", "restored_vs_master_fused_x", "linear_extrapolation")
     r_quad = bl("triple_ddpg", "restored_vs_master_fused_x", "quadratic_extrapolation")
     rows = [
-        ["ddpg_age (default)", ms(r_age), f"{mean(r_age) / mean(r_none):.2f}"],
+        [f"{rest0} (scenario as shipped)", ms(r_ship), f"{mean(r_ship) / mean(r_none):.2f}"],
+        [
+            "ddpg_age (DDPG1 with the message age; station default)",
+            ms(r_age),
+            f"{mean(r_age) / mean(r_none):.2f}",
+        ],
         ["ddpg (paper DDPG1, trained for 0.5 s)", ms(r_ddpg), f"{mean(r_ddpg) / mean(r_none):.2f}"],
         ["none (X_d as received)", ms(r_none), "1.00"],
         ["linear_extrapolation", ms(r_lin), f"{mean(r_lin) / mean(r_none):.2f}"],
@@ -298,13 +314,50 @@ def generate(
         "",
     ]
 
+    # ---- the weight's rate limiter
+    rates = (1.0, 2.0, 5.0, 10.0, 20.0)
+    rate_modes = (rest0, "ddpg_age") if rest0 != "ddpg_age" else (rest0,)
+    rows = []
+    for rate in rates:
+        row = [f"{rate:g}" + (" (shipped)" if rate == triple0.arbitration.max_weight_rate_per_s else "")]
+        for mode in rate_modes:
+            fin, orc = [], []
+            for seed in seeds[:curve_seeds]:
+                changes = {"arbitration.max_weight_rate_per_s": rate, "restoration.mode": mode}
+                run_dir = out / "rate" / f"{mode}_{rate:g}_{seed}"
+                m = run(variant(replicate(triple0, seed), **changes), run_dir)
+                fin.append(m["rmse_x"]["final_vs_ref"])
+                orc.append(m["baselines"]["final_vs_ref_x"]["oracle"])
+            row += [ms(fin), f"{mean(fin) / mean(orc):.2f}"]
+        rows.append(row)
+    md += [
+        f"### The weight's rate limiter (triple pilot, DDPG2, {min(curve_seeds, n)} seeds; mm)",
+        "",
+        "The slave moves the applied co-pilot weight towards the agent's choice at most this fast "
+        "(`[arbitration] max_weight_rate_per_s`, a safety shell outside the agent's loop).",
+        "",
+        _table(["rate (1/s)", *[h for mode in rate_modes for h in (f"final, {mode}", "÷ oracle")]], rows),
+        "",
+    ]
+
     # ---- targets
-    best_rest = min(mean(r_age), mean(r_ddpg))
+    learned = {"ddpg_age": mean(r_age), "ddpg": mean(r_ddpg)}
+    best_ddpg_name = min(learned, key=learned.get)
+    best_ddpg = learned[best_ddpg_name]
+    if rest0 not in ("none", "linear_extrapolation"):
+        learned[rest0] = mean(r_ship)
+    best_name = min(learned, key=learned.get)
+    best_rest = learned[best_name]
     targets = [
         [
-            "triple: final / master fused ≤ 0.108",
+            f"triple: final / master fused ≤ 0.108 ({rest0} + ddpg, as shipped)",
             f"{np.mean(t_ratio):.3f}",
             _verdict(np.mean(t_ratio) <= 0.108),
+        ],
+        [
+            "triple: final / master fused ≤ 0.108 (ddpg_age + ddpg)",
+            f"{np.mean(t_ratio_age):.3f}",
+            _verdict(np.mean(t_ratio_age) <= 0.108),
         ],
         [
             "triple: ddpg below fixed_half",
@@ -322,17 +375,22 @@ def generate(
             _verdict(np.mean(d_ratio) <= 0.39),
         ],
         [
-            "restoration 0.5 s: best learned ≤ 0.3 × none",
+            f"restoration 0.5 s: best learned ({best_name}) ≤ 0.3 × none",
             f"{best_rest / mean(r_none):.2f}×",
             _verdict(best_rest <= 0.3 * mean(r_none)),
         ],
         [
-            "restoration 0.5 s: best learned below linear",
+            f"restoration 0.5 s: best DDPG1 ({best_ddpg_name}) ≤ 0.3 × none",
+            f"{best_ddpg / mean(r_none):.2f}×",
+            _verdict(best_ddpg <= 0.3 * mean(r_none)),
+        ],
+        [
+            f"restoration 0.5 s: best learned ({best_name}) below linear",
             f"{best_rest * 1e3:.2f} vs {mean(r_lin) * 1e3:.2f} mm",
             _verdict(best_rest < mean(r_lin)),
         ],
         [
-            "restoration 0.5 s: against quadratic",
+            f"restoration 0.5 s: best learned ({best_name}) against quadratic",
             f"{best_rest * 1e3:.2f} vs {mean(r_quad) * 1e3:.2f} mm",
             "below" if best_rest < mean(r_quad) else "above",
         ],
@@ -340,12 +398,13 @@ def generate(
     md += ["### Targets (issue 3)", "", _table(["target", "measured", "verdict"], targets), ""]
 
     # ---- restoration vs delay
-    curve: dict[str, list[float]] = {k: [] for k in ("ddpg", "ddpg_age", "none", "linear", "quadratic")}
+    swept = ("ddpg", "ddpg_age", "history_lstsq")
+    curve: dict[str, list[float]] = {k: [] for k in (*swept, "none", "linear", "quadratic")}
     curve_std: dict[str, list[float]] = {k: [] for k in curve}
     for d in delays:
         vals: dict[str, list[float]] = {k: [] for k in curve}
         for seed in seeds[:curve_seeds]:
-            for mode in ("ddpg", "ddpg_age"):
+            for mode in swept:
                 changes = {"link.forward_delay_s": d, "restoration.mode": mode}
                 s = variant(replicate(triple0, seed), **changes, **{"safety.stale_after_s": _stale(d)})
                 m = run(s, out / "delay" / f"{mode}_{d:.2f}_seed{seed}")
@@ -365,9 +424,10 @@ def generate(
     md += [
         f"### Restoration RMSE against delay (triple pilot, {min(curve_seeds, n)} seeds; mm)",
         "",
-        "`ddpg` is trained for 0.5 s only; `ddpg_age` over 0–1 s; the extrapolations use the measured age.",
+        "`ddpg` is trained for 0.5 s only; `ddpg_age` and `history_lstsq` over 0–1 s; the extrapolations use "
+        "the measured age.",
         "",
-        _table(["forward delay (s)", "ddpg", "ddpg_age", "none", "linear", "quadratic"], rows),
+        _table(["forward delay (s)", *swept, "none", "linear", "quadratic"], rows),
         "",
         "![restoration vs delay](figures/restoration_vs_delay.png)",
         "",
@@ -379,6 +439,9 @@ def generate(
         "radius 0.06 m": lambda s: variant(s, **{"task.radius_m": 0.06}),
         "radius 0.15 m, period 7 s": lambda s: variant(s, **{"task.radius_m": 0.15, "task.period_s": 7.0}),
         "figure-eight, period 14 s": lambda s: variant(s, **{"task.shape": "figure8", "task.period_s": 14.0}),
+        "delay 0.8 s": lambda s: variant(
+            s, **{"link.forward_delay_s": 0.8, "safety.stale_after_s": _stale(0.8)}
+        ),
         "delay 0.8 s, jitter 50 ms, loss 2 %": lambda s: variant(
             s,
             **{
@@ -386,6 +449,8 @@ def generate(
                 "link.jitter_s": 0.05,
                 "link.loss": 0.02,
                 "safety.stale_after_s": _stale(0.8 + 0.05 + 2 * 0.2),  # two retransmissions
+                # the watchdog follows the link too: a gap of jitter + two retransmissions is not a fault
+                "safety.watchdog_timeout_ms": 1e3 * (0.05 + 2 * 0.2) + 50.0,
             },
         ),
         "Kalman preset consistent (agents trained on paper)": lambda s: variant(
@@ -409,11 +474,18 @@ def generate(
     floor_mf: list[float] = []
     base_ratio: tuple[float, float] | None = None
     for label, fn in variants.items():
-        r_rest, r_none_v, r_fin, r_orc, r_half = [], [], [], [], []
+        r_rest, r_none_v, r_fin, r_orc, r_half, r_age_v = [], [], [], [], [], []
         fo: list[tuple[int, float, float]] = []
         for seed in seeds[:general_seeds]:
             run_dir = out / "general" / f"{len(rows)}_seed{seed}"
-            m = run(fn(replicate(triple0, seed)), run_dir)
+            s_v = fn(replicate(triple0, seed))
+            m = run(s_v, run_dir)
+            if rest0 != "ddpg_age":  # the station default's restoration on the same world
+                s_age = variant(s_v, **{"restoration.mode": "ddpg_age"})
+                m_age = run(s_age, out / "general_age" / run_dir.name)
+                r_age_v.append(m_age["rmse_x"]["restored_vs_master_fused"])
+            else:
+                r_age_v.append(m["rmse_x"]["restored_vs_master_fused"])
             fo.append(failover_share(run_dir))
             if label == NO_ERRORS:
                 floor_cop.append(m["rmse_x"]["copilot_vs_ref"])
@@ -424,9 +496,14 @@ def generate(
             r_orc.append(m["baselines"]["final_vs_ref_x"]["oracle"])
             r_half.append(m["baselines"]["final_vs_ref_x"]["fixed_half"])
         rr, ra = mean(r_rest) / mean(r_none_v), mean(r_fin) / mean(r_orc)
+        rg = mean(r_age_v) / mean(r_none_v)
         if base_ratio is None:
-            base_ratio = (rr, ra)
-        for what, rel in (("restoration", rr / base_ratio[0]), ("arbitration", ra / base_ratio[1])):
+            base_ratio = (rr, ra, rg)
+        for what, rel in (
+            (f"restoration {rest0}", rr / base_ratio[0]),
+            ("arbitration", ra / base_ratio[1]),
+            *([("restoration ddpg_age", rg / base_ratio[2])] if rest0 != "ddpg_age" else []),
+        ):
             if rel > 1.5:
                 note = f"{what} on *{label}* ({rel:.2f}×)"
                 if what == "arbitration" and sum(f[0] for f in fo) > 0:
@@ -446,6 +523,7 @@ def generate(
                 ms(r_rest),
                 ms(r_none_v),
                 f"{rr:.2f} ({rr / base_ratio[0]:.2f}×)",
+                f"{rg:.2f} ({rg / base_ratio[2]:.2f}×)",
                 ms(r_fin),
                 ms(r_half),
                 ms(r_orc),
@@ -460,9 +538,10 @@ def generate(
         _table(
             [
                 "scenario",
-                "ddpg_age restored",
+                f"{rest0} restored",
                 "none",
-                "restored ÷ none",
+                f"{rest0} ÷ none",
+                "ddpg_age ÷ none",
                 "final (ddpg)",
                 "fixed_half",
                 "oracle",
@@ -478,13 +557,17 @@ def generate(
     notes = [
         "### Notes on the targets",
         "",
-        f"- Triple pilot, final / master fused = {np.mean(t_ratio):.3f} against the paper's 0.108. "
+        f"- Triple pilot, final / master fused = {np.mean(t_ratio):.3f} as shipped ({rest0} + ddpg), "
+        f"{np.mean(t_ratio_age):.3f} with ddpg_age + ddpg and {np.mean(t_ratio_pd):.3f} with the paper's "
+        "ddpg + ddpg, against the paper's 0.108. The arbitration can only blend what it receives: with the "
+        "DDPG1 restorations the restored master is off by "
+        f"{min(mean(r_age), mean(r_ddpg)) * 1e3:.1f} mm or more, and the windowed oracle itself reaches "
+        f"only {mean(bl('triple_rest_age', 'final_vs_ref_x', 'oracle')) / mean(t_mf):.3f} with ddpg_age. "
         f"Without any operator error (row *{NO_ERRORS}*) the co-pilot's filtered command alone is "
         f"{floor_c:.2f} mm from the target and the fused masters' {floor_m:.2f} mm: the `paper` Kalman "
-        f"preset lags (DESIGN.md §3), and 0.108 × {mf_mm:.2f} mm = {0.108 * mf_mm:.2f} mm lies below that "
-        f"floor. Even the windowed oracle reaches only {mean(oracle) / mean(t_mf):.3f}. Our operators' "
-        f"errors are smaller than the paper's (master fused {mf_mm:.1f} mm here, "
-        f"{PAPER['triple']['master_fused'] * 1e3:.1f} mm there), which shrinks the denominator.",
+        "preset lags (DESIGN.md §3). Our operators' errors are smaller than the paper's (master fused "
+        f"{mf_mm:.1f} mm here, {PAPER['triple']['master_fused'] * 1e3:.1f} mm there), which shrinks the "
+        "denominator.",
         f"- Triple pilot, ddpg = {mean(t_final) / mean(oracle):.2f}× the oracle (target 1.25×, "
         f"{'met' if mean(t_final) <= 1.25 * mean(oracle) else 'missed'}): the oracle blends both sources "
         "inside each 0.5 s window and so cancels part of the filters' lag where the target lies between "
@@ -493,16 +576,23 @@ def generate(
         "per-step least-squares weight (Eq. 13 solved for X_e2 = 0, common/ddpg.py), and the agent learns "
         "the map from it to the weight. Against the closed-form least-squares weight itself (training "
         "table, baseline `least_squares`) the learned actor is an approximation, not an improvement.",
-        f"- Restoration at 0.5 s = {best_rest / mean(r_none):.2f}× none (target 0.3×): the masters' "
-        "scheduled errors are excursions of 4–6 cm over 2–2.5 s that begin after the received state was "
-        "sent, which no causal restoration can foresee (compare the generalisation rows with other or no "
-        "errors). The paper's `ddpg` applies its 0.5 s correction whatever the delay, so it over-corrects "
-        "at small delays (delay table); `ddpg_age` is the default for that reason.",
+        f"- Restoration at 0.5 s: the best DDPG1 ({best_ddpg_name}) reaches {best_ddpg / mean(r_none):.2f}× "
+        "none (target 0.3×). DDPG1 sees one received state, so the most it can express is a step along "
+        "the filtered velocity and acceleration, which carry the `paper` preset's lag and the operators' "
+        "tremor; `linear_extrapolation` and `quadratic_extrapolation` show the same limit. The masters' "
+        "errors are smooth once they begin (raised-cosine excursions over 2–2.5 s), so the received "
+        "history predicts them: `history_lstsq` (common/history.py) reaches "
+        f"{mean(r_ship) / mean(r_none):.2f}× none with a linear predictor over the last second of "
+        "received positions, fitted by least squares on the `ddpg_age` training environment, not on "
+        "these runs. It is learned by regression, "
+        "not by DDPG. The paper's `ddpg` applies its 0.5 s correction whatever the delay, so it "
+        "over-corrects at small delays (delay table); the station's default stays `ddpg_age`, the "
+        "DDPG1 that serves any delay, and the scenario files select `history_lstsq`.",
         "- Generalisation beyond 1.5× of the training-like row: "
         + ("; ".join(over) if over else "none")
         + ". Ratios to the oracle grow where the oracle itself gets very small (a path with little error "
         "leaves the filters' lag as the whole error).",
-        "- Where `ddpg_age` loses to a baseline on the delay sweep: "
+        "- Where `ddpg_age` loses to a baseline or to `ddpg` on the delay sweep: "
         + (
             "; ".join(
                 f"{d:.2f} s ({curve['ddpg_age'][i] * 1e3:.2f} mm against "
@@ -526,6 +616,7 @@ def generate(
 
     # ---- training and inference
     md += _training_section()
+    md += _history_training_line()
     bench = bench_inference()
     rows = [[k, f"{v['us_p50']:.1f}", f"{v['us_p99']:.1f}"] for k, v in bench.items()]
     md += [
@@ -581,6 +672,21 @@ def _training_section() -> list[str]:
         "",
         *notes,
         *([""] if notes else []),
+    ]
+
+
+def _history_training_line() -> list[str]:
+    path = REPO_ROOT / "models" / "history_training.json"
+    if not path.is_file():
+        return ["models/history_training.json is missing: run `teleop train history --out models`.", ""]
+    e = json.loads(path.read_text())["history_lstsq"]
+    ev = e["eval"]
+    return [
+        f"`history_lstsq` (`teleop train history`): ridge least squares (λ = {e['ridge']:g}) on "
+        f"{e['episodes']} episodes ({e['samples']} samples) of the `ddpg_age` environment, "
+        f"{e['wall_s']:.1f} s wall including {e['simulate_s']:.1f} s of simulation; held-out RMSE on the "
+        f"table's episodes {ev['rmse_m'] * 1e3:.2f} mm (none {ev['baselines_rmse_m']['none'] * 1e3:.2f} mm).",
+        "",
     ]
 
 

@@ -378,6 +378,71 @@ def train_ddpg2(args: argparse.Namespace) -> int:
     return 0
 
 
+HISTORY_EPISODES = 200  # training episodes of 2000 steps (the ddpg_age distribution), 400 000 samples
+HISTORY_RIDGE = 1e-6  # in scaled units; development sweep on held-out episodes 1e-6 … 1e-1: smallest best
+
+
+def history_dataset(env, seeds) -> tuple[np.ndarray, np.ndarray]:
+    """Features and targets (x_mc − x_d) of the env's episodes for `seeds` (common/history.py)."""
+    from common.history import history_features
+
+    F, y = [], []
+    for sd in seeds:
+        env.reset(seed=int(sd))
+        s = env.sig
+        F.append(history_features(s.X_d[:, 0], s.x_d_lagged, s.X_d[:, 1], s.X_d[:, 2], s.age_s))
+        y.append(s.X_mc[:, 0] - s.X_d[:, 0])
+    return np.concatenate(F), np.concatenate(y)
+
+
+def train_history(args: argparse.Namespace) -> int:
+    """`history_lstsq`: ridge least squares on episodes of the `ddpg_age` environment (delays 0–1 s)."""
+    from common.history import HistoryPredictor, fit_history_predictor
+    from teleop.envs import RestorationEnv
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _, preset = _scenario_facts(args.scenario)
+    env = RestorationEnv(mode="ddpg_age", reward_kind="dense", kalman_preset=preset)
+    n_ep = args.episodes or HISTORY_EPISODES
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(args.seed)
+    F, y = history_dataset(env, rng.integers(0, EVAL_SEED, size=n_ep))  # training seeds below EVAL_SEED
+    t_data = time.perf_counter() - t0
+    coef = fit_history_predictor(F, y, HISTORY_RIDGE)
+    wall_s = time.perf_counter() - t0
+    Ft, yt = history_dataset(env, [EVAL_SEED + k for k in range(EVAL_EPISODES)])  # evaluate()'s episodes
+    pred = np.clip(Ft @ coef, -1.0, 1.0)
+    meta = {"episodes": n_ep, "samples": len(y), "seed": args.seed, "ridge": HISTORY_RIDGE}
+    meta |= {
+        "kalman_preset": preset,
+        "env": "teleop/Restoration-v0, mode ddpg_age (delays 0-1 s, jitter, loss)",
+    }
+    pred_model = HistoryPredictor(coef=coef, meta=meta)
+    pred_model.save(out / "restoration_history_lstsq.npz")
+    rmse = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+    entry = meta | {
+        "shipped": "restoration_history_lstsq.npz",
+        "sha256": sha256_file(out / "restoration_history_lstsq.npz"),
+        "wall_s": wall_s,
+        "simulate_s": t_data,
+        "eval": {
+            "episodes": EVAL_EPISODES,
+            "seed0": EVAL_SEED,
+            "rmse_m": rmse(pred - yt),
+            "baselines_rmse_m": {"none": rmse(yt)},  # the DDPG1 table's held-out episodes: same none
+        },
+    }
+    path = out / "history_training.json"
+    path.write_text(json.dumps({"history_lstsq": entry}, indent=2) + "\n")
+    print(
+        f"history_lstsq: {n_ep} episodes ({len(y)} samples) fitted in {wall_s:.1f} s "
+        f"(simulation {t_data:.1f} s); held-out RMSE {entry['eval']['rmse_m'] * 1e3:.2f} mm "
+        f"(none {rmse(yt) * 1e3:.2f} mm)"
+    )
+    return 0
+
+
 def _print(entries: dict) -> None:
     for name, e in entries.items():
         rw = ", ".join(
@@ -390,6 +455,7 @@ def _print(entries: dict) -> None:
 TRAINERS: dict[str, Callable[[argparse.Namespace], int]] = {"ddpg1": train_ddpg1, "ddpg2": train_ddpg2}
 """Agent name → trainer. Other engineers add theirs here (e.g. "force")."""
 TRAINERS["force"] = force_eval.train_force_cli  # the IT2 force estimator (teleop/force_eval.py)
+TRAINERS["history"] = train_history  # the least-squares history restoration (common/history.py)
 EXTRA_ARGS: dict[str, Callable[[argparse.ArgumentParser], None]] = {}
 """Agent name → adds that agent's own flags to the `train` parser."""
 EXTRA_ARGS["force"] = force_eval.add_train_args
@@ -417,6 +483,7 @@ def register(subparsers) -> None:
     tr.add_argument("--noise", type=float, default=None, help="ddpg2 only: OU noise scale")
     tr.add_argument("--actor-hidden", type=int, nargs="+", default=None, help="ddpg2 only")
     tr.add_argument("--n-seeds", type=int, default=None, help="ddpg2 only: seeds per reward, best kept")
+    tr.add_argument("--episodes", type=int, default=None, help="history only: training episodes (200)")
     for add in EXTRA_ARGS.values():
         add(tr)
     tr.set_defaults(func=cmd_train)

@@ -50,7 +50,10 @@ def scenario_text(jump: bool) -> str:
         out.append(line)
     # Without the co-pilot the slave follows the masters alone (the learned arbitration would otherwise
     # hand the attentive co-pilot all authority and the target would never near the workspace's edge).
-    return "\n".join(out).replace("[copilot]\nenabled = true", "[copilot]\nenabled = false") + "\n"
+    # Restoration `none`: the slave is handed the step as sent (the history predictor anticipates the
+    # return of the excursion and turns back 2 mm short of the edge; the limits are what is under test).
+    text = "\n".join(out).replace("[copilot]\nenabled = true", "[copilot]\nenabled = false") + "\n"
+    return text.replace('[restoration]\nmode = "history_lstsq"', '[restoration]\nmode = "none"')
 
 
 @pytest.mark.parametrize("jump", [False, True], ids=["normal", "1m-jump"])
@@ -61,6 +64,7 @@ def test_joint_velocity_within_iiwa_limits_and_jump_clamped(tmp_path, jump):
     assert s.duration_s == DURATION_S
     if jump:
         assert all(any(e.amplitude_m == 0.5 for e in m.errors) for m in s.masters), "the jump is not in"
+        assert s.restoration.mode == "none" and not s.copilot.enabled
     run_offline(s, tmp_path / "run", rerun=False)
     slave = read_signals(tmp_path / "run")["slave"]
     _, q_rad = slave.get("joints")

@@ -168,7 +168,7 @@ def test_strategy_factories():
     for mode, w in (("fixed", 0.5), ("master_only", 0.0), ("copilot_only", 1.0)):
         a = make_arbitration(SlaveConfig(arbitration=mode))
         assert a.name == mode and np.allclose(a.weights(None), w)
-    for mode in ("ddpg", "ddpg_age"):  # the shipped models load
+    for mode in ("ddpg", "ddpg_age", "history_lstsq"):  # the shipped models load
         assert make_restoration(SlaveConfig(restoration=mode)).name == mode
     for mode in ("ddpg", "unknown_target"):
         assert make_arbitration(SlaveConfig(arbitration=mode)).name == mode
