@@ -591,7 +591,17 @@ def generate(
         "- Generalisation beyond 1.5× of the training-like row: "
         + ("; ".join(over) if over else "none")
         + ". Ratios to the oracle grow where the oracle itself gets very small (a path with little error "
-        "leaves the filters' lag as the whole error).",
+        "leaves the filters' lag as the whole error). The training-like row is at 0.5 s; with a longer "
+        "delay every restoration predicts further ahead, so its ratio to `none` grows with the delay alone "
+        "(delay table: `history_lstsq` "
+        + ", ".join(
+            f"{curve['history_lstsq'][i] / curve['none'][i]:.2f}× none at {d:.2f} s"
+            for i, d in enumerate(delays)
+            if curve["none"][i] > 0
+        )
+        + "). The `consistent` Kalman preset changes the lag and noise of the received signal, and "
+        "`history_lstsq`'s coefficients were fitted to the `paper` preset's: like DDPG1, it is a model "
+        "per filter.",
         "- Where `ddpg_age` loses to a baseline or to `ddpg` on the delay sweep: "
         + (
             "; ".join(
