@@ -121,11 +121,15 @@ def bench_parts(n: int = 400) -> dict:
         q0 = robot.state().joint_pos_rad
         home = robot.home_tool_pos_m()
         out["ik_full_solve"] = _time_calls(lambda: robot._solve_ik(home + 0.01, q0), n // 2)
-    cfg = SlaveConfig()
-    restoration, arbitration = make_restoration(cfg), make_arbitration(cfg)
+    cfg = SlaveConfig.from_scenario(s)  # the strategies the benchmarked scenario runs
+    arbitration = make_arbitration(cfg)
     X = np.array([[0.55, 0.01, 0.0], [0.0, 0.06, -0.03], [0.2, 0.0, 0.0]])
     inp = ArbitrationInput(X, X + 0.001, X[:, 0] + 0.002, 0.001)
-    out[f"restoration_{cfg.restoration}"] = _time_calls(lambda: restoration.restore(X, 0.5), n)
+    for mode in dict.fromkeys((cfg.restoration, "ddpg_age")):  # the scenario's, and the station default
+        restoration = make_restoration(SlaveConfig(restoration=mode))
+        for k in range(1200):  # a full history (1.2 s of messages at 1 kHz) for strategies that keep one
+            restoration.observe(X, 0.001 * k)
+        out[f"restoration_{mode}"] = _time_calls(lambda r=restoration: r.restore(X, 0.5), n)
     out[f"arbitration_{cfg.arbitration}"] = _time_calls(lambda: arbitration.weights(inp), n)
     # The master's delay-free force: its KF over the predicted slave state, the features, the estimator.
     master = MasterStation(MasterConfig.from_scenario(s), master_operators(s), t0_ns=0, epoch=1, signals=sig)
@@ -420,6 +424,10 @@ def trained_model_times() -> dict:
         out["ddpg1_age"] = wall("ddpg_age")
         out["ddpg2"] = wall("arbitration")
         out["source"]["ddpg"] = "models/ddpg_training.json (slowest reward variant per agent)"
+    hist = REPO_ROOT / "models" / "history_training.json"
+    if hist.exists():
+        out["history"] = json.loads(hist.read_text())["history_lstsq"]["wall_s"]
+        out["source"]["history"] = "models/history_training.json (teleop train history)"
     from slave_station.trials import generate_trials
     from teleop.force_eval import dataset, fit_estimator, trial_settings
 
