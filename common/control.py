@@ -19,6 +19,7 @@ from common.ddpg import (
     weight_from_action,
 )
 from common.history import HistoryPredictor, SentHistory
+from common.messages import MasterCommand
 
 # ---------------------------------------------------------------- restoration: X_d → X_mf
 
@@ -32,15 +33,15 @@ class Restoration(Protocol):
         """X_d (3, 3) as received; `age_s` = consume time − the sender's send_ns (a measurement)."""
         ...
 
-    def observe(self, X: np.ndarray, send_s: float) -> None:
-        """Every accepted master state with its sender's send time (s); only history strategies keep it."""
+    def observe(self, msg: MasterCommand) -> None:
+        """Every accepted master command, in order; only history strategies keep anything."""
         ...
 
 
 class _Memoryless:
     """Restorations that look at the latest received state only."""
 
-    def observe(self, X: np.ndarray, send_s: float) -> None:
+    def observe(self, msg: MasterCommand) -> None:
         return None
 
 
@@ -98,7 +99,9 @@ class LearnedRestoration(_Memoryless):
 
 class HistoryRestoration:
     """`history_lstsq`: x_mf = x_d + a, a from the received history by the least-squares predictor
-    (common/history.py). Before any history is kept the lags read as the latest sample."""
+    (common/history.py), over the horizon from the state's sample time to now (the measured age plus the
+    sender's sample-to-publish time). The history is per master epoch; until it reaches back a full
+    second (start, outage, restart) the restoration is `linear_extrapolation` over the same horizon."""
 
     name = "history_lstsq"
 
@@ -106,14 +109,23 @@ class HistoryRestoration:
         self.predictor = predictor
         self.model_path = model_path
         self.history = SentHistory()
+        self._epoch: int | None = None
+        self._publish_lag_s = 0.0  # send_ns − sample_ns of the newest command
 
-    def observe(self, X: np.ndarray, send_s: float) -> None:
-        self.history.push(send_s, X[:, 0])
+    def observe(self, msg: MasterCommand) -> None:
+        if msg.epoch != self._epoch:  # a restarted master: its old history is another session's
+            self.history.clear()
+            self._epoch = msg.epoch
+        sample_ns = msg.sample_ns or msg.send_ns
+        self._publish_lag_s = (msg.send_ns - sample_ns) * 1e-9
+        self.history.push(sample_ns * 1e-9, [axis[0] for axis in msg.state_m])
 
     def restore(self, X_d: np.ndarray, age_s: float) -> np.ndarray:
+        horizon_s = float(age_s) + self._publish_lag_s
+        if not self.history.full:
+            return extrapolate(X_d, horizon_s, order=1)
         X_mf = np.array(X_d, dtype=np.float64)
-        lagged = self.history.lagged() if len(self.history) else None
-        X_mf[:, 0] += self.predictor.correction_rows(X_mf.tolist(), lagged, float(age_s))
+        X_mf[:, 0] += self.predictor.correction_rows(X_mf.tolist(), self.history.lagged(), horizon_s)
         return X_mf
 
 

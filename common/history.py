@@ -32,6 +32,11 @@ import numpy as np
 HISTORY_LAGS_S = (0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0)  # look-back times in sender time
 AGE_POWERS = (1, 2, 3)  # the correction is a cubic in the horizon with no constant term (a = 0 at h = 0)
 MAX_AGE_S = 1.5  # horizons beyond this are predicted as this (training covers delays up to 1 s + jitter)
+MAX_GAP_S = 0.1  # sender-time gap that breaks the history (an outage, a restart): start it again
+MAX_OPERATOR_SPEED_M_S = 1.0
+"""|a| ≤ this × horizon: no operator moves a hand faster than about 1 m/s (the tasks move at 0.04–0.16 m/s).
+The fitted gains are large and alternate in sign (a sharp predictor), so a step in the input (a fault, a
+jump) would otherwise swing the correction to the ±1 m action bound."""
 HISTORY_FORMAT = 1
 N_BASE = len(HISTORY_LAGS_S) + 2
 
@@ -59,7 +64,8 @@ class HistoryPredictor:
     meta: dict = field(default_factory=dict)
 
     def correction(self, features: np.ndarray) -> np.ndarray:
-        """a (m) per feature row, bounded to [−1, 1] m like DDPG1's action."""
+        """a (m) per feature row, bounded to [−1, 1] m like DDPG1's action (the fit's view; the live path
+        also applies the speed bound, `correction_rows`)."""
         return np.clip(np.asarray(features) @ self.coef, -1.0, 1.0)
 
     def gains_at(self, age_s: float) -> list[float]:
@@ -74,20 +80,21 @@ class HistoryPredictor:
         return c
 
     def correction_rows(
-        self, X_d: list[list[float]], lagged: list[tuple[float, float, float]] | None, age_s: float
+        self, X_d: list[list[float]], lagged: list[tuple[float, float, float]], age_s: float
     ) -> list[float]:
         """`correction(history_features(...))` for one tick's axes in Python floats (the live path; equal
-        to the array form, tests/test_history.py). `lagged`: SentHistory.lagged(), None = no history."""
+        to the array form, tests/test_history.py), bounded by MAX_OPERATOR_SPEED_M_S × horizon.
+        `lagged`: SentHistory.lagged()."""
         c = self.gains_at(age_s)
         n = len(HISTORY_LAGS_S)
         cv, ca = c[n], c[n + 1]
+        bound = min(1.0, MAX_OPERATOR_SPEED_M_S * min(max(float(age_s), 0.0), MAX_AGE_S))
         out = []
         for ax, (x, v, a) in enumerate(X_d):
             s = cv * v + ca * a
-            if lagged is not None:
-                for k in range(n):
-                    s += c[k] * (x - lagged[k][ax])
-            out.append(-1.0 if s < -1.0 else 1.0 if s > 1.0 else s)
+            for k in range(n):
+                s += c[k] * (x - lagged[k][ax])
+            out.append(-bound if s < -bound else bound if s > bound else s)
         return out
 
     def save(self, path: str | Path) -> None:
@@ -126,27 +133,43 @@ def fit_history_predictor(features: np.ndarray, targets: np.ndarray, ridge: floa
 
 
 class SentHistory:
-    """Received positions (3,) by the sender's send time (s); newer-than-latest samples only.
+    """Received positions (3,) by the sender's sample time (s), one unbroken stretch of them.
 
-    Lookups interpolate linearly between the samples around s − τ and hold the oldest kept sample before
-    it. Kept: everything within `span_s` of the newest sample (trimmed in halves, amortised O(1))."""
+    Lookups interpolate linearly between the samples around s − τ. A sample that is not newer than the
+    newest (the sender's clock stepped back) or that follows it by more than MAX_GAP_S (an outage, a
+    restart) starts the history again: the stretch before it belongs to another session or is too old to
+    interpolate across. `full` says whether the stretch reaches back to the longest lag; until then the
+    restoration does not use it. Kept: everything within `keep_s` of the newest sample (trimmed in halves,
+    amortised O(1))."""
 
-    def __init__(self, span_s: float = max(HISTORY_LAGS_S) + 0.2) -> None:
-        self.span_s = float(span_s)
+    def __init__(self, keep_s: float = max(HISTORY_LAGS_S) + 0.2) -> None:
+        self.keep_s = float(keep_s)
         self.t_s: list[float] = []
         self.x: list[tuple[float, float, float]] = []
+        self.restarts = 0  # how often the stretch was broken (after its first sample)
 
-    def push(self, send_s: float, x_m) -> None:
-        if self.t_s and send_s <= self.t_s[-1]:
-            return  # a duplicate or an older message: the slave uses the newest only
-        self.t_s.append(float(send_s))
+    def clear(self) -> None:
+        self.t_s.clear()
+        self.x.clear()
+
+    def push(self, sample_s: float, x_m) -> None:
+        t = float(sample_s)
+        if self.t_s and not (self.t_s[-1] < t <= self.t_s[-1] + MAX_GAP_S):
+            self.clear()
+            self.restarts += 1
+        self.t_s.append(t)
         self.x.append((float(x_m[0]), float(x_m[1]), float(x_m[2])))
-        if len(self.t_s) > 64 and self.t_s[len(self.t_s) // 2] < send_s - self.span_s:
+        if len(self.t_s) > 64 and self.t_s[len(self.t_s) // 2] < t - self.keep_s:
             half = len(self.t_s) // 2
             del self.t_s[:half], self.x[:half]
 
     def __len__(self) -> int:
         return len(self.t_s)
+
+    @property
+    def full(self) -> bool:
+        """The stretch covers the longest lag (the predictor was fitted on full histories only)."""
+        return bool(self.t_s) and self.t_s[-1] - self.t_s[0] >= max(HISTORY_LAGS_S) - 1e-9
 
     def lagged(self, lags_s: tuple[float, ...] = HISTORY_LAGS_S) -> list[tuple[float, float, float]]:
         """Position at (newest send time − τ) for each τ; empty history: an error."""

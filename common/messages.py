@@ -14,7 +14,7 @@ from typing import ClassVar
 
 import msgspec
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: MasterCommand.sample_ns
 MAX_PAYLOAD_BYTES = 16 * 1024
 MAX_ABS_POSITION_M = 10.0
 """Anything farther than this from the robot base is not a command, it is a fault."""
@@ -58,11 +58,14 @@ class _Msg(msgspec.Struct, tag_field="type", forbid_unknown_fields=True, kw_only
 class MasterCommand(_Msg, tag="master_command", kw_only=True):
     """Master station → slave, over the delayed forward link: the fused KF state of X_mc.
 
-    `state_m[axis] = [x m, ẋ m/s, ẍ m/s²]` for axes x, y, z.
+    `state_m[axis] = [x m, ẋ m/s, ẍ m/s²]` for axes x, y, z; `sample_ns`: the sender's tick time the state
+    belongs to (the sender's clock, like `send_ns`, which the transport stamps later, at publish); 0 = not
+    given (receivers then use `send_ns`).
     """
 
     state_m: list[list[float]]
     n_operators: int  # operators that contributed to this fusion step
+    sample_ns: int = 0
 
     SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {"state_m": (3, 3)}
 
@@ -164,6 +167,8 @@ def validate(msg: Message) -> Message:
         raise Rejected("out_of_range", "estop reason longer than 200 characters")
     if msg.seq < 0 or msg.send_ns <= 0:
         raise Rejected("out_of_range", "negative seq or non-positive send_ns")
+    if isinstance(msg, MasterCommand) and not 0 <= msg.sample_ns <= msg.send_ns:
+        raise Rejected("out_of_range", "sample_ns negative or after send_ns")
     return msg
 
 

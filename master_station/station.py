@@ -145,6 +145,7 @@ class MasterStation:
                     send_ns=0,  # stamped by the transport at publish time
                     state_m=X_mc.tolist(),
                     n_operators=n_engaged,
+                    sample_ns=now_ns,  # the tick the state belongs to (history restoration indexes by it)
                 ),
             )
             self.seq += 1

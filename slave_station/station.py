@@ -86,7 +86,7 @@ class SlaveStation:
             self.signals.record("forward_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
             if self.safety.accept(msg, now_ns):
                 self.latest_master = msg
-                self.restoration.observe(state_array(msg), msg.send_ns * 1e-9)  # history strategies keep it
+                self.restoration.observe(msg)  # history strategies keep it
         elif isinstance(msg, CopilotCommand):
             self.signals.record("copilot_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
             if self.safety.accept(msg, now_ns):

@@ -61,6 +61,26 @@ def _time_calls(fn, n: int, repeats: int = 5) -> dict:
 # ---------------------------------------------------------------- parts
 
 
+def prime_restoration(restoration, states, period_s: float) -> None:
+    """Show a restoration master commands carrying `states` (each (3, 3)), one per `period_s`, as the slave
+    would: strategies that keep a history then have a full one (for timing them)."""
+    from common.messages import MasterCommand
+
+    for k, X in enumerate(states):
+        ns = 10**18 + int(round(k * period_s * 1e9))
+        restoration.observe(
+            MasterCommand(
+                station="master",
+                epoch=1,
+                seq=k,
+                send_ns=ns,
+                sample_ns=ns,
+                state_m=np.asarray(X).tolist(),
+                n_operators=1,
+            )
+        )
+
+
 def bench_parts(n: int = 400) -> dict:
     from common.assembly import master_operators
     from common.control import ArbitrationInput
@@ -127,8 +147,7 @@ def bench_parts(n: int = 400) -> dict:
     inp = ArbitrationInput(X, X + 0.001, X[:, 0] + 0.002, 0.001)
     for mode in dict.fromkeys((cfg.restoration, "ddpg_age")):  # the scenario's, and the station default
         restoration = make_restoration(SlaveConfig(restoration=mode))
-        for k in range(1200):  # a full history (1.2 s of messages at 1 kHz) for strategies that keep one
-            restoration.observe(X, 0.001 * k)
+        prime_restoration(restoration, [X] * 1200, 0.001)  # 1.2 s of commands at 1 kHz
         out[f"restoration_{mode}"] = _time_calls(lambda r=restoration: r.restore(X, 0.5), n)
     out[f"arbitration_{cfg.arbitration}"] = _time_calls(lambda: arbitration.weights(inp), n)
     # The master's delay-free force: its KF over the predicted slave state, the features, the estimator.

@@ -33,6 +33,7 @@ PAPER = {  # DESIGN.md §8
 }
 DELAYS_S = (0.0, 0.1, 0.25, 0.5, 0.75, 1.0)
 NO_ERRORS = "no operator errors (tremor and filters only)"
+RATE_DEV_SEED0 = 100  # the rate-limiter sweep's seeds: apart from the reported ones
 
 
 def _stale(worst_age_s: float) -> float:
@@ -135,14 +136,14 @@ def bench_inference(n: int = 20_000) -> dict:
     """µs per tick of the learned strategies (restoration + arbitration, three axes), p50/p99."""
     from common.control import ArbitrationInput
     from slave_station.config import SlaveConfig, make_arbitration, make_restoration
+    from teleop.bench import prime_restoration
 
     cfg = SlaveConfig()
     rest, arb = make_restoration(cfg), make_arbitration(cfg)
     hist = make_restoration(SlaveConfig(restoration="history_lstsq"))
     rng = np.random.default_rng(0)
     X = rng.normal(scale=0.05, size=(256, 3, 3))
-    for k in range(256):  # a full second and more of history at 100 Hz
-        hist.observe(X[k], 0.01 * k)
+    prime_restoration(hist, X, 0.01)  # 2.56 s of commands at 100 Hz: a full history
     ref = np.zeros(3)
     out = {}
     for name, fn in (
@@ -314,15 +315,16 @@ def generate(
         "",
     ]
 
-    # ---- the weight's rate limiter
+    # ---- the weight's rate limiter, on development seeds (not the reported ones): how 5 /s was chosen
     rates = (1.0, 2.0, 5.0, 10.0, 20.0)
+    dev_seeds = [RATE_DEV_SEED0 + k for k in range(curve_seeds)]
     rate_modes = (rest0, "ddpg_age") if rest0 != "ddpg_age" else (rest0,)
     rows = []
     for rate in rates:
         row = [f"{rate:g}" + (" (shipped)" if rate == triple0.arbitration.max_weight_rate_per_s else "")]
         for mode in rate_modes:
             fin, orc = [], []
-            for seed in seeds[:curve_seeds]:
+            for seed in dev_seeds:
                 changes = {"arbitration.max_weight_rate_per_s": rate, "restoration.mode": mode}
                 run_dir = out / "rate" / f"{mode}_{rate:g}_{seed}"
                 m = run(variant(replicate(triple0, seed), **changes), run_dir)
@@ -331,10 +333,12 @@ def generate(
             row += [ms(fin), f"{mean(fin) / mean(orc):.2f}"]
         rows.append(row)
     md += [
-        f"### The weight's rate limiter (triple pilot, DDPG2, {min(curve_seeds, n)} seeds; mm)",
+        f"### The weight's rate limiter (triple pilot, DDPG2; development seeds {dev_seeds}; mm)",
         "",
         "The slave moves the applied co-pilot weight towards the agent's choice at most this fast "
-        "(`[arbitration] max_weight_rate_per_s`, a safety shell outside the agent's loop).",
+        "(`[arbitration] max_weight_rate_per_s`, a safety shell outside the agent's loop). The shipped 5 /s "
+        "was chosen from this sweep (it was 2 /s), which runs on development seeds, not on the reported "
+        "ones: at 2 /s the limiter, not DDPG2, bounded the blend once the restored master was good.",
         "",
         _table(["rate (1/s)", *[h for mode in rate_modes for h in (f"final, {mode}", "÷ oracle")]], rows),
         "",

@@ -379,7 +379,9 @@ def train_ddpg2(args: argparse.Namespace) -> int:
 
 
 HISTORY_EPISODES = 200  # training episodes of 2000 steps (the ddpg_age distribution), 400 000 samples
-HISTORY_RIDGE = 1e-6  # in scaled units; development sweep on held-out episodes 1e-6 … 1e-1: smallest best
+HISTORY_RIDGE = 1e-6
+"""In scaled units. Chosen by a development sweep (1e-6 … 1e-1; the smallest was best) on 60 episodes drawn
+with their own generator, apart from the training seeds and from the evaluation episodes EVAL_SEED + k."""
 
 
 def history_dataset(env, seeds) -> tuple[np.ndarray, np.ndarray]:
@@ -407,7 +409,8 @@ def train_history(args: argparse.Namespace) -> int:
     n_ep = args.episodes or HISTORY_EPISODES
     t0 = time.perf_counter()
     rng = np.random.default_rng(args.seed)
-    F, y = history_dataset(env, rng.integers(0, EVAL_SEED, size=n_ep))  # training seeds below EVAL_SEED
+    seeds = rng.choice(EVAL_SEED, size=n_ep, replace=False)  # distinct training seeds below EVAL_SEED
+    F, y = history_dataset(env, seeds)
     t_data = time.perf_counter() - t0
     coef = fit_history_predictor(F, y, HISTORY_RIDGE)
     wall_s = time.perf_counter() - t0

@@ -11,33 +11,92 @@ from common.history import (
     AGE_POWERS,
     HISTORY_LAGS_S,
     MAX_AGE_S,
+    MAX_OPERATOR_SPEED_M_S,
     N_BASE,
     HistoryPredictor,
     SentHistory,
     fit_history_predictor,
     history_features,
 )
-from teleop.envs import RestorationEnv
+from common.kalman import FusionKalman, make_preset
+from common.messages import MasterCommand
+from common.provenance import MODELS_DIR
+from teleop.envs import EpisodeSpec, RestorationEnv, simulate_episode
 from teleop.train import history_dataset
 
+SHIPPED = MODELS_DIR / "restoration_history_lstsq.npz"
 
-def test_sent_history_interpolates_by_send_time_and_ignores_old_messages():
+
+def test_sent_history_interpolates_and_restarts_on_gaps_and_clock_steps():
     h = SentHistory()
     rng = np.random.default_rng(0)
     t = np.cumsum(rng.uniform(0.003, 0.02, size=400))  # irregular sender times over ~4.6 s
     for ti in t:
         h.push(ti, (2.0 * ti, -ti, 0.5))  # a ramp: linear interpolation is exact
-    h.push(t[-5], (99.0, 99.0, 99.0))  # older than the newest: ignored
-    h.push(t[-1], (99.0, 99.0, 99.0))  # a duplicate: ignored
-    assert len(h) < 400  # trimmed to about the span
+    assert h.full and h.restarts == 0 and len(h) < 400  # trimmed to about the span
     for lag, x in zip(HISTORY_LAGS_S, h.lagged(), strict=True):
         tt = t[-1] - lag
         assert x == pytest.approx((2.0 * tt, -tt, 0.5), abs=1e-12)
-    h2 = SentHistory()
-    h2.push(1.0, (1.0, 2.0, 3.0))
-    assert h2.lagged() == [(1.0, 2.0, 3.0)] * len(HISTORY_LAGS_S)  # before the oldest: held
+    h.push(t[-1] + 0.5, (0.0, 0.0, 0.0))  # a 0.5 s outage: the stretch starts again
+    assert len(h) == 1 and not h.full and h.restarts == 1
+    h.push(t[-1] + 0.4, (0.0, 0.0, 0.0))  # the sender's clock stepped back: again
+    assert len(h) == 1 and h.restarts == 2
     with pytest.raises(ValueError):
         SentHistory().lagged()
+
+
+def msg(epoch: int, seq: int, sample_s: float, x: float, v: float = 0.0, publish_lag_s: float = 0.0):
+    sample_ns = int(round(sample_s * 1e9))
+    return MasterCommand(
+        station="master",
+        epoch=epoch,
+        seq=seq,
+        send_ns=sample_ns + int(round(publish_lag_s * 1e9)),
+        sample_ns=sample_ns,
+        state_m=[[x, v, 0.0], [0.0, 0.0, 0.0], [0.2, 0.0, 0.0]],
+        n_operators=2,
+    )
+
+
+def test_restoration_extrapolates_until_a_full_second_and_restarts_with_the_master():
+    r = HistoryRestoration(HistoryPredictor.load(SHIPPED))
+    t0 = 100.0
+    for k in range(60):  # 0.6 s of a moving master: not yet a full history
+        m = msg(1, k, t0 + 0.01 * k, 0.5 + 0.05 * 0.01 * k, v=0.05)
+        r.observe(m)
+        X = np.asarray(m.state_m)
+        np.testing.assert_allclose(r.restore(X, 0.5), extrapolate(X, 0.5, order=1))
+    for k in range(60, 160):
+        r.observe(msg(1, k, t0 + 0.01 * k, 0.5 + 0.05 * 0.01 * k, v=0.05))
+    assert r.history.full
+    r.observe(msg(2, 0, t0 + 1.61, 0.3))  # a restarted master (new epoch): its history starts again
+    assert len(r.history) == 1 and not r.history.full
+
+
+def test_correction_is_bounded_by_an_operator_speed_on_a_step():
+    """A 0.5 m step in the master command (a fault): the sharp predictor must not swing to ±1 m."""
+    r = HistoryRestoration(HistoryPredictor.load(SHIPPED))
+    kf = FusionKalman(make_preset("paper", 0.01), n_obs=1, control_dt_s=0.01, n_axes=3)
+    worst = 0.0
+    for k in range(400):
+        z = np.array([[0.5 + (0.5 if k >= 200 else 0.0), 0.0, 0.2]])
+        X = kf.step(z)
+        r.observe(_state_msg(k, X))
+        if r.history.full:
+            worst = max(worst, float(np.max(np.abs(r.restore(X, 0.5)[:, 0] - X[:, 0]))))
+    assert 0.0 < worst <= MAX_OPERATOR_SPEED_M_S * 0.5 + 1e-12, worst
+
+
+def _state_msg(k: int, X: np.ndarray) -> MasterCommand:
+    return MasterCommand(
+        station="master",
+        epoch=1,
+        seq=k,
+        send_ns=10**9 + k * 10**7,
+        sample_ns=10**9 + k * 10**7,
+        state_m=X.tolist(),
+        n_operators=1,
+    )
 
 
 def test_features_order_and_age_powers():
@@ -77,25 +136,34 @@ def test_predictor_fitted_on_few_episodes_beats_extrapolation_on_held_out_ones()
 
 
 def test_live_restoration_matches_the_training_features():
-    """The station's path (observe each message, restore at the tick) computes what training fitted on."""
-    rng = np.random.default_rng(2)
-    coef = rng.normal(scale=0.1, size=N_BASE * len(AGE_POWERS))
-    r = HistoryRestoration(HistoryPredictor(coef=coef))
-    t = np.arange(300) * 0.01  # messages sent at 100 Hz
-    X = np.zeros((300, 3, 3))
-    X[:, :, 0] = np.stack([np.sin(t), np.cos(0.7 * t), 0.1 * t], axis=1)
-    X[:, :, 1] = rng.normal(scale=0.1, size=(300, 3))
-    X[:, :, 2] = rng.normal(scale=0.1, size=(300, 3))
-    for k in range(300):
-        r.observe(X[k], t[k])
-    lag_ticks = np.rint(np.asarray(HISTORY_LAGS_S) / 0.01).astype(int)
-    x_lag = X[299 - lag_ticks, :, 0].T  # (3 axes, n_lags), as teleop.envs indexes the message history
-    F = history_features(X[299, :, 0], x_lag, X[299, :, 1], X[299, :, 2], np.full(3, 0.51))
-    np.testing.assert_allclose(r.restore(X[299], 0.51)[:, 0], X[299, :, 0] + np.clip(F @ coef, -1, 1))
-    np.testing.assert_array_equal(r.restore(X[299], 0.51)[:, 1:], X[299, :, 1:])
-    fresh = HistoryRestoration(HistoryPredictor(coef=coef))  # no history yet: the lags read as now
-    F0 = history_features(X[5, :, 0], np.repeat(X[5, :, :1], 7, axis=1), X[5, :, 1], X[5, :, 2], 0.2)
-    np.testing.assert_allclose(fresh.restore(X[5], 0.2)[:, 0], X[5, :, 0] + np.clip(F0 @ coef, -1, 1))
+    """The station's path (observe each command, restore at the tick) computes what training fitted on:
+    an episode of the training environment with a constant 0.5 s delay (one new message per tick)."""
+    spec = EpisodeSpec(delay_s=0.5)
+    sig = simulate_episode(spec, 600)
+    pred = HistoryPredictor.load(SHIPPED)
+    r = HistoryRestoration(pred)
+    F = history_features(sig.X_d[:, 0], sig.x_d_lagged, sig.X_d[:, 1], sig.X_d[:, 2], sig.age_s)
+    bound = MAX_OPERATOR_SPEED_M_S * sig.age_s[0]
+    want = np.clip(F @ pred.coef, -bound, bound)
+    n_checked = 0
+    for j in range(len(sig.t_s)):
+        assert sig.age_s[j] == pytest.approx(sig.age_s[0])  # constant: one new message per tick
+        sample_s = sig.t_s[j] - sig.age_s[j]  # message k was sampled (and sent) at tick k
+        X = np.zeros((3, 3))
+        X[0] = sig.X_d[j]  # the episode's axis as x
+        r.observe(_state_msg_at(j, sample_s, X))
+        if r.history.full:
+            got = r.restore(X, float(sig.age_s[j]))[0, 0] - X[0, 0]
+            assert got == pytest.approx(want[j], abs=1e-9)
+            n_checked += 1
+    assert n_checked > 400
+
+
+def _state_msg_at(seq: int, sample_s: float, X: np.ndarray) -> MasterCommand:
+    ns = int(round(sample_s * 1e9))
+    return MasterCommand(
+        station="master", epoch=1, seq=seq, send_ns=ns, sample_ns=ns, state_m=X.tolist(), n_operators=1
+    )
 
 
 def test_model_file_round_trip_and_errors(tmp_path):

@@ -33,8 +33,12 @@ IIWA14_MAX_JOINT_SPEED_DEG_S = np.array([85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 
 SIM_OVERSHOOT_TOLERANCE = 1.0
 
 
-def scenario_text(jump: bool) -> str:
+SHIPPED_RESTORATION = '[restoration]\nmode = "history_lstsq"'
+
+
+def scenario_text(jump: bool, restoration: str = "none") -> str:
     text = SCENARIO.read_text().replace("duration_s = 20.0", f"duration_s = {DURATION_S}")
+    assert SHIPPED_RESTORATION in text, "the scenario's restoration changed: update this test"
     if not jump:
         return text
     error = f'{{ start_s = {JUMP_START_S}, duration_s = {JUMP_DURATION_S}, amplitude_m = 0.5, axis = "x" }}'
@@ -50,21 +54,25 @@ def scenario_text(jump: bool) -> str:
         out.append(line)
     # Without the co-pilot the slave follows the masters alone (the learned arbitration would otherwise
     # hand the attentive co-pilot all authority and the target would never near the workspace's edge).
-    # Restoration `none`: the slave is handed the step as sent (the history predictor anticipates the
-    # return of the excursion and turns back 2 mm short of the edge; the limits are what is under test).
+    # Restoration `none` hands the slave the step as sent; the shipped `history_lstsq` is run too (its
+    # sharp predictor anticipates the excursion's return, so there the target need not reach the edge).
     text = "\n".join(out).replace("[copilot]\nenabled = true", "[copilot]\nenabled = false") + "\n"
-    return text.replace('[restoration]\nmode = "history_lstsq"', '[restoration]\nmode = "none"')
+    return text.replace(SHIPPED_RESTORATION, f'[restoration]\nmode = "{restoration}"')
 
 
-@pytest.mark.parametrize("jump", [False, True], ids=["normal", "1m-jump"])
-def test_joint_velocity_within_iiwa_limits_and_jump_clamped(tmp_path, jump):
+@pytest.mark.parametrize(
+    ("jump", "restoration"),
+    [(False, "history_lstsq"), (True, "none"), (True, "history_lstsq")],
+    ids=["normal", "1m-jump", "1m-jump-history"],
+)
+def test_joint_velocity_within_iiwa_limits_and_jump_clamped(tmp_path, jump, restoration):
     path = tmp_path / "scenario.toml"
-    path.write_text(scenario_text(jump))
+    path.write_text(scenario_text(jump, restoration))
     s = load_scenario(path)
-    assert s.duration_s == DURATION_S
+    assert s.duration_s == DURATION_S and s.restoration.mode == restoration
     if jump:
         assert all(any(e.amplitude_m == 0.5 for e in m.errors) for m in s.masters), "the jump is not in"
-        assert s.restoration.mode == "none" and not s.copilot.enabled
+        assert not s.copilot.enabled
     run_offline(s, tmp_path / "run", rerun=False)
     slave = read_signals(tmp_path / "run")["slave"]
     _, q_rad = slave.get("joints")
@@ -84,8 +92,9 @@ def test_joint_velocity_within_iiwa_limits_and_jump_clamped(tmp_path, jump):
     if jump:
         assert jump_m >= 0.4, jump_m  # the fused master command did step by about the 0.5 m error
         assert x_mc[:, 0].max() > hi[0] + 0.1, "the commanded jump stayed inside the workspace"
-        assert x_target[:, 0].max() >= hi[0] - 1e-6, "the target never reached the workspace edge"
-    name = "1 m jump" if jump else "normal"
+        if restoration == "none":
+            assert x_target[:, 0].max() >= hi[0] - 1e-6, "the target never reached the workspace edge"
+    name = (f"1 m jump, restoration {restoration}") if jump else "normal"
     print(
         f"\n[limits] {name}: peak joint speed (°/s) {np.round(peak_deg_s, 1).tolist()} "
         f"= {np.round(ratio, 3).tolist()} of the iiwa 14 limits; "

@@ -8,6 +8,7 @@ import pytest
 from common import keys
 from common.messages import (
     MAX_PAYLOAD_BYTES,
+    SCHEMA_VERSION,
     CopilotCommand,
     EmergencyStop,
     MasterCommand,
@@ -62,8 +63,8 @@ def test_round_trip_every_type():
 
 def test_encoding_is_a_plain_msgpack_map_with_type_and_version():
     raw = msgspec.msgpack.decode(encode(master()))
-    assert raw["type"] == "master_command" and raw["v"] == 1
-    assert {"station", "epoch", "seq", "send_ns", "state_m", "n_operators"} <= set(raw)
+    assert raw["type"] == "master_command" and raw["v"] == SCHEMA_VERSION == 2
+    assert {"station", "epoch", "seq", "send_ns", "state_m", "n_operators", "sample_ns"} <= set(raw)
 
 
 def tamper(msg, **changes):
@@ -76,7 +77,9 @@ def tamper(msg, **changes):
     "payload, reason",
     [
         (b"\xc1garbage", "malformed"),
-        (tamper(master(), v=2), "bad_version"),
+        (tamper(master(), v=1), "bad_version"),
+        (tamper(master(), sample_ns=-1), "out_of_range"),
+        (tamper(master(), sample_ns=10**19), "out_of_range"),
         (tamper(master(), extra_field=1), "malformed"),
         (tamper(master(), type="teleport"), "malformed"),
         (tamper(master(), seq="one"), "malformed"),

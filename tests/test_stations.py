@@ -343,3 +343,26 @@ def test_estop_holds_until_reset_and_failover_to_copilot():
         st.step(now, pub)
     assert st.signals.signals["authority"].values[-1][0] == 2.0  # COPILOT_ONLY
     assert st.robot.x[0] == pytest.approx(0.6, abs=1e-3) and not np.allclose(st.robot.x, x_stop)
+
+
+class _RecordingRestoration(LinearExtrapolation):
+    """Linear extrapolation that notes which master commands it was shown."""
+
+    def __init__(self) -> None:
+        self.seen: list[int] = []
+
+    def observe(self, msg) -> None:
+        self.seen.append(msg.seq)
+
+
+def test_slave_shows_the_restoration_accepted_master_commands_only():
+    """Fresh master commands reach the restoration; stale ones and co-pilot commands do not. (Replays and
+    reordered seqs never reach `receive`: the input adapter's StreamGuard drops them, common/messages.py.)"""
+    rest = _RecordingRestoration()
+    st = slave(restoration=rest)
+    now = T0 + 100 * DT_NS
+    st.receive(command(3, 0.5, send_ns=now - 500_000_000), now)
+    st.receive(command(4, 0.5, send_ns=now - 3_000_000_000), now)  # 3 s old: stale, not used
+    st.receive(command(5, 0.6, station="copilot", cls=CopilotCommand, send_ns=now), now)
+    st.receive(command(6, 0.5, send_ns=now - 450_000_000), now)
+    assert rest.seen == [3, 6]
