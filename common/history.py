@@ -14,7 +14,10 @@ features d = (x_d − x_d(s − τ_k) for τ_k in HISTORY_LAGS_S, ẋ_d, ẍ_d),
 send time and x_d(s − τ) the received position at sender time s − τ. The powers of h let one model serve
 any delay: the predictor's coefficients are polynomials in the horizon. β is fitted by ridge least squares
 on episodes of the same training environment as `ddpg_age` (teleop/envs.py; `teleop train history`), with
-the target x_mc − x_d. It is learned from data, but by regression, not by reinforcement.
+the target x_mc − x_d, and with the master's ticks running late by a random fraction of a millisecond as in
+a loaded distributed run (a sharp predictor fitted on exact ticks amplifies that jitter; teleop/train.py
+HISTORY_SAMPLE_JITTER_MAX_S). It is learned from data, but by regression, not by reinforcement. Positions
+are indexed by the state's sample time (`MasterCommand.sample_ns`), the horizon h runs from it to now.
 
 Pure code: `SentHistory` keeps the received positions by sender time, `history_features` builds the
 features, `HistoryPredictor` holds β (saved as .npz).

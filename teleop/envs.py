@@ -81,6 +81,9 @@ class EpisodeSpec:
     link_seed: int = 0
     kalman_preset: str = "paper"
     t_offset_s: float = 0.0  # task time of the episode's first step after settling
+    sample_jitter_s: float = 0.0
+    """Mean lateness of the master's ticks (exponential, capped at 0.9 tick): its operators are sampled and
+    its messages stamped (`sample_ns`) that late, as in a loaded distributed run. 0: exact ticks."""
 
 
 def _errors(rng: np.random.Generator, axis: str, n: int, horizon_s: float) -> tuple[SubjectiveError, ...]:
@@ -182,7 +185,12 @@ def simulate_episode(spec: EpisodeSpec, n_steps: int) -> EpisodeSignals:
     masters = [SyntheticOperator(task, m) for m in spec.masters]
     watch = tuple(e for m in spec.masters for e in m.errors) if spec.attentive else ()
     copilot = SyntheticOperator(task, spec.copilot, attentive_to=watch)
-    X_mc = _filtered(masters, spec.axis, t, spec.kalman_preset)
+    late = np.zeros(n)
+    if spec.sample_jitter_s > 0.0:
+        rng = np.random.default_rng(spec.link_seed + 7)
+        late = np.minimum(rng.exponential(spec.sample_jitter_s, size=n), 0.9 * DT_S)
+    t_sample = t + late  # when the master sampled its operators on each tick (its KF still steps DT_S)
+    X_mc = _filtered(masters, spec.axis, t_sample, spec.kalman_preset)
     X_cp = _filtered([copilot], spec.axis, t, spec.kalman_preset)
     fwd = LinkConfig(delay_s=spec.delay_s, jitter_s=spec.jitter_s, loss=spec.loss, seed=spec.link_seed)
     latest, age = _received(fwd, n)
@@ -192,14 +200,25 @@ def simulate_episode(spec: EpisodeSpec, n_steps: int) -> EpisodeSignals:
     sl = slice(start, start + n_steps)
     # TCP-like: every message before the latest has arrived, so message (latest − L) is the history L back
     # (after SETTLE_S the latest index exceeds the longest lag, so the clip at 0 never acts in training).
+    # With late ticks the history is looked up by sample time, as SentHistory does, and the horizon runs
+    # from the sample time (the slave's `age + send − sample`).
+    li = latest[sl]
+    if spec.sample_jitter_s > 0.0:
+        x_d_lagged = np.stack(
+            [np.interp(t_sample[li] - tau, t_sample, X_mc[:, 0]) for tau in HISTORY_LAGS_S], 1
+        )
+        age_sl = age[sl] - late[li]
+    else:
+        x_d_lagged = X_mc[np.maximum(li[:, None] - lag_ticks[None, :], 0), 0]
+        age_sl = age[sl]
     return EpisodeSignals(
         t_s=t[sl],
         x_ref_m=task.position_m(t[sl])[:, spec.axis],
         X_mc=X_mc[sl],
-        X_d=X_mc[latest[sl]],
-        age_s=age[sl],
+        X_d=X_mc[li],
+        age_s=age_sl,
         X_cpf=X_cp[np.maximum(lan_latest[sl], 0)],
-        x_d_lagged=X_mc[np.maximum(latest[sl, None] - lag_ticks[None, :], 0), 0],
+        x_d_lagged=x_d_lagged,
     )
 
 

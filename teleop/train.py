@@ -379,18 +379,26 @@ def train_ddpg2(args: argparse.Namespace) -> int:
 
 
 HISTORY_EPISODES = 200  # training episodes of 2000 steps (the ddpg_age distribution), 400 000 samples
-HISTORY_RIDGE = 1e-6
-"""In scaled units. Chosen by a development sweep (1e-6 … 1e-1; the smallest was best) on 60 episodes drawn
-with their own generator, apart from the training seeds and from the evaluation episodes EVAL_SEED + k."""
+HISTORY_RIDGE = 1e-5
+"""In scaled units. Chosen on development episodes (seeds 20000 + k, apart from the training seeds and the
+evaluation episodes EVAL_SEED + k): 1e-6 and 1e-5 were within 1 % of each other with and without tick
+jitter, 1e-4 8 % worse, 1e-3 45 %; 1e-5 halves the largest gain (101 → 51), so less noise is amplified."""
+HISTORY_SAMPLE_JITTER_MAX_S = 1e-3
+"""Training episodes draw the master's mean tick lateness uniformly in [0, this] (teleop.envs
+EpisodeSpec.sample_jitter_s). A distributed `teleop up` on this 2-core machine measured the master's start
+lateness p50 0.29 ms, p99 2.9 ms (exponential with a 0.6 ms mean: 0.42 / 2.8 ms). Fitted on exact ticks, the
+predictor lost 2× on development episodes with 0.6 ms jitter (6.1 → 11.9 mm); fitted with it, 6.7 → 7.6."""
 
 
-def history_dataset(env, seeds) -> tuple[np.ndarray, np.ndarray]:
-    """Features and targets (x_mc − x_d) of the env's episodes for `seeds` (common/history.py)."""
+def history_dataset(env, seeds, sample_jitter_s=None) -> tuple[np.ndarray, np.ndarray]:
+    """Features and targets (x_mc − x_d) of the env's episodes for `seeds` (common/history.py), each with
+    its master tick lateness from `sample_jitter_s` (one per seed; None: exact ticks)."""
     from common.history import history_features
 
     F, y = [], []
-    for sd in seeds:
-        env.reset(seed=int(sd))
+    jitter = [0.0] * len(seeds) if sample_jitter_s is None else sample_jitter_s
+    for sd, jit in zip(seeds, jitter, strict=True):
+        env.reset(seed=int(sd), options={"sample_jitter_s": float(jit)})
         s = env.sig
         F.append(history_features(s.X_d[:, 0], s.x_d_lagged, s.X_d[:, 1], s.X_d[:, 2], s.age_s))
         y.append(s.X_mc[:, 0] - s.X_d[:, 0])
@@ -410,13 +418,14 @@ def train_history(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     rng = np.random.default_rng(args.seed)
     seeds = rng.choice(EVAL_SEED, size=n_ep, replace=False)  # distinct training seeds below EVAL_SEED
-    F, y = history_dataset(env, seeds)
+    F, y = history_dataset(env, seeds, rng.uniform(0.0, HISTORY_SAMPLE_JITTER_MAX_S, size=n_ep))
     t_data = time.perf_counter() - t0
     coef = fit_history_predictor(F, y, HISTORY_RIDGE)
     wall_s = time.perf_counter() - t0
     Ft, yt = history_dataset(env, [EVAL_SEED + k for k in range(EVAL_EPISODES)])  # evaluate()'s episodes
     pred = np.clip(Ft @ coef, -1.0, 1.0)
     meta = {"episodes": n_ep, "samples": len(y), "seed": args.seed, "ridge": HISTORY_RIDGE}
+    meta |= {"sample_jitter_max_s": HISTORY_SAMPLE_JITTER_MAX_S}
     meta |= {
         "kalman_preset": preset,
         "env": "teleop/Restoration-v0, mode ddpg_age (delays 0-1 s, jitter, loss)",

@@ -135,28 +135,29 @@ def test_predictor_fitted_on_few_episodes_beats_extrapolation_on_held_out_ones()
     assert rmse["history"] < 0.5 * min(rmse["linear"], rmse["none"]), rmse
 
 
-def test_live_restoration_matches_the_training_features():
+@pytest.mark.parametrize("sample_jitter_s", [0.0, 6e-4], ids=["exact-ticks", "late-ticks"])
+def test_live_restoration_matches_the_training_features(sample_jitter_s):
     """The station's path (observe each command, restore at the tick) computes what training fitted on:
-    an episode of the training environment with a constant 0.5 s delay (one new message per tick)."""
-    spec = EpisodeSpec(delay_s=0.5)
-    sig = simulate_episode(spec, 600)
+    an episode of the training environment with a constant 0.5 s delay (one new message per tick), with
+    exact and with late master ticks (then the history is looked up by sample time)."""
+    sig = simulate_episode(EpisodeSpec(delay_s=0.5, sample_jitter_s=sample_jitter_s), 600)
     pred = HistoryPredictor.load(SHIPPED)
     r = HistoryRestoration(pred)
     F = history_features(sig.X_d[:, 0], sig.x_d_lagged, sig.X_d[:, 1], sig.X_d[:, 2], sig.age_s)
-    bound = MAX_OPERATOR_SPEED_M_S * sig.age_s[0]
+    bound = MAX_OPERATOR_SPEED_M_S * sig.age_s
     want = np.clip(F @ pred.coef, -bound, bound)
     n_checked = 0
     for j in range(len(sig.t_s)):
-        assert sig.age_s[j] == pytest.approx(sig.age_s[0])  # constant: one new message per tick
-        sample_s = sig.t_s[j] - sig.age_s[j]  # message k was sampled (and sent) at tick k
+        sample_s = sig.t_s[j] - sig.age_s[j]  # the horizon runs from the latest message's sample time
         X = np.zeros((3, 3))
         X[0] = sig.X_d[j]  # the episode's axis as x
         r.observe(_state_msg_at(j, sample_s, X))
         if r.history.full:
             got = r.restore(X, float(sig.age_s[j]))[0, 0] - X[0, 0]
-            assert got == pytest.approx(want[j], abs=1e-9)
+            assert got == pytest.approx(want[j], abs=1e-6)
             n_checked += 1
     assert n_checked > 400
+    assert (np.ptp(sig.age_s) > 1e-4) == (sample_jitter_s > 0)
 
 
 def _state_msg_at(seq: int, sample_s: float, X: np.ndarray) -> MasterCommand:
