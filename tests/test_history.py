@@ -178,3 +178,21 @@ def test_model_file_round_trip_and_errors(tmp_path):
     np.savez(tmp_path / "bad.npz", coef=np.zeros(5), meta=np.array('{"format": 1}'))
     with pytest.raises(ModelError, match="bad.npz"):
         HistoryPredictor.load(tmp_path / "bad.npz")
+
+
+def test_train_history_command_writes_a_model_the_slave_loads(tmp_path):
+    import json
+
+    from slave_station.config import SlaveConfig, make_restoration
+    from teleop.cli import main
+    from teleop.train import HISTORY_RIDGE
+
+    out = tmp_path / "models"
+    assert main(["train", "history", "--out", str(out), "--episodes", "4"]) == 0
+    e = json.loads((out / "history_training.json").read_text())["history_lstsq"]
+    assert e["episodes"] == 4 and e["samples"] == 4 * 2000 and e["ridge"] == HISTORY_RIDGE
+    assert 0.0 < e["eval"]["rmse_m"] < e["eval"]["baselines_rmse_m"]["none"]  # it learned something
+    r = make_restoration(
+        SlaveConfig(restoration="history_lstsq", restoration_model=str(out / "restoration_history_lstsq.npz"))
+    )
+    assert r.name == "history_lstsq" and r.predictor.meta["episodes"] == 4
