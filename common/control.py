@@ -18,7 +18,7 @@ from common.ddpg import (
     restoration_obs_rows,
     weight_from_action,
 )
-from common.history import HistoryPredictor, SentHistory
+from common.history import MAX_AGE_S, MAX_OPERATOR_SPEED_M_S, HistoryPredictor, SentHistory
 from common.messages import MasterCommand
 
 # ---------------------------------------------------------------- restoration: X_d → X_mf
@@ -101,7 +101,9 @@ class HistoryRestoration:
     """`history_lstsq`: x_mf = x_d + a, a from the received history by the least-squares predictor
     (common/history.py), over the horizon from the state's sample time to now (the measured age plus the
     sender's sample-to-publish time). The history is per master epoch; until it reaches back a full
-    second (start, outage, restart) the restoration is `linear_extrapolation` over the same horizon."""
+    second (start, outage, restart), or while it moves faster than an operator can (a jump, a fault), the
+    restoration is linear extrapolation over the same horizon, bounded like the predictor's correction.
+    The horizon is clamped to [0, MAX_AGE_S] (a sender clock step must not extrapolate over hours)."""
 
     name = "history_lstsq"
 
@@ -111,6 +113,7 @@ class HistoryRestoration:
         self.history = SentHistory()
         self._epoch: int | None = None
         self._publish_lag_s = 0.0  # send_ns − sample_ns of the newest command
+        self.using_history = False  # the last restore used the predictor (not the fallback)
 
     def observe(self, msg: MasterCommand) -> None:
         if msg.epoch != self._epoch:  # a restarted master: its old history is another session's
@@ -121,11 +124,16 @@ class HistoryRestoration:
         self.history.push(sample_ns * 1e-9, [axis[0] for axis in msg.state_m])
 
     def restore(self, X_d: np.ndarray, age_s: float) -> np.ndarray:
-        horizon_s = float(age_s) + self._publish_lag_s
-        if not self.history.full:
-            return extrapolate(X_d, horizon_s, order=1)
+        horizon_s = min(max(float(age_s) + self._publish_lag_s, 0.0), MAX_AGE_S)
         X_mf = np.array(X_d, dtype=np.float64)
-        X_mf[:, 0] += self.predictor.correction_rows(X_mf.tolist(), self.history.lagged(), horizon_s)
+        rows = X_mf.tolist()
+        lagged = self.history.lagged() if self.history.full else None
+        self.using_history = lagged is not None and self.predictor.plausible(rows, lagged)
+        if self.using_history:
+            X_mf[:, 0] += self.predictor.correction_rows(rows, lagged, horizon_s)
+        else:  # bounded linear extrapolation over the same horizon
+            reach = MAX_OPERATOR_SPEED_M_S * horizon_s
+            X_mf[:, 0] += np.clip(X_mf[:, 1] * horizon_s, -reach, reach)
         return X_mf
 
 

@@ -9,15 +9,19 @@ excursion that rises and falls over seconds), so a few past samples say where th
 
     a = Σ_j Σ_k β_jk · d_k · h^j        (x_mf = x_d + a, as Eq. 11)
 
-per axis, weights shared across axes, with h the measured message age (clipped to MAX_AGE_S) and the base
-features d = (x_d − x_d(s − τ_k) for τ_k in HISTORY_LAGS_S, ẋ_d, ẍ_d), where s is the latest message's
-send time and x_d(s − τ) the received position at sender time s − τ. The powers of h let one model serve
+per axis, weights shared across axes, with h the horizon from the latest state's sample time to now
+(clipped to [0, MAX_AGE_S]) and the base features d = (x_d − x_d(s − τ_k) for τ_k in HISTORY_LAGS_S, ẋ_d,
+ẍ_d), where s is the latest state's sample time (`MasterCommand.sample_ns`) and x_d(s − τ) the received
+position sampled at s − τ. The powers of h let one model serve
 any delay: the predictor's coefficients are polynomials in the horizon. β is fitted by ridge least squares
 on episodes of the same training environment as `ddpg_age` (teleop/envs.py; `teleop train history`), with
 the target x_mc − x_d, and with the master's ticks running late by a random fraction of a millisecond as in
 a loaded distributed run (a sharp predictor fitted on exact ticks amplifies that jitter; teleop/train.py
-HISTORY_SAMPLE_JITTER_MAX_S). It is learned from data, but by regression, not by reinforcement. Positions
-are indexed by the state's sample time (`MasterCommand.sample_ns`), the horizon h runs from it to now.
+HISTORY_SAMPLE_JITTER_MAX_S). It is learned from data, but by regression, not by reinforcement.
+
+The predictor is sharp (large gains of alternating sign), so it is only trusted on the kind of motion it was
+fitted on: `plausible` rejects a history in which the position moved faster than MAX_OPERATOR_SPEED_M_S
+over any look-back (a jump, a fault), and the correction is bounded by that speed times the horizon.
 
 Pure code: `SentHistory` keeps the received positions by sender time, `history_features` builds the
 features, `HistoryPredictor` holds β (saved as .npz).
@@ -35,11 +39,12 @@ import numpy as np
 HISTORY_LAGS_S = (0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0)  # look-back times in sender time
 AGE_POWERS = (1, 2, 3)  # the correction is a cubic in the horizon with no constant term (a = 0 at h = 0)
 MAX_AGE_S = 1.5  # horizons beyond this are predicted as this (training covers delays up to 1 s + jitter)
-MAX_GAP_S = 0.1  # sender-time gap that breaks the history (an outage, a restart): start it again
-MAX_OPERATOR_SPEED_M_S = 1.0
-"""|a| ≤ this × horizon: no operator moves a hand faster than about 1 m/s (the tasks move at 0.04–0.16 m/s).
-The fitted gains are large and alternate in sign (a sharp predictor), so a step in the input (a fault, a
-jump) would otherwise swing the correction to the ±1 m action bound."""
+MAX_GAP_S = 0.1  # sample-time gap (or 2.5 sender periods, if longer) that breaks the history: start again
+MAX_OPERATOR_SPEED_M_S = 0.4
+"""The fastest mean speed over a look-back, and |a| ≤ this × horizon. Training episodes move at most about
+0.3 m/s (a 0.15 m circle in 6 s plus a 7 cm excursion over 1.5 s); a history faster than this is a jump or a
+fault, on which the sharp predictor swung from bound to bound (measured: ±1 m, three reversals, at a 1 s
+horizon on a 0.5 m step). With the check it follows the master filter's own ringing: one reversal."""
 HISTORY_FORMAT = 1
 N_BASE = len(HISTORY_LAGS_S) + 2
 
@@ -86,7 +91,7 @@ class HistoryPredictor:
         self, X_d: list[list[float]], lagged: list[tuple[float, float, float]], age_s: float
     ) -> list[float]:
         """`correction(history_features(...))` for one tick's axes in Python floats (the live path; equal
-        to the array form, tests/test_history.py), bounded by MAX_OPERATOR_SPEED_M_S × horizon.
+        to `correction` but for the speed bound MAX_OPERATOR_SPEED_M_S × horizon, tests/test_history.py).
         `lagged`: SentHistory.lagged()."""
         c = self.gains_at(age_s)
         n = len(HISTORY_LAGS_S)
@@ -99,6 +104,17 @@ class HistoryPredictor:
                 s += c[k] * (x - lagged[k][ax])
             out.append(-bound if s < -bound else bound if s > bound else s)
         return out
+
+    @staticmethod
+    def plausible(X_d: list[list[float]], lagged: list[tuple[float, float, float]]) -> bool:
+        """No axis moved faster than MAX_OPERATOR_SPEED_M_S on average over any look-back."""
+        for k, lag in enumerate(HISTORY_LAGS_S):
+            reach = MAX_OPERATOR_SPEED_M_S * lag
+            past = lagged[k]
+            for ax in range(3):
+                if abs(X_d[ax][0] - past[ax]) > reach:
+                    return False
+        return True
 
     def save(self, path: str | Path) -> None:
         meta = {"format": HISTORY_FORMAT, "kind": "history_lstsq", "lags_s": list(self.lags_s)}
@@ -139,7 +155,8 @@ class SentHistory:
     """Received positions (3,) by the sender's sample time (s), one unbroken stretch of them.
 
     Lookups interpolate linearly between the samples around s − τ. A sample that is not newer than the
-    newest (the sender's clock stepped back) or that follows it by more than MAX_GAP_S (an outage, a
+    newest (the sender's clock stepped back) or that follows it by more than MAX_GAP_S or 2.5 of the
+    sender's last sample intervals, whichever is longer (an outage, a
     restart) starts the history again: the stretch before it belongs to another session or is too old to
     interpolate across. `full` says whether the stretch reaches back to the longest lag; until then the
     restoration does not use it. Kept: everything within `keep_s` of the newest sample (trimmed in halves,
@@ -157,9 +174,12 @@ class SentHistory:
 
     def push(self, sample_s: float, x_m) -> None:
         t = float(sample_s)
-        if self.t_s and not (self.t_s[-1] < t <= self.t_s[-1] + MAX_GAP_S):
-            self.clear()
-            self.restarts += 1
+        if self.t_s:
+            gap = t - self.t_s[-1]
+            last = self.t_s[-1] - self.t_s[-2] if len(self.t_s) > 1 else 0.0
+            if not 0.0 < gap <= max(MAX_GAP_S, 2.5 * last):
+                self.clear()
+                self.restarts += 1
         self.t_s.append(t)
         self.x.append((float(x_m[0]), float(x_m[1]), float(x_m[2])))
         if len(self.t_s) > 64 and self.t_s[len(self.t_s) // 2] < t - self.keep_s:
@@ -175,7 +195,7 @@ class SentHistory:
         return bool(self.t_s) and self.t_s[-1] - self.t_s[0] >= max(HISTORY_LAGS_S) - 1e-9
 
     def lagged(self, lags_s: tuple[float, ...] = HISTORY_LAGS_S) -> list[tuple[float, float, float]]:
-        """Position at (newest send time − τ) for each τ; empty history: an error."""
+        """Position at (newest sample time − τ) for each τ; empty history: an error."""
         if not self.t_s:
             raise ValueError("no received sample yet")
         ts, xs, t_new = self.t_s, self.x, self.t_s[-1]

@@ -16,6 +16,8 @@ import msgspec
 
 SCHEMA_VERSION = 2  # 2: MasterCommand.sample_ns
 MAX_PAYLOAD_BYTES = 16 * 1024
+MAX_PUBLISH_LAG_NS = 1_000_000_000
+"""`send_ns − sample_ns` above this is not a late publish but a wrong clock: rejected."""
 MAX_ABS_POSITION_M = 10.0
 """Anything farther than this from the robot base is not a command, it is a fault."""
 
@@ -167,8 +169,14 @@ def validate(msg: Message) -> Message:
         raise Rejected("out_of_range", "estop reason longer than 200 characters")
     if msg.seq < 0 or msg.send_ns <= 0:
         raise Rejected("out_of_range", "negative seq or non-positive send_ns")
-    if isinstance(msg, MasterCommand) and not 0 <= msg.sample_ns <= msg.send_ns:
-        raise Rejected("out_of_range", "sample_ns negative or after send_ns")
+    if (
+        isinstance(msg, MasterCommand)
+        and msg.sample_ns
+        and not 0 <= msg.send_ns - msg.sample_ns <= MAX_PUBLISH_LAG_NS
+    ):
+        raise Rejected("out_of_range", "sample_ns after send_ns or more than 1 s before it")
+    if isinstance(msg, MasterCommand) and msg.sample_ns < 0:
+        raise Rejected("out_of_range", "negative sample_ns")
     return msg
 
 

@@ -106,7 +106,10 @@ def bench_parts(n: int = 400) -> dict:
     for backend in ("numpy", "filterpy"):
         kf = FusionKalman(make_preset("paper", 0.001), 2, 0.001, backend=backend)
         out[f"kf_fusion_2x3_{backend}"] = _time_calls(lambda kf=kf: kf.step(z), n)
-    msg = MasterCommand(station="master", epoch=1, seq=0, send_ns=1, state_m=[[0.1] * 3] * 3, n_operators=2)
+    t_ns = time.time_ns()  # real timestamps: the payload is as large as the master's
+    msg = MasterCommand(
+        station="master", epoch=1, seq=0, send_ns=t_ns, state_m=[[0.1] * 3] * 3, n_operators=2, sample_ns=t_ns
+    )
     payload = encode(msg)
     out["encode_master_command"] = _time_calls(lambda: encode(msg), n)
     out["decode_master_command"] = _time_calls(lambda: decode(payload, MasterCommand), n)

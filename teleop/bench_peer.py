@@ -69,7 +69,9 @@ def run_pub(args) -> None:
             if block % 2 == 0:
                 raw.put(struct.pack("<q", time.time_ns()))
             else:
-                msg = MasterCommand(station="master", epoch=1, seq=k, send_ns=0, state_m=state, n_operators=1)
+                msg = MasterCommand(
+                    station="master", epoch=1, seq=k, send_ns=0, state_m=state, n_operators=1, sample_ns=now
+                )  # a real sample time: the payload is as large as the master's
                 ours.put(stamp_and_encode(msg, time.time_ns()))
 
 

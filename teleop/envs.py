@@ -145,9 +145,9 @@ class EpisodeSignals:
     x_ref_m: np.ndarray  # (n,) task target
     X_mc: np.ndarray  # (n, 3) fused master state at the tick, as the master just sent it
     X_d: np.ndarray  # (n, 3) latest received master state
-    age_s: np.ndarray  # (n,) measured message age of X_d
+    age_s: np.ndarray  # (n,) age of X_d at the tick, from its sample time (= send time without jitter)
     X_cpf: np.ndarray  # (n, 3) latest received co-pilot state (LAN)
-    x_d_lagged: np.ndarray  # (n, len(HISTORY_LAGS_S)) received position τ before X_d's send time
+    x_d_lagged: np.ndarray  # (n, len(HISTORY_LAGS_S)) received position sampled τ before X_d was
 
 
 def _filtered(ops: list[SyntheticOperator], axis: int, t_s: np.ndarray, preset_name: str) -> np.ndarray:

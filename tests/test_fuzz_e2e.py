@@ -27,6 +27,7 @@ from common import keys
 from common.assembly import ROLES
 from common.messages import (
     MAX_PAYLOAD_BYTES,
+    SCHEMA_VERSION,
     CopilotCommand,
     EmergencyStop,
     MasterCommand,
@@ -100,7 +101,7 @@ def _mutate(rng: np.random.Generator, stream: str, base, others: list) -> bytes:
     if kind == 2:  # random bytes
         return rng.bytes(int(rng.integers(0, 300)))
     if kind == 3:  # wrong schema version
-        d["v"] = int(rng.choice([0, 2, 3, -1, 2**31, 255]))
+        d["v"] = int(rng.choice([0, SCHEMA_VERSION - 1, SCHEMA_VERSION + 1, -1, 2**31, 255]))
         return _pack(d)
     if kind in (4, 5) and floats:  # NaN/±Inf or huge in a vector field
         name = floats[int(rng.integers(len(floats)))]

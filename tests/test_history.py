@@ -73,18 +73,41 @@ def test_restoration_extrapolates_until_a_full_second_and_restarts_with_the_mast
     assert len(r.history) == 1 and not r.history.full
 
 
-def test_correction_is_bounded_by_an_operator_speed_on_a_step():
-    """A 0.5 m step in the master command (a fault): the sharp predictor must not swing to ±1 m."""
+@pytest.mark.parametrize("horizon_s", [0.5, 1.0])
+def test_a_step_in_the_input_gives_a_bounded_correction_without_bang_bang(horizon_s):
+    """A 0.5 m step in the master command (a fault): the correction stays within the operator-speed bound
+    and reverses at most once (the master filter's own overshoot), instead of swinging between ±bound."""
     r = HistoryRestoration(HistoryPredictor.load(SHIPPED))
     kf = FusionKalman(make_preset("paper", 0.01), n_obs=1, control_dt_s=0.01, n_axes=3)
-    worst = 0.0
-    for k in range(400):
-        z = np.array([[0.5 + (0.5 if k >= 200 else 0.0), 0.0, 0.2]])
-        X = kf.step(z)
+    a = []
+    for k in range(500):
+        X = kf.step(np.array([[0.5 + (0.5 if k >= 250 else 0.0), 0.0, 0.2]]))
         r.observe(_state_msg(k, X))
-        if r.history.full:
-            worst = max(worst, float(np.max(np.abs(r.restore(X, 0.5)[:, 0] - X[:, 0]))))
-    assert 0.0 < worst <= MAX_OPERATOR_SPEED_M_S * 0.5 + 1e-12, worst
+        if k >= 150:
+            a.append(r.restore(X, horizon_s)[0, 0] - X[0, 0])
+    a = np.array(a)
+    bound = MAX_OPERATOR_SPEED_M_S * horizon_s
+    assert np.abs(a).max() <= bound + 1e-12
+    big = a[np.abs(a) > 0.05]
+    assert len(big) > 0 and np.sum(np.diff(np.sign(big)) != 0) <= 1, np.round(big, 2)
+
+
+def test_the_horizon_runs_from_the_sample_time_and_is_clamped():
+    """A command published 0.2 s after it was sampled and 0.3 s old is 0.5 s ahead of its state; a sender
+    clock that makes the horizon negative or huge is clamped to [0, MAX_AGE_S]."""
+
+    def run(publish_lag_s: float, age_s: float) -> np.ndarray:
+        r = HistoryRestoration(HistoryPredictor.load(SHIPPED))
+        for k in range(150):
+            X = np.zeros((3, 3))
+            X[0] = [0.5 + 0.05 * np.sin(0.6 * 0.01 * k), 0.03 * np.cos(0.6 * 0.01 * k), 0.0]
+            r.observe(msg(1, k, 0.01 * k, X[0, 0], X[0, 1], publish_lag_s=publish_lag_s))
+        assert r.history.full
+        return r.restore(X, age_s)
+
+    np.testing.assert_allclose(run(0.2, 0.3), run(0.0, 0.5))
+    np.testing.assert_allclose(run(0.0, -5.0), run(0.0, 0.0))
+    np.testing.assert_allclose(run(0.0, 3600.0), run(0.0, MAX_AGE_S))
 
 
 def _state_msg(k: int, X: np.ndarray) -> MasterCommand:

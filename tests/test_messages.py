@@ -80,6 +80,7 @@ def tamper(msg, **changes):
         (tamper(master(), v=1), "bad_version"),
         (tamper(master(), sample_ns=-1), "out_of_range"),
         (tamper(master(), sample_ns=10**19), "out_of_range"),
+        (tamper(master(), send_ns=5 * 10**9, sample_ns=10**9), "out_of_range"),  # published 4 s later
         (tamper(master(), extra_field=1), "malformed"),
         (tamper(master(), type="teleport"), "malformed"),
         (tamper(master(), seq="one"), "malformed"),

@@ -39,6 +39,7 @@ def test_master_publishes_fused_state_and_reflects_received_force():
     assert [c for c, _ in out] == ["command"] * 200
     msgs = [m for _, m in out]
     assert [m.seq for m in msgs] == list(range(200)) and all(m.epoch == 7 for m in msgs)
+    assert [m.sample_ns for m in msgs] == [T0 + k * DT_NS for k in range(200)]  # the tick each state is of
     last = np.asarray(msgs[-1].state_m)
     x_ops = np.mean([op.position_m(199 * 0.01) for op in master_operators(s)], axis=0)
     assert np.allclose(last[:, 0], x_ops, atol=1e-3)  # the fused position follows the operators
