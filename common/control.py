@@ -197,7 +197,12 @@ class LearnedArbitration:
         if inp.x_ref_m is None:
             raise ValueError("arbitration 'ddpg' needs the task target; use 'unknown_target' without one")
         obs = arbitration_obs_rows(inp.X_mf[:, 0].tolist(), inp.X_cpf[:, 0].tolist(), list(inp.x_ref_m))
-        target = weight_from_action(np.array(actor_forward_rows(self.actor, obs)), self.weight_bounds)
+        lo, hi = self.weight_bounds  # weight_from_action in Python floats (the live path: 3 axes)
+        half = 0.5 * (hi - lo)
+        target = [
+            lo + half * ((-1.0 if u < -1.0 else 1.0 if u > 1.0 else u) + 1.0)
+            for u in actor_forward_rows(self.actor, obs)
+        ]
         return self.limiter.step(target, inp.dt_s)
 
 
@@ -266,9 +271,18 @@ class RateLimiter:
         self.value = np.array(initial, dtype=np.float64)
         self.max_rate_per_s = max_rate_per_s
 
-    def step(self, target: np.ndarray, dt_s: float) -> np.ndarray:
-        max_step = self.max_rate_per_s * dt_s
-        self.value = self.value + np.clip(np.asarray(target) - self.value, -max_step, max_step)
+    def step(self, target: np.ndarray | list[float], dt_s: float) -> np.ndarray:
+        m = self.max_rate_per_s * dt_s
+        if self.value.ndim != 1:
+            self.value = self.value + np.clip(np.asarray(target) - self.value, -m, m)
+            return self.value.copy()
+        # Vectors (one value per axis) in Python floats: on every slave tick numpy's per-call cost dominates.
+        tgt = target if isinstance(target, list) else np.asarray(target, dtype=np.float64).tolist()
+        new = [
+            v + (-m if t - v < -m else m if t - v > m else t - v)
+            for v, t in zip(self.value.tolist(), tgt, strict=True)
+        ]
+        self.value = np.array(new)
         return self.value.copy()
 
 

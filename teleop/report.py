@@ -13,6 +13,7 @@ triple-pilot setting with tasks, links and error schedules the agents were not t
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import time
@@ -142,10 +143,23 @@ def bench_inference(n: int = 20_000) -> dict:
     rest, arb = make_restoration(cfg), make_arbitration(cfg)
     hist = make_restoration(SlaveConfig(restoration="history_lstsq"))
     rng = np.random.default_rng(0)
-    X = rng.normal(scale=0.05, size=(256, 3, 3))
-    prime_restoration(hist, X, 0.01)  # 2.56 s of commands at 100 Hz: a full history
+    t = 0.01 * np.arange(256)  # 2.56 s of a 0.1 m circle at 100 Hz: a full, plausible history
+    w = 2 * np.pi / 10.0
+    path = np.zeros((256, 3, 3))
+    path[:, 0] = np.stack(
+        [0.55 + 0.1 * np.cos(w * t), -0.1 * w * np.sin(w * t), -0.1 * w**2 * np.cos(w * t)], 1
+    )
+    path[:, 1] = np.stack([0.1 * np.sin(w * t), 0.1 * w * np.cos(w * t), -0.1 * w**2 * np.sin(w * t)], 1)
+    path[:, 2, 0] = 0.2
+    prime_restoration(hist, path, 0.01)
+    X = path[-1] + rng.normal(scale=1e-4, size=(256, 3, 3))  # states near the newest: the predictor's path
+    hist.restore(X[0], 0.51)
+    if not hist.using_history:
+        raise RuntimeError("bench_inference: the history restoration fell back; the timing would be wrong")
     ref = np.zeros(3)
     out = {}
+    gc.collect()
+    gc.freeze()  # as the station loop does (common/runtime.py)
     for name, fn in (
         ("restoration_" + rest.name, lambda k: rest.restore(X[k % 256], 0.51)),
         ("restoration_" + hist.name, lambda k: hist.restore(X[k % 256], 0.51)),
@@ -164,6 +178,7 @@ def bench_inference(n: int = 20_000) -> dict:
             fn(k)
             t[k] = time.perf_counter_ns() - c0
         out[name] = {"us_p50": float(np.percentile(t, 50) / 1e3), "us_p99": float(np.percentile(t, 99) / 1e3)}
+    gc.unfreeze()
     return out
 
 
