@@ -116,6 +116,9 @@ class SlaveStation:
         self.signals.record("delayed", now_ns, X_d)
         self.signals.record("delayed_age_s", now_ns, age_s)
         self.signals.record("restored", now_ns, X_mf)
+        used = getattr(self.restoration, "using_history", None)
+        if used is not None:  # history strategies: 1 = the predictor ran, 0 = its fallback (start, gap, jump)
+            self.signals.record("restoration_history_used", now_ns, float(used))
         self._X_mf = X_mf
         if authority == Authority.MASTER_ONLY or self.latest_copilot is None:
             return X_mf, np.zeros(3)

@@ -219,3 +219,22 @@ def test_train_history_command_writes_a_model_the_slave_loads(tmp_path):
         SlaveConfig(restoration="history_lstsq", restoration_model=str(out / "restoration_history_lstsq.npz"))
     )
     assert r.name == "history_lstsq" and r.predictor.meta["episodes"] == 4
+
+
+def test_the_slave_records_when_the_history_predictor_ran(tmp_path):
+    """Offline triple pilot with history_lstsq: the fallback covers the start, the predictor the rest."""
+    import logging
+
+    from common.scenario import load_scenario
+    from common.signals import read_signals
+    from teleop.offline import run_offline
+    from teleop.report import variant
+
+    logging.getLogger("teleop").setLevel(logging.WARNING)
+    s = variant(load_scenario(MODELS_DIR.parent / "scenarios" / "triple_pilot.toml"), duration_s=5.0)
+    assert s.restoration.mode == "history_lstsq"
+    run_offline(s, tmp_path / "run", rerun=False)
+    t, used = read_signals(tmp_path / "run")["slave"].get("restoration_history_used")
+    used = used[:, 0]
+    assert used[0] == 0.0 and used[-1] == 1.0  # no history at the first command; a full one at the end
+    assert 0.3 < used.mean() < 1.0, used.mean()
