@@ -30,6 +30,11 @@ x-station: &station
     TELEOP_OUT: /app/runs/compose
     TELEOP_RUN_ID: compose
     TELEOP_SCENARIO: scenarios/triple_pilot.toml
+  # From 500 Hz a station's loop thread asks for SCHED_FIFO (common/runtime.py); a container may grant it
+  # only with CAP_SYS_NICE and an rtprio limit. Without them the loop logs it and runs unprioritised.
+  cap_add: [SYS_NICE]
+  ulimits:
+    rtprio: 99
   restart: "no"
 
 services:

@@ -106,6 +106,9 @@ def loop_stats(st: StationSignals) -> dict | None:
         "start_lateness_us_p99": _pct(lateness_ns / 1e3, 99),
         "max_consecutive_overruns": longest_run(overrun > 0),
         "missed_ticks": int(st.meta.get("loop", {}).get("missed_ticks", 0)),
+        # how the loop thread was scheduled (common.runtime): SCHED_FIFO priority (0: normal), idle QoS held
+        "realtime_priority": int(st.meta.get("realtime_priority", 0)),
+        "low_latency_idle": bool(st.meta.get("low_latency_idle", False)),
     }
 
 

@@ -91,6 +91,48 @@ def hold_cpu_dma_latency(us: int = 0) -> int | None:
     return fd
 
 
+REALTIME_FROM_HZ = float(os.environ.get("TELEOP_REALTIME_FROM_HZ", "500"))
+"""From this loop rate up the loop thread asks for real-time scheduling (`set_realtime_priority`);
+environment `TELEOP_REALTIME_FROM_HZ` (`inf` turns it off)."""
+REALTIME_PRIORITY = int(os.environ.get("TELEOP_REALTIME_PRIORITY", "50"))
+"""SCHED_FIFO priority of the loop thread (1–99; environment `TELEOP_REALTIME_PRIORITY`). Below the
+kernel's own real-time threads (interrupt threads run at 50 on PREEMPT_RT; libfranka uses 80)."""
+
+
+def set_realtime_priority(priority: int) -> bool:
+    """Linux: run the calling thread under SCHED_FIFO at `priority`, as arm and haptic interfaces run
+    their control threads (libfranka, Force Dimension SDK). False where not permitted (no CAP_SYS_NICE,
+    RLIMIT_RTPRIO 0), which only costs timing: the thread stays in the normal scheduler.
+
+    Why: at 1 kHz three stations, the router and their Zenoh threads share two vCPUs here, and under the
+    normal scheduler a step is preempted mid-tick by whichever of them woke up; a FIFO thread is not
+    preempted by normal threads, so its step takes its own CPU time. The kernel's real-time throttling
+    (sched_rt_runtime_us, 95 % by default) still leaves the normal threads time if a loop never sleeps."""
+    if not hasattr(os, "sched_setscheduler") or not 1 <= priority <= 99:
+        return False
+    try:
+        # pid 0: this thread only; threads it starts later do not inherit the policy (RESET_ON_FORK)
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    except OSError as exc:
+        log.info("no real-time scheduling (%s): the loop thread stays in the normal scheduler", exc.strerror)
+        return False
+    return True
+
+
+def realtime_priority_for(rate_hz: float) -> int:
+    """The loop thread's default SCHED_FIFO priority at this loop rate (0: normal scheduling)."""
+    return REALTIME_PRIORITY if rate_hz >= REALTIME_FROM_HZ else 0
+
+
+def clear_realtime_priority() -> None:
+    """Put the calling thread back in the normal scheduler (undoes `set_realtime_priority`)."""
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+
+
 START_MARGIN_S = 1.0
 """When the master announces t0 itself (compose), the run starts this long after all stations are alive."""
 
@@ -135,6 +177,7 @@ class StationRuntime:
         spin_us: float = 150.0,
         run_dir: Path | None = None,
         low_latency_idle: bool | None = None,
+        realtime_priority: int | None = None,
     ) -> None:
         self.session = session
         self.station = station
@@ -158,6 +201,10 @@ class StationRuntime:
             rate_hz >= LOW_LATENCY_IDLE_FROM_HZ if low_latency_idle is None else low_latency_idle
         )
         """Hold /dev/cpu_dma_latency at 0 while the loop runs (`hold_cpu_dma_latency`); default: 500 Hz up."""
+        if realtime_priority is None:
+            realtime_priority = realtime_priority_for(rate_hz)
+        self.realtime_priority = realtime_priority
+        """SCHED_FIFO priority of the loop thread while it runs (0: normal scheduling); default: 500 Hz up."""
         self._segments: queue.SimpleQueue[dict | None] = queue.SimpleQueue()
         self._arrivals: queue.SimpleQueue[tuple[int, bytes, int]] = queue.SimpleQueue()
         self._inboxes = [inbox for _, inbox in inputs]
@@ -393,12 +440,16 @@ class StationRuntime:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         qos_fd = hold_cpu_dma_latency(0) if self.low_latency_idle else None
         self.signals.meta["low_latency_idle"] = qos_fd is not None
+        realtime = self.realtime_priority > 0 and set_realtime_priority(self.realtime_priority)
+        self.signals.meta["realtime_priority"] = self.realtime_priority if realtime else 0
         self._running = True
         try:
             self._loop(t0, end_ns, writer, next_announce, next_segment)
         finally:
             self._running = False
             sys.setswitchinterval(switch_interval_s)  # process-wide: give it back
+            if realtime:
+                clear_realtime_priority()
             if qos_fd is not None:
                 os.close(qos_fd)  # releases the PM QoS request
         return self.stats

@@ -415,6 +415,7 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
             "overrun_ratio": float(np.mean(v[:, 2])) if len(v) else None,
             "max_consecutive_overruns": longest_run(v[:, 2] > 0),
             "ticks": int(len(v)),
+            "realtime_priority": int(b.get("realtime_priority") or 0),
         }
     return res
 
@@ -621,6 +622,10 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
 
     docs = DOC.parent
     docs.mkdir(exist_ok=True)
+    rt_priorities = " / ".join(
+        f"{r} {(res['up_1khz']['loop'].get(r) or {}).get('realtime_priority', 0)}"
+        for r in ("master", "copilot", "slave")
+    )
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
     for i, key in enumerate(("transport_100hz", "transport_1khz")):
         t = res[key]
@@ -776,6 +781,8 @@ Bare loop at 1 kHz beside it (same sleep-then-spin, no work): overrun ratio
 {f(res["up_1khz"]["bare"]["overrun_ratio"], 4)}, start jitter p50 / p99
 {f(res["up_1khz"]["bare"]["jitter_us"]["p50"], 0)} / {f(res["up_1khz"]["bare"]["jitter_us"]["p99"], 0)} µs,
 longest overrun run {res["up_1khz"]["bare"]["max_consecutive_overruns"]}.
+Loop threads at 1 kHz ran under SCHED_FIFO priority (0: the normal scheduler; `common.runtime`):
+{rt_priorities}, bare loop {res["up_1khz"]["bare"].get("realtime_priority", 0)}.
 
 ## Parts of a tick, each timed alone (µs)
 

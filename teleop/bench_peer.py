@@ -131,7 +131,8 @@ def run_bare(args) -> None:
         rt.run()
         rt.close()
     t, v = signals.signals["loop"].array() if "loop" in signals.signals else (np.array([]), np.zeros((0, 4)))
-    Path(args.out).write_text(json.dumps({"t_ns": t.tolist(), "loop": v.tolist()}))
+    meta = {k: signals.meta.get(k) for k in ("realtime_priority", "low_latency_idle")}
+    Path(args.out).write_text(json.dumps({"t_ns": t.tolist(), "loop": v.tolist(), **meta}))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -48,6 +48,7 @@ def test_compose_file_validates():
 
 
 def test_compose_services_router_version_and_commands():
+    from common.runtime import REALTIME_PRIORITY
     from teleop.launcher import station_command
 
     svc = compose_json()["services"]
@@ -86,6 +87,8 @@ def test_compose_services_router_version_and_commands():
         own_certs(role)
         assert env["TELEOP_RUN_ID"] and env["TELEOP_OUT"].startswith("/app/runs")
         assert any(v["target"] == "/app/runs" for v in s["volumes"])
+        # the loop thread may take SCHED_FIFO at haptic rates (common.runtime.set_realtime_priority)
+        assert "SYS_NICE" in s["cap_add"] and s["ulimits"]["rtprio"] >= REALTIME_PRIORITY
     dockerfile = (ROOT / "Dockerfile").read_text()
     assert dockerfile.count("torch==2.13.0") == 1
     # the image carries the shipped models and tells the stations where they are (nothing downloads)

@@ -76,6 +76,7 @@ def test_up_every_station_held_its_rate(up_run):
     for name, lp in loop.items():
         assert 90.0 <= lp["rate_hz"] <= 101.0, (name, lp)
         assert lp["overrun_ratio"] <= 0.2, (name, lp)  # generous: 4 processes on 2 cores
+        assert lp["realtime_priority"] == 0 and not lp["low_latency_idle"]  # both from 500 Hz up only
 
 
 def test_up_metrics_have_the_contract_keys(up_run):

@@ -3,7 +3,9 @@ decimated Rerun logging, the adaptive spin of the sleep-then-spin wait."""
 
 from __future__ import annotations
 
+import os
 import queue
+import threading
 import time
 from pathlib import Path
 
@@ -11,7 +13,18 @@ import numpy as np
 import pytest
 
 from common.rerun_log import RunLog
-from common.runtime import MAX_BACKLOG, SPIN_MARGIN_NS, SPIN_MIN_NS, StationRuntime, set_timer_slack_ns
+from common.runtime import (
+    MAX_BACKLOG,
+    REALTIME_FROM_HZ,
+    REALTIME_PRIORITY,
+    SPIN_MARGIN_NS,
+    SPIN_MIN_NS,
+    StationRuntime,
+    clear_realtime_priority,
+    realtime_priority_for,
+    set_realtime_priority,
+    set_timer_slack_ns,
+)
 from slave_station.config import SlaveConfig
 from slave_station.robot import IiwaSim, RobotConfig
 
@@ -131,6 +144,39 @@ def test_spin_is_at_most_a_tenth_of_the_period() -> None:
         rt.period_ns = int(1e9 / rate_hz)
         rt.spin_max_ns = min(150_000, rt.period_ns // 10)  # what __init__ does for spin_us = 150
         assert rt.spin_max_ns == int(expect_us * 1e3)
+
+
+def test_realtime_scheduling_applies_to_the_loop_thread_only() -> None:
+    """SCHED_FIFO lands on the calling thread, not on the process's other threads nor on threads it starts
+    (RESET_ON_FORK), and is undone; where the machine forbids it the thread stays in SCHED_OTHER."""
+    seen: dict[str, int | bool] = {}
+
+    def loop_thread() -> None:
+        seen["granted"] = set_realtime_priority(REALTIME_PRIORITY)
+        seen["loop"] = os.sched_getscheduler(0)
+        seen["loop_priority"] = os.sched_getparam(0).sched_priority
+        child = threading.Thread(target=lambda: seen.__setitem__("child", os.sched_getscheduler(0)))
+        child.start()
+        child.join()
+        clear_realtime_priority()
+        seen["after"] = os.sched_getscheduler(0)
+
+    t = threading.Thread(target=loop_thread)
+    t.start()
+    t.join()
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this (main) thread never changed
+    assert seen["child"] == os.SCHED_OTHER and seen["after"] == os.SCHED_OTHER
+    if seen["granted"]:
+        assert seen["loop"] & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
+        assert seen["loop_priority"] == REALTIME_PRIORITY
+    else:
+        assert seen["loop"] == os.SCHED_OTHER
+    assert set_realtime_priority(0) is False and set_realtime_priority(100) is False  # out of range
+
+
+def test_realtime_scheduling_from_the_haptic_rates_up() -> None:
+    assert realtime_priority_for(100.0) == 0
+    assert realtime_priority_for(max(REALTIME_FROM_HZ, 1000.0)) == REALTIME_PRIORITY
 
 
 def test_wait_wakes_on_time_and_records_oversleep() -> None:
