@@ -119,6 +119,12 @@ def set_realtime_priority(priority: int) -> bool:
     return True
 
 
+REALTIME_OVERLOAD_S = 0.2
+"""A loop overrunning every tick for this long leaves real-time scheduling for the rest of the run: a FIFO
+thread that never sleeps would starve the router and the Zenoh threads it depends on (down to the 5 % the
+kernel's throttling leaves them)."""
+
+
 def realtime_priority_for(rate_hz: float) -> int:
     """The loop thread's default SCHED_FIFO priority at this loop rate (0: normal scheduling)."""
     return REALTIME_PRIORITY if rate_hz >= REALTIME_FROM_HZ else 0
@@ -213,6 +219,7 @@ class StationRuntime:
         self._taken = [0] * len(inputs)  # per input: written by the loop thread only
         self._subs = []
         self._running = False  # set when the loop starts draining the arrival queue
+        self._realtime = False  # the loop thread runs under SCHED_FIFO (set in `run`)
         estop_key = keys.estop(run_id)
         for idx, (key_expr, _inbox) in enumerate(inputs):
             callback = self._make_callback(idx, capped=key_expr != estop_key)
@@ -440,16 +447,17 @@ class StationRuntime:
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         qos_fd = hold_cpu_dma_latency(0) if self.low_latency_idle else None
         self.signals.meta["low_latency_idle"] = qos_fd is not None
-        realtime = self.realtime_priority > 0 and set_realtime_priority(self.realtime_priority)
-        self.signals.meta["realtime_priority"] = self.realtime_priority if realtime else 0
+        self._realtime = self.realtime_priority > 0 and set_realtime_priority(self.realtime_priority)
+        self.signals.meta["realtime_priority"] = self.realtime_priority if self._realtime else 0
         self._running = True
         try:
             self._loop(t0, end_ns, writer, next_announce, next_segment)
         finally:
             self._running = False
             sys.setswitchinterval(switch_interval_s)  # process-wide: give it back
-            if realtime:
+            if self._realtime:
                 clear_realtime_priority()
+                self._realtime = False
             if qos_fd is not None:
                 os.close(qos_fd)  # releases the PM QoS request
         return self.stats
@@ -459,6 +467,8 @@ class StationRuntime:
         next_tick = t0
         rec = self.signals.record
         viz = getattr(self.station, "viz", None)
+        overrun_run = 0
+        overload_run = max(1, int(REALTIME_OVERLOAD_S * 1e9) // self.period_ns)
         while not self.stop.is_set():
             now = time.time_ns()
             if now >= end_ns:
@@ -484,6 +494,9 @@ class StationRuntime:
             self.stats.ticks += 1
             self.stats.overruns += overrun
             rec("loop", next_tick, (step_start - next_tick, step_end - step_start, overrun, step_cpu))
+            overrun_run = overrun_run + 1 if overrun else 0
+            if self._realtime and overrun_run >= overload_run:
+                self._leave_realtime(overrun_run)
             if viz is not None and viz.due(next_tick, "loop"):
                 viz.set_time_ns(next_tick)
                 viz.log_scalar(f"loop/{self.station_id}/step_us", (step_end - step_start) * 1e-3)
@@ -512,6 +525,16 @@ class StationRuntime:
         if writer is not None:
             self._segments.put(None)
             writer.join(timeout=10)
+
+    def _leave_realtime(self, overruns: int) -> None:
+        clear_realtime_priority()
+        self._realtime = False
+        self.signals.meta["realtime_left_after_ticks"] = self.stats.ticks
+        log.warning(
+            "%s overran %d ticks in a row: leaving real-time scheduling for the rest of the run",
+            self.station_id,
+            overruns,
+        )
 
     def _write_segments(self) -> None:
         """Writer thread: one append-only signal segment per second, so a killed station loses ≤ 1 s."""

@@ -16,15 +16,18 @@ from common.rerun_log import RunLog
 from common.runtime import (
     MAX_BACKLOG,
     REALTIME_FROM_HZ,
+    REALTIME_OVERLOAD_S,
     REALTIME_PRIORITY,
     SPIN_MARGIN_NS,
     SPIN_MIN_NS,
+    LoopStats,
     StationRuntime,
     clear_realtime_priority,
     realtime_priority_for,
     set_realtime_priority,
     set_timer_slack_ns,
 )
+from common.signals import SignalLog
 from slave_station.config import SlaveConfig
 from slave_station.robot import IiwaSim, RobotConfig
 
@@ -172,6 +175,43 @@ def test_realtime_scheduling_applies_to_the_loop_thread_only() -> None:
     else:
         assert seen["loop"] == os.SCHED_OTHER
     assert set_realtime_priority(0) is False and set_realtime_priority(100) is False  # out of range
+
+
+class _SlowStation:
+    """Every step takes 1.5 periods of a 1 kHz loop: the loop never gets to sleep."""
+
+    def step(self, now_ns: int, publish) -> None:
+        end = time.perf_counter_ns() + 1_500_000
+        while time.perf_counter_ns() < end:
+            pass
+
+
+def test_an_overloaded_loop_leaves_realtime_scheduling() -> None:
+    """After REALTIME_OVERLOAD_S of back-to-back overruns the loop thread returns to SCHED_OTHER (it would
+    starve the router and Zenoh threads otherwise) and says so in the signals' meta."""
+    rt = _bare_runtime(100.0)
+    rt.stop, rt._inboxes, rt._dropped, rt.run_dir = threading.Event(), [], [], None
+    rt.signals, rt.stats, rt.station, rt.station_id = SignalLog("t"), LoopStats(), _SlowStation(), "t"
+    rt.period_ns = 1_000_000
+    seen: dict[str, object] = {}
+
+    def loop_thread() -> None:
+        rt._realtime = set_realtime_priority(REALTIME_PRIORITY)
+        seen["granted"] = rt._realtime
+        t0 = time.time_ns()
+        rt._loop(t0, t0 + int((REALTIME_OVERLOAD_S + 0.3) * 1e9), None, t0 + 10**12, t0 + 10**12)
+        seen["after"] = os.sched_getscheduler(0)
+        clear_realtime_priority()
+
+    t = threading.Thread(target=loop_thread)
+    t.start()
+    t.join()
+    assert seen["after"] == os.SCHED_OTHER and not rt._realtime
+    if seen["granted"]:
+        # every tick overran, so it left after exactly the overload's length in ticks
+        assert rt.signals.meta["realtime_left_after_ticks"] == round(REALTIME_OVERLOAD_S * 1e3)
+    else:
+        assert "realtime_left_after_ticks" not in rt.signals.meta
 
 
 def test_realtime_scheduling_from_the_haptic_rates_up() -> None:
