@@ -109,6 +109,7 @@ def loop_stats(st: StationSignals) -> dict | None:
         # how the loop thread was scheduled (common.runtime): SCHED_FIFO priority (0: normal), idle QoS held
         "realtime_priority": int(st.meta.get("realtime_priority", 0)),
         "low_latency_idle": bool(st.meta.get("low_latency_idle", False)),
+        "realtime_left_after_ticks": st.meta.get("realtime_left_after_ticks"),  # None: kept all run
     }
 
 
