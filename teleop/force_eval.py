@@ -281,6 +281,41 @@ def paired_comparison(
     return out
 
 
+PHASES = ("free", "pressing", "holding_or_sliding", "lifting")
+PHASE_SPEED_M_S = 1e-3
+"""|ż| (of X̂_s) above which a contact sample counts as pressing or lifting rather than holding."""
+
+
+def contact_phase(d: dict[str, np.ndarray]) -> np.ndarray:
+    """Each row's contact phase (index into PHASES): free air by the measured force, then by X̂_s's ż."""
+    zd = d["X"][:, 1]
+    phase = np.where(zd < -PHASE_SPEED_M_S, 1, np.where(zd > PHASE_SPEED_M_S, 3, 2))
+    return np.where(d["y"] > CONTACT_THRESHOLD_N, phase, 0)
+
+
+def error_by_phase(
+    d: dict[str, np.ndarray], preds: dict[str, np.ndarray], test: np.ndarray
+) -> dict[str, dict[str, dict]]:
+    """Per material and contact phase over the test rows: the share of rows, and per model the RMSE and
+    the share of that model's squared error on the material that falls in the phase."""
+    phase = contact_phase(d)
+    out: dict[str, dict[str, dict]] = {}
+    for k, m in enumerate(TRIAL_MATERIALS):
+        sel = test & (d["material"] == k)
+        sq = {n: (p[sel] - d["y"][sel]) ** 2 for n, p in preds.items()}
+        out[m] = {}
+        for j, name in enumerate(PHASES):
+            rows = phase[sel] == j
+            cell: dict = {"rows_share": float(rows.mean())}
+            for n, e in sq.items():
+                cell[n] = {
+                    "rmse_n": float(np.sqrt(e[rows].mean())) if rows.any() else None,
+                    "error_share": float(e[rows].sum() / e.sum()) if e.sum() > 0 else None,
+                }
+            out[m][name] = cell
+    return out
+
+
 def benchmark_inference(
     est: ForceEstimator, X: np.ndarray, n: int = 5000, rounds: int = 5
 ) -> dict[str, float | list[float] | None]:
@@ -358,6 +393,9 @@ def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0)
         "rules": est.rules,
         "baselines": {name: per_material_errors(d, p, test) for name, p in preds.items() if name != "it2"},
         "paired_vs_baselines": paired_comparison(d, preds, test),
+        "error_by_phase": error_by_phase(
+            d, {n: preds[n] for n in ("it2", "single_rule", "spring_damper")}, test
+        ),
         "fit_s": fit_s,
         "inference": bench,
         "estimator": {
@@ -531,7 +569,32 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
             "What the filter costs: the same spring–damper fitted on the simulator's true tip height and "
             f"speed (no estimator has them) reaches NRMSE {cells}. Every model above sees X̂_s, the "
             "Kalman-filtered state, whose tracking error during the moves is what their errors are made of.",
+            "All three simulated contacts are linear Kelvin–Voigt elements (`common/materials.py`), so a "
+            "spring–damper per material is the simulator's own law; what the rules can add is a correction "
+            "of the filter's lag where it differs between phases (table below).",
         ]
+    phases = m.get("error_by_phase")
+    if phases:
+        models = [n for n in next(iter(next(iter(phases.values())).values())) if n != "rows_share"]
+        lines += [
+            "",
+            "Where the errors are, by contact phase over the test trials (pressing / lifting: X̂_s moves "
+            f"faster than {1e3 * PHASE_SPEED_M_S:g} mm/s; free: no measured force): each model's RMSE in N "
+            "and the share of its squared error that falls in the phase.",
+            "",
+            "| material | phase | rows | " + " | ".join(n.replace("_", " ") for n in models) + " |",
+            "|---|---|---|" + "---|" * len(models),
+        ]
+        for mat, by in phases.items():
+            for ph, c in by.items():
+                cells = [
+                    "n/a"
+                    if c[n]["rmse_n"] is None
+                    else f"{c[n]['rmse_n']:.4f} ({100 * c[n]['error_share']:.0f} %)"
+                    for n in models
+                ]
+                row = [mat.replace("_", " "), ph.replace("_", " "), f"{100 * c['rows_share']:.0f} %", *cells]
+                lines.append("| " + " | ".join(row) + " |")
     ratio = None
     if run is not None:
         f, b = run["force"], run["baselines"]["force_direct_reflection"]

@@ -80,6 +80,24 @@ def test_force_eval_writes_the_contract(small_eval) -> None:
         assert (out / png).stat().st_size > 10_000
     # train and test trials are disjoint and drawn per material
     assert all(len(v) == 2 and max(v) < 4 for v in m["split"].values())
+    # errors by contact phase: every test row and every model's squared error in exactly one phase,
+    # and each trial (a press or a slide) has all four phases
+    for by in m["error_by_phase"].values():
+        assert list(by) == list(force_eval.PHASES)
+        assert sum(c["rows_share"] for c in by.values()) == pytest.approx(1.0)
+        assert all(c["rows_share"] > 0 for c in by.values())
+        for model in ("it2", "single_rule", "spring_damper"):
+            assert sum(c[model]["error_share"] for c in by.values()) == pytest.approx(1.0)
+
+
+def test_contact_phase_from_force_and_speed() -> None:
+    X = np.zeros((5, 6))
+    X[:, 1] = [-0.01, -0.01, 0.0, 0.01, 0.01]  # ż of X̂_s, m/s
+    y = np.array([0.0, 1.0, 1.0, 1.0, 0.01])  # measured force, N
+    phases = force_eval.contact_phase({"X": X, "y": y})
+    assert [force_eval.PHASES[k] for k in phases] == [
+        "free", "pressing", "holding_or_sliding", "lifting", "free"
+    ]  # fmt: skip
 
 
 def test_force_eval_reuses_its_cached_trials(small_eval, monkeypatch) -> None:
