@@ -569,8 +569,16 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
             + " µs against CPU time "
             + " / ".join(f"{r} {cpu[r]:.0f}" for r in roles if cpu[r] is not None)
             + f" µs. The three stations use {cpu_total:.0f} % CPU of {n_cpu}00 %, beside the router,"
-            " the launcher, the bare loop and the Zenoh threads; what the wall figure adds to the CPU"
-            " figure is time spent preempted. Where the CPU figure itself is above 300 µs it is the"
+            " the launcher, the bare loop and the Zenoh threads; "
+            + (
+                "the loop threads ran under SCHED_FIFO, so no normal thread preempts a step, and what the"
+                " wall figure adds to the CPU figure is time waiting for a CPU held by another station's"
+                f" loop ({len(roles)} real-time loops on {n_cpu} CPUs) or for the GIL held by one of the"
+                " station's own Zenoh callback threads."
+                if all((k1k.get(r) or {}).get("realtime_priority") for r in roles)
+                else "what the wall figure adds to the CPU figure is time spent preempted."
+            )
+            + " Where the CPU figure itself is above 300 µs it is the"
             " step's own work: a full IK solve takes"
             f" {parts['ik_full_solve']['p50']:.0f} µs at once (spread over two ticks here), the"
             f" slave's 1 kHz physics step {parts['physics_step_1000hz']['p50']:.0f} µs."
@@ -581,7 +589,8 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
             f"Overruns at 1 kHz: worst station {L['overrun_ratio']:.4f} (longest run"
             f" {L['max_consecutive_overruns']}) against the bare loop's"
             f" {L['bare_overrun_ratio']:.4f}: an overrun is a step ending a whole period late, so"
-            " these are the same preemptions as above, which the bare loop, doing no work, mostly escapes."
+            " these are the same waits as above (and a step whose own CPU time exceeds the period), which"
+            " the bare loop, doing no work, mostly escapes."
         )
     tr = res["transport"]
     if tr["ratio_p50"] is not None and tr["ratio_p50"] > 1.5:
