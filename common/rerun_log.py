@@ -42,7 +42,6 @@ import socket
 import subprocess
 import sys
 import threading
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -196,6 +195,41 @@ class _Column:
         self.values: list[Any] = []
 
 
+class _PathBuffer:
+    """The last `max_points` points of a path as rows of one float32 array, appended in amortised O(1).
+
+    Each point is converted once, when it arrives: converting the whole strip from Python tuples at every
+    re-log took ~270 µs of a 2000-point strip's ~420 µs on the slave's loop thread."""
+
+    __slots__ = ("max_points", "buf", "start", "end", "last")
+
+    def __init__(self, max_points: int) -> None:
+        import numpy as np
+
+        self.max_points = max_points
+        self.buf = np.empty((2 * max_points, 3), dtype=np.float32)
+        self.start = self.end = 0  # the kept points are buf[start:end]
+        self.last: tuple[float, float, float] | None = None
+
+    def __len__(self) -> int:
+        return self.end - self.start
+
+    def append(self, p: tuple[float, float, float]) -> None:
+        if self.end == len(self.buf):  # full: move the kept points to the front (they do not overlap)
+            n = self.end - self.start
+            self.buf[:n] = self.buf[self.start : self.end]
+            self.start, self.end = 0, n
+        self.buf[self.end] = p
+        self.end += 1
+        if self.end - self.start > self.max_points:
+            self.start += 1
+        self.last = p
+
+    def points(self) -> Any:
+        """(n, 3) float32, a copy (Rerun may hold on to what it is given)."""
+        return self.buf[self.start : self.end].copy()
+
+
 class RunLog:
     """One station's part of the run's Rerun recording (file and, optionally, a live viewer).
 
@@ -259,7 +293,7 @@ class RunLog:
         self._joint_names: tuple[str, ...] = ()
         self._joint_t_ns: list[int] = []
         self._joint_q: list[list[float]] = []
-        self._paths: dict[str, deque[tuple[float, float, float]]] = {}
+        self._paths: dict[str, _PathBuffer] = {}
         self._path_new: dict[str, int] = {}
         self._path_max_points = path_max_points
         self._path_every = path_every
@@ -562,10 +596,10 @@ class RunLog:
         p = _xyz(xyz_m, name)
         pts = self._paths.get(name)
         if pts is None:
-            pts = self._paths[name] = deque(maxlen=self._path_max_points)
+            pts = self._paths[name] = _PathBuffer(self._path_max_points)
             self._path_new[name] = 0
-        if pts:
-            last = pts[-1]
+        last = pts.last
+        if last is not None:
             step_sq = (p[0] - last[0]) ** 2 + (p[1] - last[1]) ** 2 + (p[2] - last[2]) ** 2
             if step_sq < self._path_min_step_m**2:
                 return
@@ -576,14 +610,13 @@ class RunLog:
             self._log_path(name)
 
     def _log_path(self, name: str) -> None:
-        import numpy as np
         import rerun as rr
 
         pts = self._paths[name]
         if len(pts) < 2:
             return
         self._sync_time()
-        self._rec.log(f"world/{name}_path", rr.LineStrips3D([np.asarray(pts, dtype=np.float32)]))
+        self._rec.log(f"world/{name}_path", rr.LineStrips3D([pts.points()]))
 
     def log_text(self, entity: str, text: str, level: str = "INFO") -> None:
         """A text log line at `entity` with a Rerun level (CRITICAL, ERROR, WARN, INFO, DEBUG, TRACE)."""
