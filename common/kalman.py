@@ -285,6 +285,7 @@ class FusionKalman:
         self._A_rows = self._A.tolist()
         self._W_rows = np.asarray(preset.W, dtype=np.float64).tolist()
         self._shared_ok = backend == "numpy" and np.array_equal(self._c, [1.0, 0.0, 0.0])
+        self._all_present = [True] * self.n_obs
         if preset.name == "paper" and not np.isclose(self.time_scale, 1.0):
             _note_rescale(preset.model_dt_s, self.control_dt_s, self.time_scale)
         self.reset()
@@ -309,6 +310,10 @@ class FusionKalman:
         if z_m.shape != (self.n_obs, self.n_axes):
             raise ValueError(f"z_m must have shape {(self.n_obs, self.n_axes)}, got {z_m.shape}")
         rows = z_m.tolist()
+        if self._P_shared is not None:
+            total = sum(map(sum, rows))
+            if total - total == 0.0:  # all finite (a NaN or ±inf makes this NaN): one check on the usual tick
+                return self._step_shared(rows, self._all_present)
         if any(z in (math.inf, -math.inf) for row in rows for z in row):
             raise ValueError("z_m must be finite or NaN (missing)")
         p = self.preset

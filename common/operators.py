@@ -143,8 +143,11 @@ def sample_operators(
 
     The NaN rows are what a fusion filter skips, so a released operator drops out of it.
     """
-    z = np.stack([op.position_m(t_s) for op in operators])
-    engaged = np.array([d.engaged(t_s) for d in deadmen], dtype=bool)
+    z = np.array([op.position_m(t_s) for op in operators])  # as np.stack, without its checks (a tick's cost)
+    flags = [d.engaged(t_s) for d in deadmen]
+    engaged = np.array(flags, dtype=bool)
+    if all(flags):  # the usual tick: nothing to mask (callers never write into z or z_used)
+        return z, engaged, z
     return z, engaged, np.where(engaged[:, None], z, np.nan)
 
 
@@ -200,6 +203,13 @@ class SyntheticOperator:
         self._osc_amp = np.concatenate([self._tremor_amp, self._drift_amp], axis=1)
         self._osc_w = 2.0 * np.pi * np.concatenate([self._tremor_f_hz, self._drift_f_hz], axis=1)
         self._osc_phase = np.concatenate([self._tremor_phase, self._drift_phase], axis=1)
+        # The same per axis as (amp, ω, φ) floats, for `position_m`: (first oscillator, the others).
+        self._osc_rows: list[tuple[tuple[float, float, float], list[tuple[float, float, float]]]] = []
+        for amps, ws, phases in zip(
+            self._osc_amp.tolist(), self._osc_w.tolist(), self._osc_phase.tolist(), strict=True
+        ):
+            row = list(zip(amps, ws, phases, strict=True))
+            self._osc_rows.append((row[0], row[1:]))
 
     # --- components, each (3,) for a scalar time or (N, 3) for N times ---
 
@@ -251,13 +261,18 @@ class SyntheticOperator:
     def position_m(self, t_s: float) -> np.ndarray:
         """Commanded position (3,) at task time t_s.
 
-        The same sum as `positions_m` (a test holds them equal) on a scalar fast path: this runs every
-        tick of a station loop, where numpy's per-call overhead on (1, 3, k) arrays dominates.
+        The same sum as `positions_m` (a test holds them equal) on a scalar fast path in Python floats: this
+        runs every tick of a station loop, where numpy's per-call overhead on (3, k) arrays dominates. The
+        oscillators are added in numpy's order for a short row (left to right; `math.sin` is the libm sine
+        numpy also calls here), so the result is bit for bit that of the array form.
         """
         t = float(t_s)
-        out = self.task.position_m(max(t - self.spec.lag_s, 0.0))
-        osc = self._osc_amp * np.sin(self._osc_w * t + self._osc_phase)  # tremor and drift, (3, k)
-        out = out + osc.sum(axis=1)
+        out = self.task.position_xyz_m(max(t - self.spec.lag_s, 0.0))
+        for ax, ((a, w, ph), rest) in enumerate(self._osc_rows):  # tremor and drift: Σ_k amp·sin(ω t + φ)
+            osc = a * math.sin(w * t + ph)
+            for a, w, ph in rest:
+                osc += a * math.sin(w * t + ph)
+            out[ax] += osc
         if self.spec.errors:
             keep = 1.0  # 1 − suppression(t), scalar form
             for w in self.attentive_to:
@@ -272,7 +287,7 @@ class SyntheticOperator:
                     out[AXES.index(e.axis)] += (
                         keep * e.amplitude_m * 0.5 * (1.0 - math.cos(2.0 * math.pi * phase))
                     )
-        return out
+        return np.array(out)
 
 
 class ReplayOperator:

@@ -84,7 +84,7 @@ class TaskPath:
     def position_m(self, t_s: float | np.ndarray) -> np.ndarray:
         """X_ref at time t_s: shape (3,) for a scalar time, (N, 3) for N times."""
         if isinstance(t_s, float | int):  # one tick's time: plain floats, ~5x faster than the array path
-            return np.array(self._position_scalar(float(t_s)))
+            return np.array(self.position_xyz_m(float(t_s)))
         t, scalar = _times(t_s)
         w, r = self.omega_rad_s, self.radius_m
         s, c = np.sin(w * t), np.cos(w * t)
@@ -100,8 +100,8 @@ class TaskPath:
         out += np.asarray(self.center_m)
         return out[0] if scalar else out
 
-    def _position_scalar(self, t: float) -> list[float]:
-        """`position_m` for one time, in Python floats (the same expressions)."""
+    def position_xyz_m(self, t: float) -> list[float]:
+        """`position_m` for one time as three Python floats (the same expressions; the per-tick path)."""
         w, r = self.omega_rad_s, self.radius_m
         s, c = math.sin(w * t), math.cos(w * t)
         y = r * c if self.shape == "circle" else r * s * c if self.shape == "figure8" else 0.0

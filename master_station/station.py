@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.force_estimator import MATERIAL_CODES, load_estimator, material_one_hot, state_features
+from common.force_estimator import MATERIAL_CODES, load_estimator, material_one_hot
 from common.kalman import FusionKalman, make_preset
 from common.messages import MasterCommand, Message, SlaveState
 from common.operators import Deadman, Operator, deadmen_for, sample_operators
@@ -92,6 +92,7 @@ class MasterStation:
         self._slave_present = True  # until liveliness says otherwise (offline runs have no liveliness)
         self._last_slave_ns: int | None = None
         self.latest_slave: SlaveState | None = None
+        self._received_force_n: np.ndarray | None = None  # latest_slave.force_n as an array, made on receipt
         self._new_slave = False
         self._cmd_t_ns: deque[int] = deque(maxlen=COMMAND_HISTORY_TICKS)
         self._cmd_pos_m: deque[np.ndarray] = deque(maxlen=COMMAND_HISTORY_TICKS)
@@ -101,6 +102,7 @@ class MasterStation:
         """A slave state released by the backward link at `now_ns`."""
         if isinstance(msg, SlaveState):
             self.latest_slave = msg
+            self._received_force_n = np.asarray(msg.force_n, dtype=np.float64)  # once, not every tick
             self._new_slave = True
             self._last_slave_ns = now_ns
             self.signals.record("backward_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
@@ -120,9 +122,16 @@ class MasterStation:
         if self._offset_m is None:
             return np.zeros(3), None
         X_s_hat = self.slave_kf.step((X_mc_pos + self._offset_m)[None, :])  # (3 axes, [x, ẋ, ẍ])
-        x = state_features(X_s_hat[None], self._material_code)[0]
+        x = self._features(X_s_hat)
         f_z = max(0.0, self.estimator(x))  # Eq. 21; contact only pushes
         return np.array([0.0, 0.0, f_z]), X_s_hat
+
+    def _features(self, X_s_hat: np.ndarray) -> np.ndarray:
+        """`state_features(X_s_hat[None], material)[0]`: the z axis [z, ż, z̈], then the material code.
+
+        Written out for one state because the batch function's broadcasting costs ~4 µs a tick; a test
+        (tests/test_stations.py) holds the two equal."""
+        return np.concatenate((X_s_hat[2], self._material_code))
 
     def presence(self, role: str, station_id: str, present: bool, now_ns: int) -> None:
         """Liveliness of the other stations: no slave → stop commanding (and render no force)."""
@@ -149,7 +158,7 @@ class MasterStation:
                 ),
             )
             self.seq += 1
-        self.signals.record("engaged", now_ns, engaged.astype(np.float64))
+        self.signals.record("engaged", now_ns, engaged)  # record stores float64
         self._cmd_t_ns.append(now_ns)
         self._cmd_pos_m.append(X_mc[:, 0].copy())
 
@@ -158,7 +167,7 @@ class MasterStation:
         if self.latest_slave is not None:
             # Direct reflection: the measured force as it arrives, delayed by the backward link. It is the
             # baseline the sensorless estimator must beat, and stays selectable.
-            received_n = np.asarray(self.latest_slave.force_n, dtype=np.float64)
+            received_n = self._received_force_n
             self.signals.record("force_received", now_ns, received_n)
         if self.estimator is not None:
             force_n, X_s_hat = self._estimated_force(X_mc[:, 0])

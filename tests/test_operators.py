@@ -55,6 +55,14 @@ def test_vectorised_equals_scalar() -> None:
     np.testing.assert_allclose(op.error_offset_m(1.7), op.error_offset_m(np.array([1.7]))[0])
 
 
+def test_scalar_path_is_bit_for_bit_the_array_sum() -> None:
+    """The per-tick Python-float path equals the per-tick numpy form it replaced, exactly (same order)."""
+    op = SyntheticOperator(TASK, OperatorSpec(seed=4, lag_s=0.05, drift_m=1e-3))
+    for t in np.linspace(0.0, 30.0, 3001).tolist():
+        osc = (op._osc_amp * np.sin(op._osc_w * t + op._osc_phase)).sum(axis=1)
+        np.testing.assert_array_equal(op.position_m(t), TASK.position_m(max(t - 0.05, 0.0)) + osc)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_tremor_spectrum_peaks_in_the_physiological_band_with_the_requested_rms(seed: int) -> None:
     tremor_m = 1e-4

@@ -29,6 +29,21 @@ def collect():
     return out, lambda channel, msg: out.append((channel, msg))
 
 
+def test_master_features_equal_the_estimators_state_features():
+    """The master's one-state feature row is `state_features` of that state (it skips the batch path)."""
+    from common.force_estimator import material_one_hot, state_features
+
+    s = scenario_from_dict({})
+    st = MasterStation(
+        MasterConfig.from_scenario(s), master_operators(s), t0_ns=T0, epoch=1, signals=SignalLog("master")
+    )
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        X = rng.normal(size=(3, 3))
+        want = state_features(X[None], material_one_hot(s.task.surface))[0]
+        np.testing.assert_array_equal(st._features(X), want)
+
+
 def test_master_publishes_fused_state_and_reflects_received_force():
     s = scenario_from_dict({"kalman": {"preset": "consistent"}})
     sig = SignalLog("master")
