@@ -196,7 +196,8 @@ class LearnedArbitration:
     def weights(self, inp: ArbitrationInput) -> np.ndarray:
         if inp.x_ref_m is None:
             raise ValueError("arbitration 'ddpg' needs the task target; use 'unknown_target' without one")
-        obs = arbitration_obs_rows(inp.X_mf[:, 0].tolist(), inp.X_cpf[:, 0].tolist(), list(inp.x_ref_m))
+        x_ref = np.asarray(inp.x_ref_m, dtype=np.float64).tolist()  # floats, not slower numpy scalars
+        obs = arbitration_obs_rows(inp.X_mf[:, 0].tolist(), inp.X_cpf[:, 0].tolist(), x_ref)
         lo, hi = self.weight_bounds  # weight_from_action in Python floats (the live path: 3 axes)
         half = 0.5 * (hi - lo)
         target = [
@@ -313,9 +314,8 @@ class CartesianPid:
     def step(self, x_sc: np.ndarray, v_sc: np.ndarray, x_ee: np.ndarray, dt_s: float) -> np.ndarray:
         g = self.gains
         e = np.asarray(x_sc) - np.asarray(x_ee)
-        self._integral = np.clip(
-            self._integral + g.ki_per_s2 * e * dt_s, -g.integral_limit_m_s, g.integral_limit_m_s
-        )
+        lim = g.integral_limit_m_s  # np.clip's result by two ufuncs (np.clip's wrapper costs more)
+        self._integral = np.minimum(np.maximum(self._integral + g.ki_per_s2 * e * dt_s, -lim), lim)
         de = np.zeros(3) if self._prev_error is None else (e - self._prev_error) / dt_s
         self._prev_error = e
         return np.asarray(v_sc) + g.kp_per_s * e + self._integral + g.kd * de
@@ -330,5 +330,5 @@ def limit_step(x_now_m: np.ndarray, x_target_m: np.ndarray, max_speed_m_s: float
 
 
 def clip_to_box(x_m: np.ndarray, lo_m, hi_m) -> np.ndarray:
-    """Keep a Cartesian target inside the workspace box."""
-    return np.clip(x_m, lo_m, hi_m)
+    """Keep a Cartesian target inside the workspace box (np.clip's result, without its wrapper's cost)."""
+    return np.minimum(np.maximum(x_m, lo_m), hi_m)

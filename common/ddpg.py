@@ -203,10 +203,12 @@ def actor_forward_rows(p: ActorParams, rows: list[list[float]]) -> list[float]:
     out = []
     for h in rows:
         for k, (W, b) in enumerate(layers):
-            z = [
-                sum(w * x for w, x in zip(w_row, h, strict=True)) + b_k
-                for w_row, b_k in zip(W, b, strict=True)
-            ]
+            z = []
+            for w_row, b_k in zip(W, b, strict=True):
+                s = 0  # summed as `sum` does (from int 0, left to right), without a generator per neuron
+                for w, x in zip(w_row, h, strict=True):
+                    s += w * x
+                z.append(s + b_k)
             h = [math.tanh(v) for v in z] if k == last else [v if v > 0.0 else 0.0 for v in z]
         out.append(p.low + 0.5 * (h[0] + 1.0) * (p.high - p.low))
     return out

@@ -64,6 +64,7 @@ _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 # Column kinds of the tick buffer; each maps to one Rerun component.
 _SCALAR = "scalar"  # Scalars:scalars, one float64
 _POINT = "point"  # Points3D:positions, one xyz (float32)
+_AXES = ("x", "y", "z")
 
 
 def disable_analytics() -> None:
@@ -282,6 +283,7 @@ class RunLog:
         self._t0_ns: int | None = None
         self._synced_ns: tuple[int | None, int | None] = (None, None)  # time last given to rec.set_time
         self._columns: dict[tuple[str, str], _Column] = {}
+        self._key_cache: dict[tuple[str, str, tuple[str, ...]], tuple[tuple[str, str], ...]] = {}
         self._pending = 0  # buffered samples
         self._ticks = 0  # set_time_ns calls since the last send
         self._last_flush_ns: int | None = None
@@ -428,14 +430,35 @@ class RunLog:
     # --- buffered time series ---------------------------------------------------------------------------
 
     def _append(self, entity: str, kind: str, value: Any) -> None:
+        self._append_all(((entity, kind),), (value,))
+
+    def _append_all(self, keys: Sequence[tuple[str, str]], values: Sequence[Any]) -> None:
+        """One sample for each (entity, kind) column, at the current time, under one lock."""
         t_ns = self._now()
         with self._lock:
-            col = self._columns.get((entity, kind))
-            if col is None:
-                col = self._columns[(entity, kind)] = _Column(kind)
-            col.t_ns.append(t_ns)
-            col.values.append(value)
-            self._pending += 1
+            columns = self._columns
+            for key, value in zip(keys, values, strict=True):
+                col = columns.get(key)
+                if col is None:
+                    col = columns[key] = _Column(key[1])
+                col.t_ns.append(t_ns)
+                col.values.append(value)
+            self._pending += len(keys)
+
+    def _keys(self, kind: str, name: str, labels: Sequence[str]) -> tuple[tuple[str, str], ...]:
+        """The column keys a `log_position` (kind _POINT) or `log_vector` (_SCALAR) call appends to,
+        formatted once per name: due ticks log ~30 columns, and formatting them was much of that cost."""
+        key = (kind, name, tuple(labels))
+        keys = self._key_cache.get(key)
+        if keys is None:
+            if kind == _POINT:
+                keys = ((f"world/{name}", _POINT),) + tuple(
+                    (f"plots/position/{axis}/{name}", _SCALAR) for axis in labels
+                )
+            else:
+                keys = tuple((f"{name}/{label}", _SCALAR) for label in labels)
+            keys = self._key_cache[key] = keys
+        return keys
 
     def log_scalar(self, entity: str, value: float) -> None:
         """One sample of a scalar time series, e.g. `weights/copilot_x`, `loop/slave/step_us`."""
@@ -449,18 +472,14 @@ class RunLog:
             return
         if len(values) != len(labels):
             raise ValueError(f"log_vector {entity}: {len(values)} values for {len(labels)} labels")
-        for label, v in zip(labels, values, strict=True):
-            self._append(f"{entity}/{label}", _SCALAR, float(v))
+        self._append_all(self._keys(_SCALAR, entity, labels), [float(v) for v in values])
 
     def log_position(self, name: str, xyz_m: Sequence[float]) -> None:
         """A 3-D point at `world/<name>` plus scalars `plots/position/{x,y,z}/<name>`."""
         if self._rec is None:
             return
         x, y, z = _xyz(xyz_m, name)
-        self._append(f"world/{name}", _POINT, (x, y, z))
-        self._append(f"plots/position/x/{name}", _SCALAR, x)
-        self._append(f"plots/position/y/{name}", _SCALAR, y)
-        self._append(f"plots/position/z/{name}", _SCALAR, z)
+        self._append_all(self._keys(_POINT, name, _AXES), ((x, y, z), x, y, z))
 
     def log_joint_positions(self, q_rad: Sequence[float]) -> None:
         """Joint values (rad; m if prismatic) in the order given to `log_robot_urdf`; moves the model."""

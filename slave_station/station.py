@@ -57,6 +57,8 @@ class SlaveStation:
         self.signals = signals
         self.viz = viz
         self.pid = CartesianPid(cfg.pid)
+        self._box_lo_m = np.asarray(cfg.workspace_min_m, dtype=np.float64)  # once, not twice a tick
+        self._box_hi_m = np.asarray(cfg.workspace_max_m, dtype=np.float64)
         self.seq = 0
         self.robot_state = robot.reset()
         self.home_m = np.asarray(self.robot_state.ee_pos_m, dtype=np.float64).copy()
@@ -126,7 +128,8 @@ class SlaveStation:
         x_ref = None
         if self.task is not None:
             x_ref = self.task.position_m((now_ns - self.t0_ns) * 1e-9)
-        W_m = np.clip(self.arbitration.weights(ArbitrationInput(X_mf, X_cpf, x_ref, dt)), 0.0, 1.0)
+        W_m = self.arbitration.weights(ArbitrationInput(X_mf, X_cpf, x_ref, dt))
+        W_m = np.minimum(np.maximum(W_m, 0.0), 1.0)  # np.clip to [0, 1], without its wrapper's cost
         self.signals.record("copilot_received", now_ns, X_cpf)
         self._X_cpf = X_cpf
         return blend(W_m, X_cpf, X_mf), W_m  # Eq. 13
@@ -142,11 +145,11 @@ class SlaveStation:
             if self._held:  # resuming: no integral or derivative memory from before the hold
                 self.pid.reset()
             v_cmd = self.pid.step(X_sc[:, 0], X_sc[:, 1], ee_now, dt)
-            x_wanted = clip_to_box(ee_now + v_cmd * dt, cfg.workspace_min_m, cfg.workspace_max_m)
+            x_wanted = clip_to_box(ee_now + v_cmd * dt, self._box_lo_m, self._box_hi_m)
         self._held = hold
         # Speed limit, hold (decelerate, keep position), rate-limited re-acquisition, contact-force limit.
         x_target = self.safety.safe_target(x_wanted, hold, dt, self.robot_state.force_n)
-        x_target = clip_to_box(x_target, cfg.workspace_min_m, cfg.workspace_max_m)
+        x_target = clip_to_box(x_target, self._box_lo_m, self._box_hi_m)
         if hold:
             X_sc = np.zeros((3, 3))
             X_sc[:, 0] = x_target  # while holding, the final command is where the robot is held
