@@ -273,8 +273,9 @@ class IiwaSim:
         # 1 % below the datasheet limit: PyBullet's position motor steps slightly past its target, and the
         # measured joint speed must stay within the iiwa's limits (tests/test_limits_e2e.py).
         step_max = JOINT_SPEED_MARGIN * self.velocity_limit_rad_s * self.cfg.control_dt_s
-        q_cmd = np.clip(q_ik, q_now - step_max, q_now + step_max)
-        q_cmd = np.clip(q_cmd, self.lower_rad, self.upper_rad)
+        # np.clip's result by two ufuncs each (its Python wrapper costs more than the clipping at 7 joints)
+        q_cmd = np.minimum(np.maximum(q_ik, q_now - step_max), q_now + step_max)
+        q_cmd = np.minimum(np.maximum(q_cmd, self.lower_rad), self.upper_rad)
         self._q_from, self._q_cmd = q_now, q_cmd
         return q_cmd
 
@@ -347,17 +348,23 @@ class IiwaSim:
 
     def _send(self, q_rad: np.ndarray, qd_rad_s: np.ndarray) -> None:
         vmax_all = JOINT_SPEED_MARGIN * self.velocity_limit_rad_s  # the motors' own cap, with the same margin
+        # Python floats in one conversion per array (the same values as float() of each element)
         for j, q, qd, effort, vmax in zip(
-            self._joint_ids, q_rad, qd_rad_s, self.effort_limit_n_m, vmax_all, strict=True
+            self._joint_ids,
+            q_rad.tolist(),
+            qd_rad_s.tolist(),
+            self.effort_limit_n_m.tolist(),
+            vmax_all.tolist(),
+            strict=True,
         ):
             pb.setJointMotorControl2(
                 self._robot,
                 j,
                 pb.POSITION_CONTROL,
-                targetPosition=float(q),
-                targetVelocity=float(qd),
-                force=float(effort),
-                maxVelocity=float(vmax),
+                targetPosition=q,
+                targetVelocity=qd,
+                force=effort,
+                maxVelocity=vmax,
                 positionGain=_POSITION_GAIN,
                 velocityGain=1.0,
                 physicsClientId=self._client,
