@@ -233,6 +233,16 @@ def update_scalar(
     return _fp_update(x, P, float(z), float(R), C)
 
 
+def _correct(x: list[list[float]], row: list[float], gains: tuple[float, float, float]) -> None:
+    """Eq. 4 in place for every axis: X̂ = X* + K (z − C X*) with C = [1, 0, 0]."""
+    k0, k1, k2 = gains
+    for v, z in zip(x, row, strict=True):
+        e = z - v[0]
+        v[0] += k0 * e
+        v[1] += k1 * e
+        v[2] += k2 * e
+
+
 @functools.cache
 def _note_rescale(model_dt_s: float, control_dt_s: float, time_scale: float) -> None:
     """Say once per process (training builds thousands of filters) that the paper preset is rescaled."""
@@ -298,6 +308,9 @@ class FusionKalman:
         # once their covariances stay equal: one 3×3 P in Python floats then serves all axes (~5x faster
         # than stacked numpy at this size, where each numpy call costs more than the arithmetic).
         self._P_shared: list[list[float]] | None = self.preset.P0.tolist() if self._shared_ok else None
+        # Once a step leaves the shared P bit for bit as it found it, P is at its fixed point for that
+        # pattern of present rows (the update is deterministic), and so are the gains: (pattern, gains).
+        self._steady: tuple[list[bool], list[tuple[float, float, float] | None]] | None = None
         self._x_rows: list[list[float]] = self._x.tolist()
 
     def step(self, z_m: np.ndarray) -> np.ndarray:
@@ -362,7 +375,15 @@ class FusionKalman:
             [a00 * v0 + a01 * v1 + a02 * v2, a10 * v0 + a11 * v1 + a12 * v2, a20 * v0 + a21 * v1 + a22 * v2]
             for v0, v1, v2 in self._x_rows
         ]
-        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = self._P_shared
+        steady = self._steady
+        if steady is not None and steady[0] == present:  # P at its fixed point: same P, same gains
+            for row, gains in zip(rows, steady[1], strict=True):
+                if gains is not None:
+                    _correct(x, row, gains)
+            return self._set_x(x)
+        P_in = self._P_shared
+        gains_used: list[tuple[float, float, float] | None] = []
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = P_in
         # Eq. 6, outer part: P = (A P) Aᵀ + W
         q00, q01, q02 = (
             a00 * p00 + a01 * p10 + a02 * p20,
@@ -396,14 +417,12 @@ class FusionKalman:
         )
         for row, has in zip(rows, present, strict=True):
             if not has:
+                gains_used.append(None)
                 continue
             S = p00 + R  # C P Cᵀ + R
             k0, k1, k2 = p00 / S, p10 / S, p20 / S  # Eq. 5
-            for v, z in zip(x, row, strict=True):
-                e = z - v[0]
-                v[0] += k0 * e  # Eq. 4
-                v[1] += k1 * e
-                v[2] += k2 * e
+            gains_used.append((k0, k1, k2))
+            _correct(x, row, (k0, k1, k2))  # Eq. 4
             # Eq. 6, inner part, Joseph form: M = (I − K C) P, then P = M (I − K C)ᵀ + K R Kᵀ
             m = 1.0 - k0
             n00, n01, n02 = m * p00, m * p01, m * p02
@@ -424,13 +443,21 @@ class FusionKalman:
                 n21 - n20 * k1 + R * (k2 * k1),
                 n22 - n20 * k2 + R * (k2 * k2),
             )
+        P_out = [[p00, p01, p02], [p10, p11, p12], [p20, p21, p22]]
+        # == on floats is bit equality but for ±0, so a fixed point is only taken without zeros in P
+        fixed = P_out == P_in and all(v != 0.0 for r in P_out for v in r)
+        self._steady = (list(present), gains_used) if fixed else None  # another pattern moved P on
+        self._P_shared = P_out
+        return self._set_x(x)
+
+    def _set_x(self, x: list[list[float]]) -> np.ndarray:
         self._x_rows = x
-        self._P_shared = [[p00, p01, p02], [p10, p11, p12], [p20, p21, p22]]
         self._x = np.array(x)
         return self._x * self._si_scale
 
     def _leave_shared(self) -> None:
         """Hand the shared covariance over to the stacked per-axis arrays of the general path."""
+        self._steady = None
         self._x = np.array(self._x_rows)
         self._P = np.repeat(np.array(self._P_shared)[None], self.n_axes, axis=0)
         self._P_shared = None

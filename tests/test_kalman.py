@@ -516,3 +516,26 @@ def test_numpy_backend_converges_to_filterpy_with_P0_1e15() -> None:
         z = 0.3 + 0.02 * np.sin(0.05 * i) + 1e-4 * rng.standard_normal((2, 3))
         a, b = fast.step(z), ref.step(z)
     np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize(("preset_name", "n_obs"), [("paper", 2), ("paper", 1), ("consistent", 2)])
+def test_fixed_point_shortcut_is_bit_for_bit_the_full_update(preset_name: str, n_obs: int) -> None:
+    """Once P is at its fixed point the shared path reuses P and the gains; a filter that always updates
+    P in full gives the very same states and covariances, also across released rows and predictions."""
+    dt = 0.001
+    fast = FusionKalman(make_preset(preset_name, dt), n_obs, dt)
+    full = FusionKalman(make_preset(preset_name, dt), n_obs, dt)
+    rng = np.random.default_rng(2)
+    shortcut_steps = 0
+    for k in range(6000):
+        z = 0.3 + 0.01 * rng.standard_normal((n_obs, 3))
+        if n_obs > 1 and k % 2500 in (700, 701):
+            z[1] = np.nan  # a released operator: another pattern moves P off its fixed point
+        if k % 3000 == 2900:
+            z[:] = np.nan  # a pure prediction
+        full._steady = None
+        shortcut_steps += fast._steady is not None
+        assert np.array_equal(fast.step(z), full.step(z)), k
+        assert np.array_equal(fast.P, full.P), k
+    if preset_name == "paper":  # the paper preset reaches its fixed point in ~2 s at 1 kHz
+        assert shortcut_steps > 1000
