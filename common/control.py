@@ -308,17 +308,32 @@ class CartesianPid:
         self.reset()
 
     def reset(self) -> None:
-        self._integral = np.zeros(3)
-        self._prev_error: np.ndarray | None = None
+        self._integral = [0.0, 0.0, 0.0]
+        self._prev_error: list[float] | None = None
 
     def step(self, x_sc: np.ndarray, v_sc: np.ndarray, x_ee: np.ndarray, dt_s: float) -> np.ndarray:
+        # Per axis in Python floats, the array form's operations in its order (so the same numbers):
+        # at three axes numpy's per-call cost was most of the controller's time.
         g = self.gains
-        e = np.asarray(x_sc) - np.asarray(x_ee)
-        lim = g.integral_limit_m_s  # np.clip's result by two ufuncs (np.clip's wrapper costs more)
-        self._integral = np.minimum(np.maximum(self._integral + g.ki_per_s2 * e * dt_s, -lim), lim)
-        de = np.zeros(3) if self._prev_error is None else (e - self._prev_error) / dt_s
+        lim = g.integral_limit_m_s
+        e = [s - x for s, x in zip(_floats(x_sc), _floats(x_ee), strict=True)]
+        # anti-windup clip of the integral: min(max(·)) as np.clip, NaN passing through as there
+        self._integral = [
+            min(max(i + g.ki_per_s2 * ei * dt_s, -lim), lim) for i, ei in zip(self._integral, e, strict=True)
+        ]
+        prev = self._prev_error
+        de = [0.0, 0.0, 0.0] if prev is None else [(ei - pi) / dt_s for ei, pi in zip(e, prev, strict=True)]
         self._prev_error = e
-        return np.asarray(v_sc) + g.kp_per_s * e + self._integral + g.kd * de
+        return np.array(
+            [
+                v + g.kp_per_s * ei + i + g.kd * di
+                for v, ei, i, di in zip(_floats(v_sc), e, self._integral, de, strict=True)
+            ]
+        )
+
+
+def _floats(x) -> list[float]:
+    return np.asarray(x, dtype=np.float64).tolist()
 
 
 def limit_step(x_now_m: np.ndarray, x_target_m: np.ndarray, max_speed_m_s: float, dt_s: float) -> np.ndarray:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
+import numpy as np
+
 from common.kalman import FusionKalman, make_preset
 from common.messages import CopilotCommand, Message
 from common.operators import Deadman, Operator, deadmen_for, sample_operators
@@ -42,6 +44,7 @@ class CopilotStation:
         self.kf = FusionKalman(preset, len(self.operators), cfg.control_dt_s)
         self.seq = 0
         self.deadmen = deadmen_for(len(self.operators), deadmen)
+        self._operator_signals = [f"copilot_{k}" for k in range(1, len(self.operators) + 1)]
         self._slave_present = True  # until liveliness says otherwise
 
     def receive(self, msg: Message, now_ns: int) -> None:
@@ -56,7 +59,7 @@ class CopilotStation:
         t_s = (now_ns - self.t0_ns) * 1e-9
         z, engaged, z_used = sample_operators(self.operators, self.deadmen, t_s)  # (n_copilots, 3)
         X_cpf = self.kf.step(z_used)  # Remark 1: the co-pilot side KF
-        if engaged.any() and self._slave_present:
+        if np.count_nonzero(engaged) and self._slave_present:  # engaged.any(), a third of its cost
             publish(
                 "command",
                 CopilotCommand(
@@ -68,8 +71,8 @@ class CopilotStation:
                 ),
             )
             self.seq += 1
-        for k, zk in enumerate(z, start=1):
-            self.signals.record(f"copilot_{k}", now_ns, zk)
+        for name, zk in zip(self._operator_signals, z, strict=True):
+            self.signals.record(name, now_ns, zk)
         self.signals.record("copilot_filtered", now_ns, X_cpf)
         if self.viz is not None and self.viz.due(now_ns):
             self.viz.set_time_ns(now_ns)
