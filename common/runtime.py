@@ -386,6 +386,12 @@ class StationRuntime:
         # collector's generations so a collection during the loop only walks what the loop allocates.
         gc.collect()
         gc.freeze()
+        # And no automatic collection while the loop runs: what the loop keeps alive for a while (the ~500
+        # messages a 0.5 s link holds at 1 kHz, ~5 objects each) sits in the young generation, and every
+        # collection walked all of it (all stations' steps in one process at 1 kHz: 15 collections in 8 s,
+        # 6-15 ms each, each on one tick). Without them the loop left at most 84 cyclic objects in those
+        # 8 s, which the collector frees once the loop has ended.
+        gc.disable()
         set_timer_slack_ns(1)
         # A thread holding the GIL (the segment writer encoding a second of signals, a Zenoh callback) keeps
         # it until the switch interval ends when the loop asks for it: 5 ms by default, 0.2 ms here.
@@ -398,6 +404,7 @@ class StationRuntime:
             self._loop(t0, end_ns, writer, next_announce, next_segment)
         finally:
             self._running = False
+            gc.enable()
             sys.setswitchinterval(switch_interval_s)  # process-wide: give it back
             if qos_fd is not None:
                 os.close(qos_fd)  # releases the PM QoS request
