@@ -196,7 +196,8 @@ class LearnedArbitration:
     def weights(self, inp: ArbitrationInput) -> np.ndarray:
         if inp.x_ref_m is None:
             raise ValueError("arbitration 'ddpg' needs the task target; use 'unknown_target' without one")
-        obs = arbitration_obs_rows(inp.X_mf[:, 0].tolist(), inp.X_cpf[:, 0].tolist(), list(inp.x_ref_m))
+        x_ref = np.asarray(inp.x_ref_m, dtype=np.float64).tolist()  # floats, not slower numpy scalars
+        obs = arbitration_obs_rows(inp.X_mf[:, 0].tolist(), inp.X_cpf[:, 0].tolist(), x_ref)
         lo, hi = self.weight_bounds  # weight_from_action in Python floats (the live path: 3 axes)
         half = 0.5 * (hi - lo)
         target = [
@@ -307,18 +308,32 @@ class CartesianPid:
         self.reset()
 
     def reset(self) -> None:
-        self._integral = np.zeros(3)
-        self._prev_error: np.ndarray | None = None
+        self._integral = [0.0, 0.0, 0.0]
+        self._prev_error: list[float] | None = None
 
     def step(self, x_sc: np.ndarray, v_sc: np.ndarray, x_ee: np.ndarray, dt_s: float) -> np.ndarray:
+        # Per axis in Python floats, the array form's operations in its order (so the same numbers):
+        # at three axes numpy's per-call cost was most of the controller's time.
         g = self.gains
-        e = np.asarray(x_sc) - np.asarray(x_ee)
-        self._integral = np.clip(
-            self._integral + g.ki_per_s2 * e * dt_s, -g.integral_limit_m_s, g.integral_limit_m_s
-        )
-        de = np.zeros(3) if self._prev_error is None else (e - self._prev_error) / dt_s
+        lim = g.integral_limit_m_s
+        e = [s - x for s, x in zip(_floats(x_sc), _floats(x_ee), strict=True)]
+        # anti-windup clip of the integral: min(max(·)) as np.clip, NaN passing through as there
+        self._integral = [
+            min(max(i + g.ki_per_s2 * ei * dt_s, -lim), lim) for i, ei in zip(self._integral, e, strict=True)
+        ]
+        prev = self._prev_error
+        de = [0.0, 0.0, 0.0] if prev is None else [(ei - pi) / dt_s for ei, pi in zip(e, prev, strict=True)]
         self._prev_error = e
-        return np.asarray(v_sc) + g.kp_per_s * e + self._integral + g.kd * de
+        return np.array(
+            [
+                v + g.kp_per_s * ei + i + g.kd * di
+                for v, ei, i, di in zip(_floats(v_sc), e, self._integral, de, strict=True)
+            ]
+        )
+
+
+def _floats(x) -> list[float]:
+    return np.asarray(x, dtype=np.float64).tolist()
 
 
 def limit_step(x_now_m: np.ndarray, x_target_m: np.ndarray, max_speed_m_s: float, dt_s: float) -> np.ndarray:
@@ -330,5 +345,5 @@ def limit_step(x_now_m: np.ndarray, x_target_m: np.ndarray, max_speed_m_s: float
 
 
 def clip_to_box(x_m: np.ndarray, lo_m, hi_m) -> np.ndarray:
-    """Keep a Cartesian target inside the workspace box."""
-    return np.clip(x_m, lo_m, hi_m)
+    """Keep a Cartesian target inside the workspace box (np.clip's result, without its wrapper's cost)."""
+    return np.minimum(np.maximum(x_m, lo_m), hi_m)

@@ -42,7 +42,6 @@ import socket
 import subprocess
 import sys
 import threading
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,6 +64,7 @@ _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 # Column kinds of the tick buffer; each maps to one Rerun component.
 _SCALAR = "scalar"  # Scalars:scalars, one float64
 _POINT = "point"  # Points3D:positions, one xyz (float32)
+_AXES = ("x", "y", "z")
 
 
 def disable_analytics() -> None:
@@ -196,6 +196,41 @@ class _Column:
         self.values: list[Any] = []
 
 
+class _PathBuffer:
+    """The last `max_points` points of a path as rows of one float32 array, appended in amortised O(1).
+
+    Each point is converted once, when it arrives: converting the whole strip from Python tuples at every
+    re-log took ~270 µs of a 2000-point strip's ~420 µs on the slave's loop thread."""
+
+    __slots__ = ("max_points", "buf", "start", "end", "last")
+
+    def __init__(self, max_points: int) -> None:
+        import numpy as np
+
+        self.max_points = max_points
+        self.buf = np.empty((2 * max_points, 3), dtype=np.float32)
+        self.start = self.end = 0  # the kept points are buf[start:end]
+        self.last: tuple[float, float, float] | None = None
+
+    def __len__(self) -> int:
+        return self.end - self.start
+
+    def append(self, p: tuple[float, float, float]) -> None:
+        if self.end == len(self.buf):  # full: move the kept points to the front (they do not overlap)
+            n = self.end - self.start
+            self.buf[:n] = self.buf[self.start : self.end]
+            self.start, self.end = 0, n
+        self.buf[self.end] = p
+        self.end += 1
+        if self.end - self.start > self.max_points:
+            self.start += 1
+        self.last = p
+
+    def points(self) -> Any:
+        """(n, 3) float32, a copy (Rerun may hold on to what it is given)."""
+        return self.buf[self.start : self.end].copy()
+
+
 class RunLog:
     """One station's part of the run's Rerun recording (file and, optionally, a live viewer).
 
@@ -248,6 +283,7 @@ class RunLog:
         self._t0_ns: int | None = None
         self._synced_ns: tuple[int | None, int | None] = (None, None)  # time last given to rec.set_time
         self._columns: dict[tuple[str, str], _Column] = {}
+        self._key_cache: dict[tuple[str, str, tuple[str, ...]], tuple[tuple[str, str], ...]] = {}
         self._pending = 0  # buffered samples
         self._ticks = 0  # set_time_ns calls since the last send
         self._last_flush_ns: int | None = None
@@ -259,7 +295,7 @@ class RunLog:
         self._joint_names: tuple[str, ...] = ()
         self._joint_t_ns: list[int] = []
         self._joint_q: list[list[float]] = []
-        self._paths: dict[str, deque[tuple[float, float, float]]] = {}
+        self._paths: dict[str, _PathBuffer] = {}
         self._path_new: dict[str, int] = {}
         self._path_max_points = path_max_points
         self._path_every = path_every
@@ -394,14 +430,35 @@ class RunLog:
     # --- buffered time series ---------------------------------------------------------------------------
 
     def _append(self, entity: str, kind: str, value: Any) -> None:
+        self._append_all(((entity, kind),), (value,))
+
+    def _append_all(self, keys: Sequence[tuple[str, str]], values: Sequence[Any]) -> None:
+        """One sample for each (entity, kind) column, at the current time, under one lock."""
         t_ns = self._now()
         with self._lock:
-            col = self._columns.get((entity, kind))
-            if col is None:
-                col = self._columns[(entity, kind)] = _Column(kind)
-            col.t_ns.append(t_ns)
-            col.values.append(value)
-            self._pending += 1
+            columns = self._columns
+            for key, value in zip(keys, values, strict=True):
+                col = columns.get(key)
+                if col is None:
+                    col = columns[key] = _Column(key[1])
+                col.t_ns.append(t_ns)
+                col.values.append(value)
+            self._pending += len(keys)
+
+    def _keys(self, kind: str, name: str, labels: Sequence[str]) -> tuple[tuple[str, str], ...]:
+        """The column keys a `log_position` (kind _POINT) or `log_vector` (_SCALAR) call appends to,
+        formatted once per name: due ticks log ~30 columns, and formatting them was much of that cost."""
+        key = (kind, name, tuple(labels))
+        keys = self._key_cache.get(key)
+        if keys is None:
+            if kind == _POINT:
+                keys = ((f"world/{name}", _POINT),) + tuple(
+                    (f"plots/position/{axis}/{name}", _SCALAR) for axis in labels
+                )
+            else:
+                keys = tuple((f"{name}/{label}", _SCALAR) for label in labels)
+            keys = self._key_cache[key] = keys
+        return keys
 
     def log_scalar(self, entity: str, value: float) -> None:
         """One sample of a scalar time series, e.g. `weights/copilot_x`, `loop/slave/step_us`."""
@@ -415,18 +472,14 @@ class RunLog:
             return
         if len(values) != len(labels):
             raise ValueError(f"log_vector {entity}: {len(values)} values for {len(labels)} labels")
-        for label, v in zip(labels, values, strict=True):
-            self._append(f"{entity}/{label}", _SCALAR, float(v))
+        self._append_all(self._keys(_SCALAR, entity, labels), [float(v) for v in values])
 
     def log_position(self, name: str, xyz_m: Sequence[float]) -> None:
         """A 3-D point at `world/<name>` plus scalars `plots/position/{x,y,z}/<name>`."""
         if self._rec is None:
             return
         x, y, z = _xyz(xyz_m, name)
-        self._append(f"world/{name}", _POINT, (x, y, z))
-        self._append(f"plots/position/x/{name}", _SCALAR, x)
-        self._append(f"plots/position/y/{name}", _SCALAR, y)
-        self._append(f"plots/position/z/{name}", _SCALAR, z)
+        self._append_all(self._keys(_POINT, name, _AXES), ((x, y, z), x, y, z))
 
     def log_joint_positions(self, q_rad: Sequence[float]) -> None:
         """Joint values (rad; m if prismatic) in the order given to `log_robot_urdf`; moves the model."""
@@ -562,10 +615,10 @@ class RunLog:
         p = _xyz(xyz_m, name)
         pts = self._paths.get(name)
         if pts is None:
-            pts = self._paths[name] = deque(maxlen=self._path_max_points)
+            pts = self._paths[name] = _PathBuffer(self._path_max_points)
             self._path_new[name] = 0
-        if pts:
-            last = pts[-1]
+        last = pts.last
+        if last is not None:
             step_sq = (p[0] - last[0]) ** 2 + (p[1] - last[1]) ** 2 + (p[2] - last[2]) ** 2
             if step_sq < self._path_min_step_m**2:
                 return
@@ -576,14 +629,13 @@ class RunLog:
             self._log_path(name)
 
     def _log_path(self, name: str) -> None:
-        import numpy as np
         import rerun as rr
 
         pts = self._paths[name]
         if len(pts) < 2:
             return
         self._sync_time()
-        self._rec.log(f"world/{name}_path", rr.LineStrips3D([np.asarray(pts, dtype=np.float32)]))
+        self._rec.log(f"world/{name}_path", rr.LineStrips3D([pts.points()]))
 
     def log_text(self, entity: str, text: str, level: str = "INFO") -> None:
         """A text log line at `entity` with a Rerun level (CRITICAL, ERROR, WARN, INFO, DEBUG, TRACE)."""
