@@ -20,6 +20,7 @@ from common.ddpg import (
 )
 from common.history import MAX_AGE_S, MAX_OPERATOR_SPEED_M_S, HistoryPredictor, SentHistory
 from common.messages import MasterCommand
+from common.numerics import clip
 
 # ---------------------------------------------------------------- restoration: X_d → X_mf
 
@@ -332,7 +333,8 @@ class CartesianPid:
         )
 
 
-def _floats(x) -> list[float]:
+def _floats(x: np.ndarray | list[float]) -> list[float]:
+    """Python floats for the PID's per-axis arithmetic (cheaper than numpy on 3-element arrays)."""
     return np.asarray(x, dtype=np.float64).tolist()
 
 
@@ -344,6 +346,6 @@ def limit_step(x_now_m: np.ndarray, x_target_m: np.ndarray, max_speed_m_s: float
     return np.asarray(x_target_m) if n <= cap else np.asarray(x_now_m) + d * (cap / n)
 
 
-def clip_to_box(x_m: np.ndarray, lo_m, hi_m) -> np.ndarray:
-    """Keep a Cartesian target inside the workspace box (np.clip's result, without its wrapper's cost)."""
-    return np.minimum(np.maximum(x_m, lo_m), hi_m)
+def clip_to_box(x_m: np.ndarray, lo_m: np.ndarray, hi_m: np.ndarray) -> np.ndarray:
+    """Keep a Cartesian target inside the workspace box."""
+    return clip(x_m, lo_m, hi_m)

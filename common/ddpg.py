@@ -45,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.numerics import clip
+
 V_SCALE_M_S = 0.1  # velocity feature scale
 A_SCALE_M_S2 = 0.5  # acceleration feature scale
 D_SCALE_M = 0.05  # displacement feature scale (ddpg_age)
@@ -205,7 +207,7 @@ def actor_forward_rows(p: ActorParams, rows: list[list[float]]) -> list[float]:
         for k, (W, b) in enumerate(layers):
             z = []
             for w_row, b_k in zip(W, b, strict=True):
-                s = 0  # summed as `sum` does (from int 0, left to right), without a generator per neuron
+                s = 0  # as Python 3.11's `sum` (from int 0, left to right; 3.12 compensates), no generator
                 for w, x in zip(w_row, h, strict=True):
                     s += w * x
                 z.append(s + b_k)
@@ -219,7 +221,7 @@ def weight_from_action(action: np.ndarray, weight_bounds: tuple[float, float]) -
     lo, hi = weight_bounds
     if not 0.0 <= lo <= hi <= 1.0:
         raise ValueError(f"weight_bounds must satisfy 0 <= lo <= hi <= 1, got {weight_bounds}")
-    t = np.minimum(np.maximum(action, -1.0), 1.0)
+    t = clip(action, -1.0, 1.0)
     return lo + (hi - lo) * 0.5 * (t + 1.0)
 
 

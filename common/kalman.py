@@ -295,7 +295,7 @@ class FusionKalman:
         self._A_rows = self._A.tolist()
         self._W_rows = np.asarray(preset.W, dtype=np.float64).tolist()
         self._shared_ok = backend == "numpy" and np.array_equal(self._c, [1.0, 0.0, 0.0])
-        self._all_present = [True] * self.n_obs
+        self._all_present = [True] * self.n_obs  # the usual presence pattern, built once, not per step
         if preset.name == "paper" and not np.isclose(self.time_scale, 1.0):
             _note_rescale(preset.model_dt_s, self.control_dt_s, self.time_scale)
         self.reset()

@@ -263,8 +263,9 @@ class SyntheticOperator:
 
         The same sum as `positions_m` (a test holds them equal) on a scalar fast path in Python floats: this
         runs every tick of a station loop, where numpy's per-call overhead on (3, k) arrays dominates. The
-        oscillators are added in numpy's order for a short row (left to right; `math.sin` is the libm sine
-        numpy also calls here), so the result is bit for bit that of the array form.
+        oscillators are added in numpy's order, which is left to right for a row of fewer than 8 terms
+        (6 here; numpy sums 8 or more pairwise), and `math.sin` is the libm sine numpy also calls here, so the
+        result is bit for bit that of the array form.
         """
         t = float(t_s)
         out = self.task.position_xyz_m(max(t - self.spec.lag_s, 0.0))

@@ -440,27 +440,31 @@ class StationRuntime:
         # collector's generations so a collection during the loop only walks what the loop allocates.
         gc.collect()
         gc.freeze()
-        # And no automatic collection while the loop runs: what the loop keeps alive for a while (the ~500
-        # messages a 0.5 s link holds at 1 kHz, ~5 objects each) sits in the young generation, and every
-        # collection walked all of it (all stations' steps in one process at 1 kHz: 15 collections in 8 s,
-        # 6-15 ms each, each on one tick). Without them the loop left at most 84 cyclic objects in those
-        # 8 s, which the collector frees once the loop has ended.
-        gc.disable()
         set_timer_slack_ns(1)
         # A thread holding the GIL (the segment writer encoding a second of signals, a Zenoh callback) keeps
         # it until the switch interval ends when the loop asks for it: 5 ms by default, 0.2 ms here.
         switch_interval_s = sys.getswitchinterval()
-        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-        qos_fd = hold_cpu_dma_latency(0) if self.low_latency_idle else None
-        self.signals.meta["low_latency_idle"] = qos_fd is not None
-        self._realtime = self.realtime_priority > 0 and set_realtime_priority(self.realtime_priority)
-        self.signals.meta["realtime_priority"] = self.realtime_priority if self._realtime else 0
-        self._running = True
+        gc_was_enabled = gc.isenabled()
+        qos_fd = None
         try:
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+            # And no automatic collection while the loop runs (process-wide, so in every thread): what the
+            # loop keeps alive for a while (the ~500 messages a 0.5 s link holds at 1 kHz, ~5 objects each)
+            # sits in the young generation, and every collection walked all of it (all stations' steps in
+            # one process at 1 kHz: 15 collections in 8 s, 6-15 ms each, each on one tick). The loop makes
+            # no cyclic garbage per tick (runs of 4 s and 12 s leave the same unreachable objects, all from
+            # the setup), so nothing accumulates; the collector is back on when the loop ends.
+            gc.disable()
+            qos_fd = hold_cpu_dma_latency(0) if self.low_latency_idle else None
+            self.signals.meta["low_latency_idle"] = qos_fd is not None
+            self._realtime = self.realtime_priority > 0 and set_realtime_priority(self.realtime_priority)
+            self.signals.meta["realtime_priority"] = self.realtime_priority if self._realtime else 0
+            self._running = True
             self._loop(t0, end_ns, writer, next_announce, next_segment)
         finally:
             self._running = False
-            gc.enable()
+            if gc_was_enabled:
+                gc.enable()
             sys.setswitchinterval(switch_interval_s)  # process-wide: give it back
             if self._realtime:
                 clear_realtime_priority()

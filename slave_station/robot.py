@@ -22,6 +22,7 @@ import numpy as np
 import pybullet as pb
 
 from common.materials import get_material
+from common.numerics import clip
 
 logger = logging.getLogger(__name__)
 
@@ -273,9 +274,8 @@ class IiwaSim:
         # 1 % below the datasheet limit: PyBullet's position motor steps slightly past its target, and the
         # measured joint speed must stay within the iiwa's limits (tests/test_limits_e2e.py).
         step_max = JOINT_SPEED_MARGIN * self.velocity_limit_rad_s * self.cfg.control_dt_s
-        # np.clip's result by two ufuncs each (its Python wrapper costs more than the clipping at 7 joints)
-        q_cmd = np.minimum(np.maximum(q_ik, q_now - step_max), q_now + step_max)
-        q_cmd = np.minimum(np.maximum(q_cmd, self.lower_rad), self.upper_rad)
+        q_cmd = clip(q_ik, q_now - step_max, q_now + step_max)
+        q_cmd = clip(q_cmd, self.lower_rad, self.upper_rad)
         self._q_from, self._q_cmd = q_now, q_cmd
         return q_cmd
 

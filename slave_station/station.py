@@ -20,6 +20,7 @@ from common.control import (
     clip_to_box,
 )
 from common.messages import CopilotCommand, MasterCommand, Message, SlaveState, state_array
+from common.numerics import clip
 from common.provenance import sha256_file
 from common.rerun_log import RunLog
 from common.safety import Authority
@@ -129,7 +130,7 @@ class SlaveStation:
         if self.task is not None:
             x_ref = self.task.position_m((now_ns - self.t0_ns) * 1e-9)
         W_m = self.arbitration.weights(ArbitrationInput(X_mf, X_cpf, x_ref, dt))
-        W_m = np.minimum(np.maximum(W_m, 0.0), 1.0)  # np.clip to [0, 1], without its wrapper's cost
+        W_m = clip(W_m, 0.0, 1.0)
         self.signals.record("copilot_received", now_ns, X_cpf)
         self._X_cpf = X_cpf
         return blend(W_m, X_cpf, X_mf), W_m  # Eq. 13

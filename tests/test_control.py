@@ -70,3 +70,16 @@ def test_limits():
     assert np.allclose(limit_step(np.zeros(3), np.array([1.0, 0, 0]), 0.25, 0.01), [0.0025, 0, 0])
     assert np.allclose(limit_step(np.zeros(3), np.array([0.001, 0, 0]), 0.25, 0.01), [0.001, 0, 0])
     assert np.allclose(clip_to_box(np.array([2.0, -2.0, 0.5]), [0, 0, 0], [1, 1, 1]), [1, 0, 0.5])
+
+
+def test_clip_is_np_clip_up_to_the_sign_of_zero() -> None:
+    from common.numerics import clip
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(200, 3))
+    x[::17] = np.nan
+    lo, hi = np.array([-0.5, 0.0, -1.0]), np.array([0.5, 0.2, 1.0])
+    np.testing.assert_array_equal(clip(x, lo, hi), np.clip(x, lo, hi))  # NaN stays NaN in both
+    assert clip(np.float64(2.0), 0.0, 1.0) == 1.0
+    z = clip(np.array([-0.0]), 0.0, 1.0)
+    assert z[0] == 0.0 and not np.signbit(z[0]) and np.signbit(np.clip(np.array([-0.0]), 0.0, 1.0)[0])

@@ -214,6 +214,36 @@ def test_an_overloaded_loop_leaves_realtime_scheduling() -> None:
         assert "realtime_left_after_ticks" not in rt.signals.meta
 
 
+@pytest.mark.parametrize("enabled_before", [True, False])
+def test_run_gives_back_the_collector_and_the_scheduling_when_the_loop_raises(enabled_before: bool) -> None:
+    """Automatic collection is off inside the loop and as it was before afterwards, even if a step raised."""
+    import gc
+    import sys
+
+    rt = _bare_runtime(100.0)
+    rt.station, rt._inboxes, rt.on_start, rt.run_dir = _SlowStation(), [], None, None
+    rt.signals, rt.duration_ns, rt.period_ns = SignalLog("t"), 10**9, 1_000_000
+    rt.low_latency_idle, rt.realtime_priority, rt._realtime = False, REALTIME_PRIORITY, False
+    rt._wait_for_t0 = time.time_ns
+    inside: dict[str, object] = {}
+
+    def failing_loop(*args) -> None:
+        inside["gc"], inside["policy"] = gc.isenabled(), os.sched_getscheduler(0)
+        raise RuntimeError("a step failed")
+
+    rt._loop = failing_loop
+    switch = sys.getswitchinterval()
+    (gc.enable if enabled_before else gc.disable)()
+    try:
+        with pytest.raises(RuntimeError, match="a step failed"):
+            rt.run()
+        assert inside["gc"] is False and gc.isenabled() is enabled_before
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER and sys.getswitchinterval() == switch
+    finally:
+        gc.enable()
+        gc.unfreeze()
+
+
 def test_realtime_scheduling_from_the_haptic_rates_up() -> None:
     assert realtime_priority_for(100.0) == 0
     assert realtime_priority_for(max(REALTIME_FROM_HZ, 1000.0)) == REALTIME_PRIORITY

@@ -518,24 +518,42 @@ def test_numpy_backend_converges_to_filterpy_with_P0_1e15() -> None:
     np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
 
 
-@pytest.mark.parametrize(("preset_name", "n_obs"), [("paper", 2), ("paper", 1), ("consistent", 2)])
-def test_fixed_point_shortcut_is_bit_for_bit_the_full_update(preset_name: str, n_obs: int) -> None:
+@pytest.mark.parametrize(
+    ("preset_name", "n_obs", "reaches_fixed_point"),
+    # the consistent preset's P keeps moving by ~1e-22 for ever: it never takes the shortcut
+    [("paper", 2, True), ("paper", 1, True), ("consistent", 2, False)],
+)
+def test_fixed_point_shortcut_is_bit_for_bit_the_full_update(
+    preset_name: str, n_obs: int, reaches_fixed_point: bool
+) -> None:
     """Once P is at its fixed point the shared path reuses P and the gains; a filter that always updates
-    P in full gives the very same states and covariances, also across released rows and predictions."""
+    P in full gives the very same states and covariances, also across released rows, a row missing on one
+    axis only, pure predictions and a reset in the middle of a steady stretch."""
     dt = 0.001
     fast = FusionKalman(make_preset(preset_name, dt), n_obs, dt)
     full = FusionKalman(make_preset(preset_name, dt), n_obs, dt)
     rng = np.random.default_rng(2)
-    shortcut_steps = 0
-    for k in range(6000):
+    # each event comes > 2 s after the one before, once the paper preset's P is at its fixed point again
+    release, predict, reset, one_axis = 2600, 5000, 7500, 10000
+    shortcut_steps, steady_before = 0, []
+    for k in range(12000):
         z = 0.3 + 0.01 * rng.standard_normal((n_obs, 3))
-        if n_obs > 1 and k % 2500 in (700, 701):
+        if k in (release, predict, reset, one_axis):
+            steady_before.append(fast._steady is not None)
+        if n_obs > 1 and k in (release, release + 1):
             z[1] = np.nan  # a released operator: another pattern moves P off its fixed point
-        if k % 3000 == 2900:
+        if k == predict:
             z[:] = np.nan  # a pure prediction
+        if k == one_axis:
+            z[0, 1] = np.nan  # one axis of one row missing: the axes no longer share P
+        if k == reset:
+            fast.reset()
+            full.reset()
         full._steady = None
         shortcut_steps += fast._steady is not None
         assert np.array_equal(fast.step(z), full.step(z)), k
         assert np.array_equal(fast.P, full.P), k
-    if preset_name == "paper":  # the paper preset reaches its fixed point in ~2 s at 1 kHz
-        assert shortcut_steps > 1000
+    if reaches_fixed_point:  # the paper preset reaches its fixed point in ~2 s at 1 kHz
+        assert shortcut_steps > 1000 and all(steady_before), steady_before
+    else:
+        assert shortcut_steps == 0
