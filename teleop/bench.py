@@ -420,13 +420,18 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
     return res
 
 
-def bench_offline(duration_s: float) -> dict:
+def bench_offline(duration_s: float, repeats: int = 3) -> dict:
+    """The offline triple-pilot run without recording, `repeats` times: the median run's facts, and
+    every run's wall time (one run on this VM varies by up to ±25 %)."""
     from teleop.offline import run_offline
 
     s = msgspec.structs.replace(load_scenario(SCENARIO), duration_s=duration_s)
-    with tempfile.TemporaryDirectory() as tmp:
-        facts = run_offline(s, Path(tmp), rerun=False)
-    return facts
+    runs = []
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as tmp:
+            runs.append(run_offline(s, Path(tmp), rerun=False))
+    runs.sort(key=lambda r: r["wall_s"])
+    return runs[len(runs) // 2] | {"runs_wall_s": [r["wall_s"] for r in runs]}
 
 
 def trained_model_times() -> dict:
@@ -631,6 +636,7 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
 
     docs = DOC.parent
     docs.mkdir(exist_ok=True)
+    offline_runs = " / ".join(f"{w:.2f}" for w in res["offline"].get("runs_wall_s", []))
     rt_priorities = " / ".join(
         f"{r} {(res['up_1khz']['loop'].get(r) or {}).get('realtime_priority', 0)}"
         for r in ("master", "copilot", "slave")
@@ -831,7 +837,8 @@ p99 {f(res["delay_error_ms"]["p99"], 3)} ms.
 ## Other figures
 
 - offline `teleop experiment` (triple pilot, no recording): {f(res["offline"]["simulated_s"], 0)} s
-  simulated in {f(res["offline"]["wall_s"], 2)} s = {f(res["offline"]["realtime_factor"], 1)}× real time;
+  simulated in {f(res["offline"]["wall_s"], 2)} s = {f(res["offline"]["realtime_factor"], 1)}× real time
+  (median of {len(res["offline"].get("runs_wall_s", [0]))} runs of {offline_runs} s);
 - training wall time at the paper's budget (20 × 2000 steps, as recorded when the shipped models were
   trained) and the estimator's fit time (measured in this bench): {train};
 - peak RSS of `teleop up` as a whole (three stations): {f(s["rss_mb_total_up"], 0)} MB.
