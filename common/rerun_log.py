@@ -14,7 +14,8 @@ Scalars, points and joint transforms are therefore kept in plain Python lists an
 batch per group of entities (`RecordingStream.send_record_batch`) every `flush_ticks` calls of `set_time_ns`,
 or sooner when a live viewer is attached and the shared clock has moved on by `flush_period_s` (and on
 `flush`/`close`). Every send makes one chunk per entity in the file, and small chunks cost ~1 kB each, so
-file-only logging waits for full batches. Text and path line strips are rare and go through `rr.log`.
+file-only logging waits for full batches. Path line strips are buffered the same way; text logs are rare
+and go through `rr.log`.
 
 Robot: the URDF goes through Rerun's built-in URDF importer (`log_file_from_path`, static, under
 `world/robot`), which since Rerun 0.28 names one transform frame per link and logs the joint origins to
@@ -64,6 +65,7 @@ _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 # Column kinds of the tick buffer; each maps to one Rerun component.
 _SCALAR = "scalar"  # Scalars:scalars, one float64
 _POINT = "point"  # Points3D:positions, one xyz (float32)
+_STRIP = "strip"  # LineStrips3D:strips, one strip of (n, 3) float32 points
 _AXES = ("x", "y", "z")
 
 
@@ -524,10 +526,16 @@ class RunLog:
             if kind == _SCALAR:
                 arr = _list_of_one(pa.array(np.asarray(col.values, dtype=np.float64)))
                 desc = rr.Scalars.descriptor_scalars()
-            else:
+            elif kind == _POINT:
                 flat = pa.array(np.asarray(col.values, dtype=np.float32).ravel())
                 arr = _list_of_one(pa.FixedSizeListArray.from_arrays(flat, 3))
                 desc = rr.Points3D.descriptor_positions()
+            else:  # _STRIP: one (n, 3) float32 array per row
+                sizes = np.fromiter((len(v) for v in col.values), dtype=np.int32, count=len(col.values))
+                points = pa.FixedSizeListArray.from_arrays(pa.array(np.concatenate(col.values).ravel()), 3)
+                offsets = pa.array(np.concatenate(([0], np.cumsum(sizes))).astype(np.int32))
+                arr = _list_of_one(pa.ListArray.from_arrays(offsets, points))
+                desc = rr.LineStrips3D.descriptor_strips()
             groups.setdefault(tuple(col.t_ns), []).append((entity, desc, arr))
         if joint_t:
             for entity, desc, arr in self._joint_columns(joint_q):
@@ -629,13 +637,12 @@ class RunLog:
             self._log_path(name)
 
     def _log_path(self, name: str) -> None:
-        import rerun as rr
-
+        # Buffered like the time series and sent with them: an `rr.log` of the strip on its own cost the
+        # slave's 1 kHz loop thread ~0.7 ms a call (mostly Rerun's fixed cost per call), ten times a second.
         pts = self._paths[name]
         if len(pts) < 2:
             return
-        self._sync_time()
-        self._rec.log(f"world/{name}_path", rr.LineStrips3D([pts.points()]))
+        self._append(f"world/{name}_path", _STRIP, pts.points())
 
     def log_text(self, entity: str, text: str, level: str = "INFO") -> None:
         """A text log line at `entity` with a Rerun level (CRITICAL, ERROR, WARN, INFO, DEBUG, TRACE)."""
