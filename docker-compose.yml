@@ -30,8 +30,9 @@ x-station: &station
     TELEOP_OUT: /app/runs/compose
     TELEOP_RUN_ID: compose
     TELEOP_SCENARIO: scenarios/triple_pilot.toml
-  # From 500 Hz a station's loop thread asks for SCHED_FIFO (common/runtime.py); a container may grant it
-  # only with CAP_SYS_NICE and an rtprio limit. Without them the loop logs it and runs unprioritised.
+  # From 500 Hz (the shipped scenario runs at 100 Hz) a station's loop thread asks for SCHED_FIFO
+  # (common/runtime.py): granted with CAP_SYS_NICE (or, for a non-root user, an rtprio limit); kernels with
+  # real-time group scheduling also need `cpu_rt_runtime`. Otherwise the loop logs it and runs as before.
   cap_add: [SYS_NICE]
   ulimits:
     rtprio: 99

@@ -120,9 +120,11 @@ def set_realtime_priority(priority: int) -> bool:
 
 
 REALTIME_OVERLOAD_S = 0.2
-"""A loop overrunning every tick for this long leaves real-time scheduling for the rest of the run: a FIFO
-thread that never sleeps would starve the router and the Zenoh threads it depends on (down to the 5 % the
-kernel's throttling leaves them)."""
+REALTIME_MAX_BUSY = 0.9
+"""A loop whose steps take more than REALTIME_MAX_BUSY of the wall time over a window of REALTIME_OVERLOAD_S
+leaves real-time scheduling for the rest of the run: with the spin before each tick (up to a tenth of a
+period) such a FIFO thread hardly ever sleeps, and would starve the router and the Zenoh threads it
+depends on (down to the 5 % the kernel's throttling leaves them)."""
 
 
 def realtime_priority_for(rate_hz: float) -> int:
@@ -130,13 +132,18 @@ def realtime_priority_for(rate_hz: float) -> int:
     return REALTIME_PRIORITY if rate_hz >= REALTIME_FROM_HZ else 0
 
 
-def clear_realtime_priority() -> None:
-    """Put the calling thread back in the normal scheduler (undoes `set_realtime_priority`)."""
-    if hasattr(os, "sched_setscheduler"):
-        try:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        except OSError:
-            pass
+def clear_realtime_priority() -> bool:
+    """Put the calling thread back in the normal scheduler (undoes `set_realtime_priority`); False if the
+    kernel refused. RESET_ON_FORK stays set: without CAP_SYS_NICE (real-time by an rtprio limit only) the
+    kernel refuses to clear that flag, and with it refused the whole change."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER | os.SCHED_RESET_ON_FORK, os.sched_param(0))
+    except OSError as exc:
+        log.warning("could not leave real-time scheduling (%s)", exc.strerror)
+        return False
+    return True
 
 
 START_MARGIN_S = 1.0
@@ -467,8 +474,7 @@ class StationRuntime:
                 gc.enable()
             sys.setswitchinterval(switch_interval_s)  # process-wide: give it back
             if self._realtime:
-                clear_realtime_priority()
-                self._realtime = False
+                self._realtime = not clear_realtime_priority()
             if qos_fd is not None:
                 os.close(qos_fd)  # releases the PM QoS request
         return self.stats
@@ -478,8 +484,9 @@ class StationRuntime:
         next_tick = t0
         rec = self.signals.record
         viz = getattr(self.station, "viz", None)
-        overrun_run = 0
-        overload_run = max(1, int(REALTIME_OVERLOAD_S * 1e9) // self.period_ns)
+        meta = self.signals.meta
+        window_ns = int(REALTIME_OVERLOAD_S * 1e9)
+        window_start, busy_ns = next_tick, 0  # the step time in the current overload window
         while not self.stop.is_set():
             now = time.time_ns()
             if now >= end_ns:
@@ -505,9 +512,12 @@ class StationRuntime:
             self.stats.ticks += 1
             self.stats.overruns += overrun
             rec("loop", next_tick, (step_start - next_tick, step_end - step_start, overrun, step_cpu))
-            overrun_run = overrun_run + 1 if overrun else 0
-            if self._realtime and overrun_run >= overload_run:
-                self._leave_realtime(overrun_run)
+            busy_ns += step_end - step_start
+            if step_end - window_start >= window_ns:
+                overloaded = busy_ns > REALTIME_MAX_BUSY * (step_end - window_start)
+                if overloaded and self._realtime and "realtime_leave_refused_after_ticks" not in meta:
+                    self._leave_realtime(busy_ns / (step_end - window_start))
+                window_start, busy_ns = step_end, 0
             if viz is not None and viz.due(next_tick, "loop"):
                 viz.set_time_ns(next_tick)
                 viz.log_scalar(f"loop/{self.station_id}/step_us", (step_end - step_start) * 1e-3)
@@ -537,14 +547,17 @@ class StationRuntime:
             self._segments.put(None)
             writer.join(timeout=10)
 
-    def _leave_realtime(self, overruns: int) -> None:
-        clear_realtime_priority()
+    def _leave_realtime(self, busy: float) -> None:
+        if not clear_realtime_priority():  # refused (logged): the loop stays FIFO, and says so
+            self.signals.meta["realtime_leave_refused_after_ticks"] = self.stats.ticks
+            return
         self._realtime = False
         self.signals.meta["realtime_left_after_ticks"] = self.stats.ticks
         log.warning(
-            "%s overran %d ticks in a row: leaving real-time scheduling for the rest of the run",
+            "%s stepped %.0f %% of the last %.1f s: leaving real-time scheduling for the rest of the run",
             self.station_id,
-            overruns,
+            100 * busy,
+            REALTIME_OVERLOAD_S,
         )
 
     def _write_segments(self) -> None:

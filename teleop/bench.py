@@ -579,8 +579,12 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
                 "the loop threads ran under SCHED_FIFO, so no normal thread preempts a step, and what the"
                 " wall figure adds to the CPU figure is time waiting for a CPU held by another station's"
                 f" loop ({len(roles)} real-time loops on {n_cpu} CPUs) or for the GIL held by one of the"
-                " station's own Zenoh callback threads."
-                if all((k1k.get(r) or {}).get("realtime_priority") for r in roles)
+                " station's own threads (Zenoh callbacks, the signal-segment writer)."
+                if all(
+                    (k1k.get(r) or {}).get("realtime_priority")
+                    and (k1k.get(r) or {}).get("realtime_left_after_ticks") is None
+                    for r in roles
+                )
                 else "what the wall figure adds to the CPU figure is time spent preempted."
             )
             + " Where the CPU figure itself is above 300 µs it is the"
@@ -637,10 +641,13 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
     docs = DOC.parent
     docs.mkdir(exist_ok=True)
     offline_runs = " / ".join(f"{w:.2f}" for w in res["offline"].get("runs_wall_s", []))
-    rt_priorities = " / ".join(
-        f"{r} {(res['up_1khz']['loop'].get(r) or {}).get('realtime_priority', 0)}"
-        for r in ("master", "copilot", "slave")
-    )
+
+    def rt_text(r: str) -> str:
+        lp = res["up_1khz"]["loop"].get(r) or {}
+        left = lp.get("realtime_left_after_ticks")
+        return f"{r} {lp.get('realtime_priority', 0)}" + (f" (left after {left} ticks)" if left else "")
+
+    rt_priorities = " / ".join(rt_text(r) for r in ("master", "copilot", "slave"))
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
     for i, key in enumerate(("transport_100hz", "transport_1khz")):
         t = res[key]

@@ -590,7 +590,7 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
                 cells = [
                     "n/a"
                     if c[n]["rmse_n"] is None
-                    else f"{c[n]['rmse_n']:.4f} ({100 * c[n]['error_share']:.0f} %)"
+                    else f"{c[n]['rmse_n']:.4f} ({_pct(c[n]['error_share'], 0)})"
                     for n in models
                 ]
                 row = [mat.replace("_", " "), ph.replace("_", " "), f"{100 * c['rows_share']:.0f} %", *cells]
@@ -659,8 +659,8 @@ def _cpus() -> int:
     return os.cpu_count() or 1
 
 
-def _pct(v: float | None) -> str:
-    return "n/a" if v is None else f"{100 * v:.2f} %"
+def _pct(v: float | None, digits: int = 2) -> str:
+    return "n/a" if v is None else f"{100 * v:.{digits}f} %"
 
 
 def write_section(results_path: Path, name: str, body: str) -> None:

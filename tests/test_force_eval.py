@@ -81,7 +81,7 @@ def test_force_eval_writes_the_contract(small_eval) -> None:
     # train and test trials are disjoint and drawn per material
     assert all(len(v) == 2 and max(v) < 4 for v in m["split"].values())
     # errors by contact phase: every test row and every model's squared error in exactly one phase,
-    # and each trial (a press or a slide) has all four phases
+    # and every material's test trials have all four phases
     for by in m["error_by_phase"].values():
         assert list(by) == list(force_eval.PHASES)
         assert sum(c["rows_share"] for c in by.values()) == pytest.approx(1.0)

@@ -149,6 +149,11 @@ def test_spin_is_at_most_a_tenth_of_the_period() -> None:
         assert rt.spin_max_ns == int(expect_us * 1e3)
 
 
+def _policy() -> int:
+    """This thread's scheduling policy without the RESET_ON_FORK flag."""
+    return os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK
+
+
 def test_realtime_scheduling_applies_to_the_loop_thread_only() -> None:
     """SCHED_FIFO lands on the calling thread, not on the process's other threads nor on threads it starts
     (RESET_ON_FORK), and is undone; where the machine forbids it the thread stays in SCHED_OTHER."""
@@ -156,79 +161,124 @@ def test_realtime_scheduling_applies_to_the_loop_thread_only() -> None:
 
     def loop_thread() -> None:
         seen["granted"] = set_realtime_priority(REALTIME_PRIORITY)
-        seen["loop"] = os.sched_getscheduler(0)
+        seen["loop"] = _policy()
         seen["loop_priority"] = os.sched_getparam(0).sched_priority
-        child = threading.Thread(target=lambda: seen.__setitem__("child", os.sched_getscheduler(0)))
+        child = threading.Thread(target=lambda: seen.__setitem__("child", _policy()))
         child.start()
         child.join()
-        clear_realtime_priority()
-        seen["after"] = os.sched_getscheduler(0)
+        seen["cleared"] = clear_realtime_priority()
+        seen["after"] = _policy()
 
     t = threading.Thread(target=loop_thread)
     t.start()
     t.join()
-    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this (main) thread never changed
+    assert _policy() == os.SCHED_OTHER  # this (main) thread never changed
     assert seen["child"] == os.SCHED_OTHER and seen["after"] == os.SCHED_OTHER
     if seen["granted"]:
-        assert seen["loop"] & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
-        assert seen["loop_priority"] == REALTIME_PRIORITY
+        assert seen["loop"] == os.SCHED_FIFO and seen["loop_priority"] == REALTIME_PRIORITY
+        assert seen["cleared"] is True
     else:
         assert seen["loop"] == os.SCHED_OTHER
     assert set_realtime_priority(0) is False and set_realtime_priority(100) is False  # out of range
 
 
-class _SlowStation:
-    """Every step takes 1.5 periods of a 1 kHz loop: the loop never gets to sleep."""
+class _BusyStation:
+    """Steps that busy-wait for the given durations in turn (ms), so the loop is as loaded as asked."""
+
+    def __init__(self, *step_ms: float) -> None:
+        self.step_ns = [int(ms * 1e6) for ms in step_ms]
+        self.k = 0
 
     def step(self, now_ns: int, publish) -> None:
-        end = time.perf_counter_ns() + 1_500_000
+        end = time.perf_counter_ns() + self.step_ns[self.k % len(self.step_ns)]
+        self.k += 1
         while time.perf_counter_ns() < end:
             pass
 
 
-def test_an_overloaded_loop_leaves_realtime_scheduling() -> None:
-    """After REALTIME_OVERLOAD_S of back-to-back overruns the loop thread returns to SCHED_OTHER (it would
-    starve the router and Zenoh threads otherwise) and says so in the signals' meta."""
+def _run_loop(station, seconds: float, *, real: bool, monkeypatch) -> StationRuntime:
+    """`_loop` at 1 kHz for `seconds` in a thread started as a FIFO loop: really (where permitted) or with
+    the scheduler calls replaced by stand-ins that always succeed (the logic alone, on any machine)."""
+    import common.runtime as runtime
+
+    if not real:
+        monkeypatch.setattr(runtime, "clear_realtime_priority", lambda: True)
     rt = _bare_runtime(100.0)
     rt.stop, rt._inboxes, rt._dropped, rt.run_dir = threading.Event(), [], [], None
-    rt.signals, rt.stats, rt.station, rt.station_id = SignalLog("t"), LoopStats(), _SlowStation(), "t"
+    rt.signals, rt.stats, rt.station, rt.station_id = SignalLog("t"), LoopStats(), station, "t"
     rt.period_ns = 1_000_000
-    seen: dict[str, object] = {}
 
     def loop_thread() -> None:
-        rt._realtime = set_realtime_priority(REALTIME_PRIORITY)
-        seen["granted"] = rt._realtime
+        rt._realtime = rt.granted = set_realtime_priority(REALTIME_PRIORITY) if real else True
         t0 = time.time_ns()
-        rt._loop(t0, t0 + int((REALTIME_OVERLOAD_S + 0.3) * 1e9), None, t0 + 10**12, t0 + 10**12)
-        seen["after"] = os.sched_getscheduler(0)
+        rt._loop(t0, t0 + int(seconds * 1e9), None, t0 + 10**12, t0 + 10**12)
+        rt.policy_after = _policy()
         clear_realtime_priority()
 
     t = threading.Thread(target=loop_thread)
     t.start()
     t.join()
-    assert seen["after"] == os.SCHED_OTHER and not rt._realtime
-    if seen["granted"]:
-        # every tick overran, so it left after exactly the overload's length in ticks
-        assert rt.signals.meta["realtime_left_after_ticks"] == round(REALTIME_OVERLOAD_S * 1e3)
+    return rt
+
+
+@pytest.mark.parametrize("real", [True, False], ids=["scheduler", "logic"])
+@pytest.mark.parametrize(
+    ("steps_ms", "leaves"),
+    [((1.5,), True), ((1.5, 0.4), True), ((0.3,), False)],
+    ids=["always-over", "over-every-other-tick", "light"],
+)
+def test_a_loop_busy_over_a_window_leaves_realtime_scheduling(steps_ms, leaves, real, monkeypatch) -> None:
+    """Steps taking > REALTIME_MAX_BUSY of a REALTIME_OVERLOAD_S window (every tick over, or every other
+    one: 95 % busy) put the loop thread back in SCHED_OTHER, once, and the meta says after how many ticks;
+    a light loop keeps FIFO. With real=True on a machine that refuses FIFO nothing is ever granted."""
+    rt = _run_loop(_BusyStation(*steps_ms), REALTIME_OVERLOAD_S * 2.5, real=real, monkeypatch=monkeypatch)
+    left = rt.signals.meta.get("realtime_left_after_ticks")
+    if not rt.granted:  # FIFO refused on this machine: nothing to leave
+        assert left is None and rt.policy_after == os.SCHED_OTHER
+        return
+    if leaves:
+        ticks_per_window = REALTIME_OVERLOAD_S * 1e3 / max(1.0, sum(steps_ms) / len(steps_ms))
+        assert left is not None and 0.5 * ticks_per_window <= left <= 1.5 * ticks_per_window, left
+        assert not rt._realtime and (not real or rt.policy_after == os.SCHED_OTHER)
     else:
-        assert "realtime_left_after_ticks" not in rt.signals.meta
+        assert left is None and rt._realtime
+        assert not real or rt.policy_after == os.SCHED_FIFO
+
+
+def test_a_refused_leave_is_recorded_and_not_retried(monkeypatch) -> None:
+    """Without CAP_SYS_NICE the kernel may refuse to leave FIFO: the loop then says it is still FIFO."""
+    import common.runtime as runtime
+
+    calls = []
+    rt_refuse = lambda: calls.append(1) or False  # noqa: E731
+    monkeypatch.setattr(runtime, "clear_realtime_priority", rt_refuse)
+    rt = _bare_runtime(100.0)
+    rt.stop, rt._inboxes, rt._dropped, rt.run_dir = threading.Event(), [], [], None
+    rt.signals, rt.stats, rt.station, rt.station_id = SignalLog("t"), LoopStats(), _BusyStation(1.5), "t"
+    rt.period_ns, rt._realtime = 1_000_000, True
+    t0 = time.time_ns()
+    rt._loop(t0, t0 + int(REALTIME_OVERLOAD_S * 3.5e9), None, t0 + 10**12, t0 + 10**12)
+    assert calls == [1] and rt._realtime
+    assert "realtime_leave_refused_after_ticks" in rt.signals.meta
+    assert "realtime_left_after_ticks" not in rt.signals.meta
 
 
 @pytest.mark.parametrize("enabled_before", [True, False])
 def test_run_gives_back_the_collector_and_the_scheduling_when_the_loop_raises(enabled_before: bool) -> None:
-    """Automatic collection is off inside the loop and as it was before afterwards, even if a step raised."""
+    """Automatic collection is off inside the loop and as it was before afterwards, even if a step raised;
+    the loop thread is FIFO inside (where permitted) and not after."""
     import gc
     import sys
 
     rt = _bare_runtime(100.0)
-    rt.station, rt._inboxes, rt.on_start, rt.run_dir = _SlowStation(), [], None, None
+    rt.station, rt._inboxes, rt.on_start, rt.run_dir = _BusyStation(0.1), [], None, None
     rt.signals, rt.duration_ns, rt.period_ns = SignalLog("t"), 10**9, 1_000_000
     rt.low_latency_idle, rt.realtime_priority, rt._realtime = False, REALTIME_PRIORITY, False
     rt._wait_for_t0 = time.time_ns
     inside: dict[str, object] = {}
 
     def failing_loop(*args) -> None:
-        inside["gc"], inside["policy"] = gc.isenabled(), os.sched_getscheduler(0)
+        inside["gc"], inside["policy"] = gc.isenabled(), _policy()
         raise RuntimeError("a step failed")
 
     rt._loop = failing_loop
@@ -238,7 +288,9 @@ def test_run_gives_back_the_collector_and_the_scheduling_when_the_loop_raises(en
         with pytest.raises(RuntimeError, match="a step failed"):
             rt.run()
         assert inside["gc"] is False and gc.isenabled() is enabled_before
-        assert os.sched_getscheduler(0) == os.SCHED_OTHER and sys.getswitchinterval() == switch
+        granted = rt.signals.meta["realtime_priority"] == REALTIME_PRIORITY
+        assert inside["policy"] == (os.SCHED_FIFO if granted else os.SCHED_OTHER)
+        assert _policy() == os.SCHED_OTHER and sys.getswitchinterval() == switch
     finally:
         gc.enable()
         gc.unfreeze()
