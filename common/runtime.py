@@ -65,7 +65,24 @@ MAX_BACKLOG = 256
 """Payloads one input may have queued, unread, before its callback drops new ones (`_make_callback`)."""
 
 CPU_DMA_LATENCY = Path("/dev/cpu_dma_latency")
-LOW_LATENCY_IDLE_FROM_HZ = float(os.environ.get("TELEOP_LOW_LATENCY_IDLE_FROM_HZ", "500"))
+
+
+def _env_number(name: str, default: float, lo: float = float("-inf"), hi: float = float("inf")) -> float:
+    """A number from the environment, or `default` (with a warning) when it is malformed or out of range."""
+    raw = os.environ.get(name)
+    if raw is None:
+        return default
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not lo <= value <= hi:  # also NaN
+        log.warning("%s=%r is not a number in [%g, %g]; using %g", name, raw, lo, hi, default)
+        return default
+    return value
+
+
+LOW_LATENCY_IDLE_FROM_HZ = _env_number("TELEOP_LOW_LATENCY_IDLE_FROM_HZ", 500.0)
 """From this loop rate up the runtime asks the kernel to keep idle CPUs in their polling state
 (environment `TELEOP_LOW_LATENCY_IDLE_FROM_HZ`; `inf` turns it off)."""
 
@@ -91,10 +108,10 @@ def hold_cpu_dma_latency(us: int = 0) -> int | None:
     return fd
 
 
-REALTIME_FROM_HZ = float(os.environ.get("TELEOP_REALTIME_FROM_HZ", "500"))
+REALTIME_FROM_HZ = _env_number("TELEOP_REALTIME_FROM_HZ", 500.0)
 """From this loop rate up the loop thread asks for real-time scheduling (`set_realtime_priority`);
 environment `TELEOP_REALTIME_FROM_HZ` (`inf` turns it off)."""
-REALTIME_PRIORITY = int(os.environ.get("TELEOP_REALTIME_PRIORITY", "50"))
+REALTIME_PRIORITY = int(_env_number("TELEOP_REALTIME_PRIORITY", 50, 1, 99))
 """SCHED_FIFO priority of the loop thread (1–99; environment `TELEOP_REALTIME_PRIORITY`). Below the
 kernel's own real-time threads (interrupt threads run at 50 on PREEMPT_RT; libfranka uses 80)."""
 

@@ -370,3 +370,16 @@ def test_backlog_is_not_capped_before_the_loop_runs_nor_for_the_estop() -> None:
     rt._accept(rt._arrivals.get_nowait())
     assert len(rt._inboxes[0].got) == len(rt._inboxes[1].got) == MAX_BACKLOG + 10
     assert rt._dropped == [0, 0]
+
+
+def test_environment_numbers_fall_back_with_a_warning(monkeypatch, caplog) -> None:
+    from common.runtime import _env_number
+
+    monkeypatch.setenv("TELEOP_TEST_N", "inf")
+    assert _env_number("TELEOP_TEST_N", 500.0) == float("inf")  # `inf` turns a rate threshold off
+    for bad in ("abc", "100", "nan"):
+        monkeypatch.setenv("TELEOP_TEST_N", bad)
+        assert _env_number("TELEOP_TEST_N", 50, 1, 99) == 50
+    assert caplog.text.count("TELEOP_TEST_N") == 3
+    monkeypatch.delenv("TELEOP_TEST_N")
+    assert _env_number("TELEOP_TEST_N", 7.0) == 7.0
