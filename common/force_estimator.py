@@ -98,6 +98,12 @@ def state_features(X_s_hat: np.ndarray, material_codes: np.ndarray) -> np.ndarra
     return np.column_stack([X[:, 2, :], e])
 
 
+def state_features_one(X_s_hat: np.ndarray, material_code: np.ndarray) -> np.ndarray:
+    """`state_features(X_s_hat[None], material_code)[0]` for one (3, 3) state, written out: the batch
+    function's broadcasting costs ~4 µs, a lot on the master's per-tick path (a test holds them equal)."""
+    return np.concatenate((X_s_hat[2], material_code))
+
+
 def contact_regressors(X: np.ndarray, surface_z_m: float) -> np.ndarray:
     """The consequent regressor X̂*_s = e ⊗ [1, δ⁺, δ̇⁺, z̈⁺] (N, 3 · 4) for features X (N, d).
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.force_estimator import MATERIAL_CODES, load_estimator, material_one_hot
+from common.force_estimator import MATERIAL_CODES, load_estimator, material_one_hot, state_features_one
 from common.kalman import FusionKalman, make_preset
 from common.messages import MasterCommand, Message, SlaveState
 from common.operators import Deadman, Operator, deadmen_for, sample_operators
@@ -123,16 +123,9 @@ class MasterStation:
         if self._offset_m is None:
             return np.zeros(3), None
         X_s_hat = self.slave_kf.step((X_mc_pos + self._offset_m)[None, :])  # (3 axes, [x, ẋ, ẍ])
-        x = self._features(X_s_hat)
+        x = state_features_one(X_s_hat, self._material_code)
         f_z = max(0.0, self.estimator(x))  # Eq. 21; contact only pushes
         return np.array([0.0, 0.0, f_z]), X_s_hat
-
-    def _features(self, X_s_hat: np.ndarray) -> np.ndarray:
-        """`state_features(X_s_hat[None], material)[0]`: the z axis [z, ż, z̈], then the material code.
-
-        Written out for one state because the batch function's broadcasting costs ~4 µs a tick; a test
-        (tests/test_stations.py) holds the two equal."""
-        return np.concatenate((X_s_hat[2], self._material_code))
 
     def presence(self, role: str, station_id: str, present: bool, now_ns: int) -> None:
         """Liveliness of the other stations: no slave → stop commanding (and render no force)."""

@@ -31,7 +31,7 @@ def collect():
 
 def test_master_features_equal_the_estimators_state_features():
     """The master's one-state feature row is `state_features` of that state (it skips the batch path)."""
-    from common.force_estimator import material_one_hot, state_features
+    from common.force_estimator import material_one_hot, state_features, state_features_one
 
     s = scenario_from_dict({})
     st = MasterStation(
@@ -41,7 +41,7 @@ def test_master_features_equal_the_estimators_state_features():
     for _ in range(20):
         X = rng.normal(size=(3, 3))
         want = state_features(X[None], material_one_hot(s.task.surface))[0]
-        np.testing.assert_array_equal(st._features(X), want)
+        np.testing.assert_array_equal(state_features_one(X, st._material_code), want)
 
 
 def test_master_publishes_fused_state_and_reflects_received_force():
