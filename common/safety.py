@@ -19,6 +19,8 @@ from enum import Enum
 
 import numpy as np
 
+from common.numerics import vector_norm
+
 
 class Authority(Enum):
     """Who drives the robot right now."""
@@ -108,11 +110,6 @@ def choose_authority(
     return Authority.HOLD
 
 
-def _norm(v: np.ndarray) -> float:
-    """np.linalg.norm of a vector, which is exactly sqrt(v·v), without its ~2 µs of dispatch."""
-    return math.sqrt(v.dot(v))
-
-
 class MotionGovernor:
     """Turns the wanted Cartesian target into the one that is safe to send this tick.
 
@@ -147,14 +144,14 @@ class MotionGovernor:
             raise RuntimeError("MotionGovernor.reset(x) first")
         lim = self.limits
         if hold or x_wanted_m is None:
-            speed = _norm(self.v_m_s)
+            speed = vector_norm(self.v_m_s)
             new_speed = max(0.0, speed - lim.hold_decel_m_s2 * dt_s)
             self.v_m_s = self.v_m_s * (new_speed / speed) if speed > 0 else np.zeros(3)
             self.reacquiring = self.reacquiring or reacquire_after
         else:
             cap = lim.reacquire_speed_m_s if self.reacquiring else lim.max_ee_speed_m_s
             d = np.asarray(x_wanted_m, dtype=np.float64) - self.x_m
-            dist = _norm(d)
+            dist = vector_norm(d)
             v = d / dt_s
             speed = dist / dt_s
             limited = speed > cap
@@ -164,7 +161,7 @@ class MotionGovernor:
                 # acceleration, so a standing arm does not leap to full speed and overshoot the cap.
                 # Ordinary tracking passes through untouched: the PID's small corrections stay immediate.
                 dv = v - self.v_m_s
-                dv_norm = _norm(dv)
+                dv_norm = vector_norm(dv)
                 if dv_norm > lim.max_ee_accel_m_s2 * dt_s:
                     v = self.v_m_s + dv * (lim.max_ee_accel_m_s2 * dt_s / dv_norm)
             elif self.reacquiring:

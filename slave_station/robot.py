@@ -22,7 +22,7 @@ import numpy as np
 import pybullet as pb
 
 from common.materials import get_material
-from common.numerics import clip
+from common.numerics import clip, vector_norm
 
 logger = logging.getLogger(__name__)
 
@@ -264,7 +264,7 @@ class IiwaSim:
         POSITION_CONTROL within the effort limits.
         """
         x_target = np.asarray(x_target_m, dtype=float)
-        if x_target.shape != (3,) or not np.all(np.isfinite(x_target)):
+        if x_target.shape != (3,) or not np.isfinite(x_target).all():
             raise ValueError(f"x_target_m must be 3 finite numbers, got {x_target_m!r}")
         q_now = self._joint_positions()
         if self.cfg.ik_every_ticks == 1:
@@ -415,13 +415,13 @@ class IiwaSim:
         for _ in range(_IK_OUTER_ITERATIONS):
             q = self._ik_call(x_target + offset, q_start)
             residual = x_target - self._forward_kinematics(q)[0]
-            err_m = float(np.linalg.norm(residual))
+            err_m = vector_norm(residual)
             if err_m < best_err_m:
                 best_q, best_err_m, best_offset = q, err_m, offset
             if err_m < _IK_RESIDUAL_M:
                 break
             offset = offset + residual
-            norm = float(np.linalg.norm(offset))
+            norm = vector_norm(offset)
             if norm > _IK_MAX_AIM_OFFSET_M:  # out of reach: re-aiming would only run away
                 offset = offset * (_IK_MAX_AIM_OFFSET_M / norm)
         self._ik_aim_offset_m = best_offset if best_err_m < _IK_MAX_AIM_OFFSET_M else np.zeros(3)
