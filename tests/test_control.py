@@ -83,3 +83,16 @@ def test_clip_is_np_clip_up_to_the_sign_of_zero() -> None:
     assert clip(np.float64(2.0), 0.0, 1.0) == 1.0
     z = clip(np.array([-0.0]), 0.0, 1.0)
     assert z[0] == 0.0 and not np.signbit(z[0]) and np.signbit(np.clip(np.array([-0.0]), 0.0, 1.0)[0])
+
+
+def test_vector_norm_is_np_linalg_norm_to_an_ulp() -> None:
+    from common.numerics import vector_norm
+
+    rng = np.random.default_rng(1)
+    V = rng.normal(size=(2000, 3)) * rng.lognormal(sigma=3.0, size=(2000, 1))
+    got = np.array([vector_norm(v) for v in V])
+    np.testing.assert_allclose(got, np.linalg.norm(V, axis=1), rtol=4e-16, atol=0.0)
+    assert vector_norm(np.zeros(3)) == 0.0
+    assert vector_norm(np.array([3.0, 4.0, 12.0])) == 13.0
+    assert vector_norm(np.array([np.inf, 0.0, 0.0])) == np.inf
+    assert np.isnan(vector_norm(np.array([np.nan, 1.0, 0.0])))
