@@ -269,6 +269,15 @@ def bench_transport(rate_hz: float, duration_s: float, delay_s: float = 0.0) -> 
     raw = np.asarray(d["raw_ns"], dtype=np.float64) * 1e-3
     ours = (np.asarray(d["ours_ns"], dtype=np.float64) - delay_s * 1e9) * 1e-3
     r = {"raw_us": pct(raw), "ours_us": pct(ours)}
+    arrival = np.asarray(d.get("ours_arrival_ns", []), dtype=np.int64)
+    receive = np.asarray(d.get("ours_receive_ns", []), dtype=np.int64)
+    if len(arrival) >= len(receive) == len(ours) > 0:  # arrivals still in the link at the end: unpaired
+        arrival = arrival[: len(receive)]
+        send = receive - np.asarray(d["ours_ns"], dtype=np.int64)
+        # ours = transport to the callback (machine and Zenoh) + the link's release after its delay (ours)
+        r["ours_transport_us"] = pct((arrival - send) * 1e-3)
+        late_us = (receive - arrival - int(round(delay_s * 1e9))) * 1e-3
+        r["ours_release_late_us"] = pct(late_us) | {"min": float(late_us.min())}
     if raw.size and ours.size:
         r["ratio_p50"] = r["ours_us"]["p50"] / r["raw_us"]["p50"]
         r["added_us_p99"] = r["ours_us"]["p99"] - r["raw_us"]["p99"]
@@ -488,8 +497,14 @@ def run_bench(
     log.info("bench: transport")
     res["transport_100hz"] = bench_transport(100.0, transport_s)
     res["transport_1khz"] = bench_transport(1000.0, transport_s)
-    delayed = bench_transport(100.0, transport_s, delay_s=0.5)
-    res["delay_error_ms"] = pct(np.asarray(delayed["ours_samples_us"]) * 1e-3)
+    for rate_hz, key in ((100.0, "delay_100hz"), (1000.0, "delay_1khz")):
+        delayed = bench_transport(rate_hz, transport_s, delay_s=0.5)
+        res[key] = {
+            "error_ms": pct(np.asarray(delayed["ours_samples_us"]) * 1e-3),
+            "transport_us": delayed.get("ours_transport_us"),
+            "release_late_us": delayed.get("ours_release_late_us"),
+        }
+    res["delay_error_ms"] = res["delay_100hz"]["error_ms"]  # the contract's figure: the paper's rate
     log.info("bench: full runs at 100 Hz and 1 kHz")
     res["up_100hz"] = run_up(_scenario_file(tmp, 100.0), tmp / "up_100hz", max(10.0, loop_s / 3), 100.0)
     res["up_1khz"] = run_up(_scenario_file(tmp, 1000.0), tmp / "up_1khz", loop_s, 1000.0)
@@ -540,6 +555,7 @@ def contract_summary(res: dict) -> dict:
         "added_us_p99": t.get("added_us_p99"),
     }
     s["delay_error_ms_p99"] = res["delay_error_ms"]["p99"]
+    s["delay_error_ms_p99_1khz"] = res["delay_1khz"]["error_ms"]["p99"]  # beside the contract's 100 Hz
     s["train_s"] = res["train_s"]
     s["offline_realtime_factor"] = res["offline"]["realtime_factor"]
     s["rss_mb"] = k100["rss_mb"]
@@ -611,12 +627,23 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
             f" hand-off alone (`thread_handoff`, timed here) costs {h['p50']:.0f} µs p50 /"
             f" {h['p99']:.0f} µs p99 on this machine; decoding, validation and the link add the rest."
         )
-    d = res["delay_error_ms"]
-    if d["p99"] is not None and d["p99"] > 1.0:
+    for key, rate in (("delay_100hz", "100 Hz"), ("delay_1khz", "1 kHz")):
+        dl = res[key]
+        d, tr_us, late_us = dl["error_ms"], dl["transport_us"], dl["release_late_us"]
+        if d["p99"] is None or d["p99"] <= 1.0:
+            continue
+        split = ""
+        if tr_us is not None and late_us is not None:
+            split = (
+                f" It is the sum of the transport to the receiver's Zenoh callback, p50 / p99"
+                f" {tr_us['p50']:.0f} / {tr_us['p99']:.0f} µs (the machine and Zenoh: the link sits at the"
+                f" receiver, so the network adds to the injected delay, DESIGN.md §1), and the link's own"
+                f" release lateness, p50 / p99 {late_us['p50']:.0f} / {late_us['p99']:.0f} µs."
+            )
         out.append(
-            f"Delay error p99 {d['p99']:.2f} ms (p50 {d['p50']:.2f} ms): a link release is met by a"
-            " timed wait without spinning, so its error is the machine's wake-up latency, which"
-            " preemption stretches."
+            f"Delay error at {rate}, p99 {d['p99']:.2f} ms (p50 {d['p50']:.2f} ms).{split} A release is"
+            " met by a timed wait without spinning, so its lateness is the machine's wake-up latency,"
+            " which preemption stretches."
         )
     o = res["offline"]
     if o["realtime_factor"] is not None and o["realtime_factor"] < 50:
@@ -671,6 +698,17 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
     def f(v, nd=1):
         return "n/a" if v is None else f"{v:.{nd}f}"
 
+    d1k = res["delay_1khz"]["error_ms"]
+
+    def pq(d: dict | None, nd: int) -> str:
+        return "n/a" if not d else f"{f(d['p50'], nd)} / {f(d['p99'], nd)}"
+
+    delay_rows = "\n".join(
+        f"| {rate} | {pq(res[k]['error_ms'], 3)} | {pq(res[k]['transport_us'], 0)}"
+        f" | {pq(res[k]['release_late_us'], 0)} |"
+        for k, rate in (("delay_100hz", "100 Hz"), ("delay_1khz", "1 kHz"))
+    )
+
     def verdict(ok):
         return "met" if ok else "**missed**"
 
@@ -713,10 +751,16 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
             verdict(tr["added_us_p99"] is not None and tr["added_us_p99"] <= 300),
         ),
         (
-            "measured delay − 0.5 s injected, p99 (ms)",
+            "measured delay − 0.5 s injected, p99 (ms), 100 Hz",
             f(s["delay_error_ms_p99"], 2),
             "≤ 1",
             verdict(s["delay_error_ms_p99"] is not None and s["delay_error_ms_p99"] <= 1.0),
+        ),
+        (
+            "same at 1 kHz",
+            f(d1k["p99"], 2),
+            "≤ 1",
+            verdict(d1k["p99"] is not None and d1k["p99"] <= 1.0),
         ),
         (
             "offline experiment speed (× real time)",
@@ -832,8 +876,12 @@ Both paths end in the same receiver process (raw: the Zenoh callback; ours: the 
 callback wakes), in alternating 0.5 s blocks from one publisher process, so they share the machine and
 that process's interpreter; a raw p99 above ours means the callback thread itself was held up.
 
-Measured delay with 0.5 s injected, minus 0.5 s: p50 {f(res["delay_error_ms"]["p50"], 3)} ms,
-p99 {f(res["delay_error_ms"]["p99"], 3)} ms.
+Measured delay with 0.5 s injected, minus 0.5 s, and its two parts (transport to the receiver's callback,
+then the link's release after the delay; p50 / p99):
+
+| rate | delay error (ms) | transport (µs) | release lateness (µs) |
+|---|---|---|---|
+{delay_rows}
 
 ## Scaling at 1 kHz (step p99 µs)
 
@@ -887,6 +935,7 @@ def cmd_bench(args) -> int:
         "loop_1khz",
         "transport",
         "delay_error_ms_p99",
+        "delay_error_ms_p99_1khz",
         "offline_realtime_factor",
         "rss_mb",
     )

@@ -4,7 +4,8 @@
   stamped `MasterCommand`s on the station key, so both paths are measured interleaved in the same run.
 - `recv`: a raw Zenoh subscriber (latency = callback time − timestamp) beside a StationRuntime whose one
   inbox has a link of `--delay` (latency = the instant our link hands the message to the station − send_ns),
-  exactly the path a station's input takes.
+  exactly the path a station's input takes; each payload's arrival (the callback's stamp) is kept too, so a
+  delayed latency splits into the transport before the link and the link's release lateness.
 - `bare`: the station loop (same sleep-then-spin, same timing records) around a station that does nothing:
   the machine's own floor for loop jitter and overruns.
 """
@@ -51,6 +52,19 @@ class NullStation:
         pass
 
 
+class TimedInbox(Inbox):
+    """An Inbox that also keeps each payload's arrival time (the bench's one tcp link neither drops nor
+    reorders, so the i-th arrival is the i-th message the station receives)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.arrivals_ns: list[int] = []
+
+    def push_payload(self, payload: bytes, arrival_ns: int) -> None:
+        self.arrivals_ns.append(arrival_ns)
+        super().push_payload(payload, arrival_ns)
+
+
 def run_pub(args) -> None:
     with zenoh.open(client_config(args.router)) as session:
         raw = session.declare_publisher(RAW_KEY, express=True)
@@ -86,7 +100,7 @@ def run_recv(args) -> None:
     stop = threading.Event()
     with zenoh.open(client_config(args.router)) as session:
         sub = session.declare_subscriber(RAW_KEY, on_raw)
-        inbox = Inbox("bench", MasterCommand, LinkConfig(delay_s=args.delay), signals, {"master"})
+        inbox = TimedInbox("bench", MasterCommand, LinkConfig(delay_s=args.delay), signals, {"master"})
         station = NullStation(signals)
         rt = StationRuntime(
             session,
@@ -108,6 +122,8 @@ def run_recv(args) -> None:
     out = {
         "raw_ns": raw_lat,
         "ours_ns": [int(v[0]) for v in ours.values] if ours else [],
+        "ours_receive_ns": list(ours.t_ns) if ours else [],
+        "ours_arrival_ns": inbox.arrivals_ns,
         "delay_s": args.delay,
     }
     Path(args.out).write_text(json.dumps(out))

@@ -27,3 +27,11 @@ def test_transport_bench_measures_both_paths():
     r = bench_transport(200.0, 1.5)
     assert r["raw_us"]["n"] > 50 and r["ours_us"]["n"] > 50  # interleaved 0.5 s blocks of each
     assert 0 < r["raw_us"]["p50"] < 50_000 and 0 < r["ours_us"]["p50"] < 50_000
+
+
+def test_delayed_transport_splits_into_transport_and_release_lateness():
+    r = bench_transport(200.0, 1.5, delay_s=0.05)
+    tr, late, ours = r["ours_transport_us"], r["ours_release_late_us"], r["ours_us"]
+    assert tr["n"] == late["n"] == ours["n"] > 50  # every message released, paired with its arrival
+    assert 0 < tr["p50"] < 50_000 and late["p50"] < 50_000
+    assert late["min"] >= 0.0  # the link never hands a message over before arrival + delay
