@@ -104,6 +104,12 @@ class LinkConfig:
         if not all(isinstance(e, LinkEvent) for e in self.events):
             raise ValueError(f"events: must be LinkEvent items, got {self.events!r}")
 
+    @property
+    def min_delay_s(self) -> float:
+        """The shortest time any item spends in the link: jitter, losses and outages only add to the
+        delay, and delay steps can lower it."""
+        return min([self.delay_s, *(e.delay_s for e in self.events if e.kind == "delay")])
+
 
 @dataclass
 class LinkStats:

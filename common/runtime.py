@@ -4,7 +4,9 @@ A station's `__main__` opens the session (`with zenoh.open(conf) as session:`) a
 callbacks only enqueue payloads with their arrival time; one loop thread owns the station and
 - feeds arrivals into the station's inboxes (decode, validate, link emulation),
 - hands released messages to `station.receive` at the moment the link releases them (the loop wakes for
-  the next release or the next tick, whichever is first, and on every arrival),
+  the next release or the next tick, whichever is first, and on every arrival of an input whose link can
+  release it within `COALESCE_MIN_PERIODS` periods; arrivals on slower links, the delayed master↔slave
+  link, wait for the loop's next wake, which comes before their release: see `_make_callback`),
 - steps the station on the shared tick grid `t0 + k·dt`, and records per-tick loop timing.
 """
 
@@ -21,6 +23,7 @@ import struct
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,6 +63,10 @@ def set_timer_slack_ns(ns: int = 1) -> bool:
     prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
     return prctl(PR_SET_TIMERSLACK, ns, 0, 0, 0) == 0
 
+
+COALESCE_MIN_PERIODS = 2
+"""An input whose link holds every message at least this many control periods does not wake the loop on
+arrival (`_make_callback`)."""
 
 MAX_BACKLOG = 256
 """Payloads one input may have queued, unread, before its callback drops new ones (`_make_callback`)."""
@@ -174,6 +181,13 @@ class LoopStats:
     missed_ticks: int = 0
 
 
+def quiet_inputs(inputs: list[tuple[str, Inbox]], control_dt_s: float, estop_key: str) -> list[str]:
+    """The inputs whose arrivals need not wake the loop: their links hold every message for at least
+    COALESCE_MIN_PERIODS control periods (never the emergency stop)."""
+    min_hold_s = COALESCE_MIN_PERIODS * control_dt_s
+    return [k for k, inbox in inputs if k != estop_key and inbox.link.cfg.min_delay_s >= min_hold_s]
+
+
 def install_stop_handlers(stop: threading.Event) -> None:
     """SIGINT/SIGTERM end the loop cleanly (signals written, recording closed)."""
 
@@ -237,6 +251,7 @@ class StationRuntime:
         """SCHED_FIFO priority of the loop thread while it runs (0: normal scheduling); default: 500 Hz up."""
         self._segments: queue.SimpleQueue[dict | None] = queue.SimpleQueue()
         self._arrivals: queue.SimpleQueue[tuple[int, bytes, int]] = queue.SimpleQueue()
+        self._quiet_arrivals: deque[tuple[int, bytes, int]] = deque()  # arrivals that wake no one
         self._inboxes = [inbox for _, inbox in inputs]
         self._queued = [0] * len(inputs)  # per input: written by the Zenoh callback thread only
         self._dropped = [0] * len(inputs)  # per input: written by the Zenoh callback thread only
@@ -245,8 +260,11 @@ class StationRuntime:
         self._running = False  # set when the loop starts draining the arrival queue
         self._realtime = False  # the loop thread runs under SCHED_FIFO (set in `run`)
         estop_key = keys.estop(run_id)
+        self.quiet_inputs = quiet_inputs(inputs, control_dt_s, estop_key)
+        self.signals.meta["quiet_inputs"] = list(self.quiet_inputs)
         for idx, (key_expr, _inbox) in enumerate(inputs):
-            callback = self._make_callback(idx, capped=key_expr != estop_key)
+            quiet = key_expr in self.quiet_inputs
+            callback = self._make_callback(idx, capped=key_expr != estop_key, quiet=quiet)
             self._subs.append(session.declare_subscriber(key_expr, callback))
         self._pubs = {
             ch: session.declare_publisher(
@@ -265,8 +283,16 @@ class StationRuntime:
                 keys.alive_all(run_id), self._on_presence, history=True
             )
 
-    def _make_callback(self, idx: int, capped: bool = True):
+    def _make_callback(self, idx: int, capped: bool = True, quiet: bool = False):
         """Zenoh callback of input `idx`: queue the payload, unless that input's backlog is full.
+
+        `quiet`: the input's link holds every message for at least COALESCE_MIN_PERIODS periods, so the
+        payload goes on a queue that wakes no one and the loop feeds it to the inbox at its next wake (at
+        the latest the next tick, a period away, well before the release). Its release time comes from the
+        arrival stamped here, so it is released exactly as if it had woken the loop: what is saved is one
+        wake-up of the loop thread per message (the master and the slave receive the delayed link's
+        messages at the control rate; measured at 1 kHz, 4 `teleop up` runs: master CPU 46 / 48 % against
+        52 / 54 %, slave 79 / 81 % against 84 / 83 %).
 
         Once the loop runs, the cap bounds the latency a flood on one subscribed key expression can add to
         the messages behind it (a full backlog is ~MAX_BACKLOG decodes, a few ms) and keeps it from starving
@@ -275,7 +301,8 @@ class StationRuntime:
         Each counter has one writer thread (a client session delivers one subscriber's samples on one
         Zenoh task), so no lock is needed.
         """
-        q, queued, taken, dropped = self._arrivals, self._queued, self._taken, self._dropped
+        queued, taken, dropped = self._queued, self._taken, self._dropped
+        put = self._quiet_arrivals.append if quiet else self._arrivals.put  # deque.append is thread-safe
         cap = MAX_BACKLOG if capped else None
 
         def on_sample(sample) -> None:
@@ -283,7 +310,7 @@ class StationRuntime:
                 dropped[idx] += 1
                 return
             queued[idx] += 1
-            q.put((idx, sample.payload.to_bytes(), time.time_ns()))
+            put((idx, sample.payload.to_bytes(), time.time_ns()))
 
         return on_sample
 
@@ -434,6 +461,14 @@ class StationRuntime:
             except queue.Empty:
                 return
 
+    def _feed_quiet(self) -> None:
+        """Feed the arrivals of the quiet inputs into their inboxes (at their own arrival times)."""
+        quiet = self._quiet_arrivals
+        while quiet:
+            idx, payload, arrival_ns = quiet.popleft()
+            self._taken[idx] += 1
+            self._inboxes[idx].push_payload(payload, arrival_ns)
+
     def _release(self) -> None:
         for inbox in self._inboxes:
             if inbox.next_release_ns() is None:
@@ -508,6 +543,7 @@ class StationRuntime:
             now = time.time_ns()
             if now >= end_ns:
                 break
+            self._feed_quiet()
             wake = next_tick
             for inbox in self._inboxes:
                 r = inbox.next_release_ns()

@@ -7,6 +7,7 @@ import os
 import queue
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -117,6 +118,7 @@ def test_rerun_due_keys_are_independent(tmp_path: Path) -> None:
 def _bare_runtime(spin_us: float) -> StationRuntime:
     rt = StationRuntime.__new__(StationRuntime)  # the wait logic alone, no Zenoh session
     rt._arrivals = queue.SimpleQueue()
+    rt._quiet_arrivals = deque()
     rt.spin_ns = int(spin_us * 1e3)
     rt.spin_max_ns = rt.spin_ns
     rt._oversleep_ns = []
@@ -326,6 +328,14 @@ class _Sample:
         self.payload = _Payload(data)
 
 
+class _TimedInbox:
+    def __init__(self) -> None:
+        self.got: list[tuple[bytes, int]] = []
+
+    def push_payload(self, payload: bytes, arrival_ns: int) -> None:
+        self.got.append((payload, arrival_ns))
+
+
 class _Inbox:
     def __init__(self) -> None:
         self.got: list[bytes] = []
@@ -383,3 +393,47 @@ def test_environment_numbers_fall_back_with_a_warning(monkeypatch, caplog) -> No
     assert caplog.text.count("TELEOP_TEST_N") == 3
     monkeypatch.delenv("TELEOP_TEST_N")
     assert _env_number("TELEOP_TEST_N", 7.0) == 7.0
+
+
+def test_arrivals_on_a_delayed_link_wake_no_one_and_keep_their_arrival_time() -> None:
+    """A quiet input's payload is not put on the queue the loop waits on; the loop feeds it at its next
+    wake with the arrival time stamped by the callback (so the link releases it at arrival + delay), and
+    its backlog is capped like any other input's."""
+    rt = _bare_runtime(60.0)
+    rt._inboxes = [_TimedInbox(), _TimedInbox()]
+    rt._queued, rt._taken, rt._dropped = [0, 0], [0, 0], [0, 0]
+    delayed, prompt = rt._make_callback(0, quiet=True), rt._make_callback(1)
+    before = time.time_ns()
+    delayed(_Sample(b"command"))
+    assert rt._arrivals.empty() and rt._inboxes[0].got == []  # nothing woke, nothing fed yet
+    prompt(_Sample(b"copilot"))
+    assert rt._arrivals.qsize() == 1  # a prompt input still wakes the loop
+    time.sleep(0.002)
+    rt._feed_quiet()
+    ((payload, arrival_ns),) = rt._inboxes[0].got
+    assert payload == b"command" and before <= arrival_ns < before + 2_000_000  # stamped on arrival
+    for _ in range(MAX_BACKLOG + 5):
+        delayed(_Sample(b"flood"))
+    assert rt._dropped[0] == 5
+    rt._feed_quiet()
+    assert len(rt._inboxes[0].got) == 1 + MAX_BACKLOG and not rt._quiet_arrivals
+
+
+def test_only_links_that_hold_two_periods_are_quiet() -> None:
+    from common import keys
+    from common.assembly import station_inputs
+    from common.link import LinkConfig, LinkEvent
+    from common.runtime import quiet_inputs
+    from common.scenario import load_scenario
+    from common.signals import SignalLog
+
+    assert LinkConfig(delay_s=0.5).min_delay_s == 0.5
+    assert LinkConfig(delay_s=0.5, jitter_s=0.1, loss=0.2).min_delay_s == 0.5  # these only add
+    assert LinkConfig(delay_s=0.5, events=(LinkEvent(1.0, "delay", delay_s=0.001),)).min_delay_s == 0.001
+    s = load_scenario(Path(__file__).resolve().parent.parent / "scenarios" / "triple_pilot.toml")
+    for rate_hz in (100.0, 1000.0):
+        inputs = station_inputs("slave", s, "r", SignalLog("slave"))
+        quiet = quiet_inputs(inputs, 1.0 / rate_hz, keys.estop("r"))
+        assert quiet == [k for k, inbox in inputs if inbox.expected.__name__ == "MasterCommand"]
+        assert quiet  # the delayed master commands; the co-pilot (LAN) and the e-stop wake the loop
+    assert quiet_inputs(inputs, 0.5, keys.estop("r")) == []  # a 2 Hz loop: 0.5 s is not two periods
