@@ -50,14 +50,15 @@ class Inbox:
             self._last_log_ns[exc.reason] = now_ns
             log.warning("%s: rejected a message (%s)", self.name, exc)
 
-    def push_payload(self, payload: bytes, arrival_ns: int) -> None:
-        """A payload as it came off the network at `arrival_ns`; the link holds it for its delay."""
+    def push_payload(self, payload: bytes, arrival_ns: int) -> Message | None:
+        """A payload as it came off the network at `arrival_ns`; the link holds it for its delay. Returns
+        the decoded message, or None when it was rejected or the link dropped it (udp loss)."""
         try:
             msg = decode(payload, self.expected)
         except Rejected as exc:
             self._reject(exc, arrival_ns)
-            return
-        self.link.push(msg, arrival_ns)
+            return None
+        return msg if self.link.push(msg, arrival_ns) is not None else None
 
     def pop_ready(self, now_ns: int) -> list[Message]:
         """Messages the link releases by `now_ns`, in order, after the sequence/epoch checks."""

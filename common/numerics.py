@@ -15,8 +15,9 @@ def clip(x: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> np.nd
 
 
 def vector_norm(v: np.ndarray) -> float:
-    """‖v‖ of a short vector in Python floats (math.hypot). Measured inside the slave's 1 kHz loop here,
-    `ndarray.dot` (hence np.linalg.norm) of a 3-vector cost ~30 µs on average against ~2 µs for this
-    (np.matmul ~6 µs), though ~1 µs in a micro-benchmark. Equal to np.linalg.norm within an ulp or two
-    (hypot is the more accurate of the two)."""
+    """‖v‖ of a short vector in Python floats (math.hypot). Timed call by call (thread_time_ns) inside the
+    slave's step, with all three stations stepped offline at 1 kHz, `ndarray.dot` (hence np.linalg.norm)
+    of a 3-vector cost ~30 µs on average against ~2 µs for this (np.matmul ~6 µs), though ~1 µs in a
+    micro-benchmark. Equal to np.linalg.norm within an ulp or two (hypot is the more accurate of the two);
+    unlike sqrt(v·v), hypot(inf, nan) is inf (callers pass finite vectors)."""
     return math.hypot(*np.asarray(v, dtype=np.float64).tolist())

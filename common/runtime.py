@@ -181,11 +181,11 @@ class LoopStats:
     missed_ticks: int = 0
 
 
-def quiet_inputs(inputs: list[tuple[str, Inbox]], control_dt_s: float, estop_key: str) -> list[str]:
-    """The inputs whose arrivals need not wake the loop: their links hold every message for at least
+def quiet_input_flags(inputs: list[tuple[str, Inbox]], control_dt_s: float, estop_key: str) -> list[bool]:
+    """Per input, whether its arrivals need not wake the loop: its link holds every message for at least
     COALESCE_MIN_PERIODS control periods (never the emergency stop)."""
     min_hold_s = COALESCE_MIN_PERIODS * control_dt_s
-    return [k for k, inbox in inputs if k != estop_key and inbox.link.cfg.min_delay_s >= min_hold_s]
+    return [k != estop_key and inbox.link.cfg.min_delay_s >= min_hold_s for k, inbox in inputs]
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
@@ -260,11 +260,12 @@ class StationRuntime:
         self._running = False  # set when the loop starts draining the arrival queue
         self._realtime = False  # the loop thread runs under SCHED_FIFO (set in `run`)
         estop_key = keys.estop(run_id)
-        self.quiet_inputs = quiet_inputs(inputs, control_dt_s, estop_key)
+        quiet = quiet_input_flags(inputs, control_dt_s, estop_key)
+        self.quiet_inputs = [key for (key, _), q in zip(inputs, quiet, strict=True) if q]
+        """Inputs whose arrivals do not wake the loop (their links hold every message ≥ 2 periods)."""
         self.signals.meta["quiet_inputs"] = list(self.quiet_inputs)
         for idx, (key_expr, _inbox) in enumerate(inputs):
-            quiet = key_expr in self.quiet_inputs
-            callback = self._make_callback(idx, capped=key_expr != estop_key, quiet=quiet)
+            callback = self._make_callback(idx, capped=key_expr != estop_key, quiet=quiet[idx])
             self._subs.append(session.declare_subscriber(key_expr, callback))
         self._pubs = {
             ch: session.declare_publisher(
@@ -287,12 +288,12 @@ class StationRuntime:
         """Zenoh callback of input `idx`: queue the payload, unless that input's backlog is full.
 
         `quiet`: the input's link holds every message for at least COALESCE_MIN_PERIODS periods, so the
-        payload goes on a queue that wakes no one and the loop feeds it to the inbox at its next wake (at
-        the latest the next tick, a period away, well before the release). Its release time comes from the
-        arrival stamped here, so it is released exactly as if it had woken the loop: what is saved is one
-        wake-up of the loop thread per message (the master and the slave receive the delayed link's
-        messages at the control rate; measured at 1 kHz, 4 `teleop up` runs: master CPU 46 / 48 % against
-        52 / 54 %, slave 79 / 81 % against 84 / 83 %).
+        payload goes on a queue that wakes no one and the loop feeds it to the inbox at its next wake (the
+        loop wakes at least once a period, before t0 too: `_loop`), well before the release. Its release
+        time comes from the arrival stamped here, so it is released as if it had woken the loop: what is
+        saved is one wake-up of the loop thread per message (the master and the slave receive the delayed
+        link's messages at the control rate; full 1 kHz `teleop up`, 2 + 2 runs: master process CPU
+        46 / 45 % against 50 / 51 %, slave 81 / 77 % against 82 / 82 %).
 
         Once the loop runs, the cap bounds the latency a flood on one subscribed key expression can add to
         the messages behind it (a full backlog is ~MAX_BACKLOG decodes, a few ms) and keeps it from starving
@@ -544,7 +545,8 @@ class StationRuntime:
             if now >= end_ns:
                 break
             self._feed_quiet()
-            wake = next_tick
+            # At least one wake a period, before t0 too: the quiet inputs are fed only when the loop wakes.
+            wake = min(next_tick, now + self.period_ns)
             for inbox in self._inboxes:
                 r = inbox.next_release_ns()
                 if r is not None and r < wake:

@@ -7,7 +7,8 @@ Every figure is a median and p99 over repeated, interleaved runs on this machine
   decoding, IK + physics at 100 Hz and 1 kHz, signal recording, Rerun logging);
 - transport: one-way latency through our input path (Zenoh → inbox → link with zero delay → station)
   against raw zenoh-python pub/sub between the same two processes and router, interleaved in 0.5 s blocks,
-  at 100 Hz and 1 kHz; and the error of the measured delay against 0.5 s injected;
+  at 100 Hz and 1 kHz; and the error of the measured delay against 0.5 s injected, at 100 Hz (the
+  contract's figure) and 1 kHz, split into the transport to the receiver and the link's release lateness;
 - loops: a full `teleop up` at 100 Hz and at 1 kHz (per-station step µs, jitter, overruns, longest run
   of consecutive overruns), beside a bare loop (same sleep-then-spin, no work) running at the same time;
 - offline: `teleop experiment` speed as a multiple of real time;
@@ -269,14 +270,16 @@ def bench_transport(rate_hz: float, duration_s: float, delay_s: float = 0.0) -> 
     raw = np.asarray(d["raw_ns"], dtype=np.float64) * 1e-3
     ours = (np.asarray(d["ours_ns"], dtype=np.float64) - delay_s * 1e9) * 1e-3
     r = {"raw_us": pct(raw), "ours_us": pct(ours)}
-    arrival = np.asarray(d.get("ours_arrival_ns", []), dtype=np.int64)
-    receive = np.asarray(d.get("ours_receive_ns", []), dtype=np.int64)
-    if len(arrival) >= len(receive) == len(ours) > 0:  # arrivals still in the link at the end: unpaired
-        arrival = arrival[: len(receive)]
+    arrivals = d.get("ours_arrival_ns", [])
+    if arrivals and len(arrivals) == len(ours) and None not in arrivals:  # each reception with its arrival
+        arrival = np.asarray(arrivals, dtype=np.int64)
+        receive = np.asarray(d["ours_receive_ns"], dtype=np.int64)
         send = receive - np.asarray(d["ours_ns"], dtype=np.int64)
         # ours = transport to the callback (machine and Zenoh) + the link's release after its delay (ours)
         r["ours_transport_us"] = pct((arrival - send) * 1e-3)
         late_us = (receive - arrival - int(round(delay_s * 1e9))) * 1e-3
+        if late_us.min() < 0.0:  # an invariant of the link, checked on every bench run
+            raise RuntimeError(f"the link released a message {-late_us.min():.1f} µs before arrival + delay")
         r["ours_release_late_us"] = pct(late_us) | {"min": float(late_us.min())}
     if raw.size and ours.size:
         r["ratio_p50"] = r["ours_us"]["p50"] / r["raw_us"]["p50"]

@@ -5,7 +5,8 @@
 - `recv`: a raw Zenoh subscriber (latency = callback time − timestamp) beside a StationRuntime whose one
   inbox has a link of `--delay` (latency = the instant our link hands the message to the station − send_ns),
   exactly the path a station's input takes; each payload's arrival (the callback's stamp) is kept too, so a
-  delayed latency splits into the transport before the link and the link's release lateness.
+  delayed latency splits into the transport before the link and the link's release lateness (paired by
+  each message's epoch and sequence number).
 - `bare`: the station loop (same sleep-then-spin, same timing records) around a station that does nothing:
   the machine's own floor for loop jitter and overruns.
 """
@@ -44,25 +45,28 @@ class NullStation:
     def __init__(self, signals: SignalLog) -> None:
         self.signals = signals
         self.t0_ns = 0
+        self.received: list[tuple[int, int]] = []  # (epoch, seq) of each message, in receive order
 
     def receive(self, msg, now_ns: int) -> None:
         self.signals.record("latency_ns", now_ns, now_ns - msg.send_ns)
+        self.received.append((msg.epoch, msg.seq))
 
     def step(self, now_ns: int, publish) -> None:
         pass
 
 
 class TimedInbox(Inbox):
-    """An Inbox that also keeps each payload's arrival time (the bench's one tcp link neither drops nor
-    reorders, so the i-th arrival is the i-th message the station receives)."""
+    """An Inbox that also keeps each accepted message's arrival time, by (epoch, seq)."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self.arrivals_ns: list[int] = []
+        self.arrivals_ns: dict[tuple[int, int], int] = {}
 
-    def push_payload(self, payload: bytes, arrival_ns: int) -> None:
-        self.arrivals_ns.append(arrival_ns)
-        super().push_payload(payload, arrival_ns)
+    def push_payload(self, payload: bytes, arrival_ns: int):
+        msg = super().push_payload(payload, arrival_ns)
+        if msg is not None:
+            self.arrivals_ns[(msg.epoch, msg.seq)] = arrival_ns
+        return msg
 
 
 def run_pub(args) -> None:
@@ -123,7 +127,7 @@ def run_recv(args) -> None:
         "raw_ns": raw_lat,
         "ours_ns": [int(v[0]) for v in ours.values] if ours else [],
         "ours_receive_ns": list(ours.t_ns) if ours else [],
-        "ours_arrival_ns": inbox.arrivals_ns,
+        "ours_arrival_ns": [inbox.arrivals_ns.get(key) for key in station.received],  # paired by seq
         "delay_s": args.delay,
     }
     Path(args.out).write_text(json.dumps(out))

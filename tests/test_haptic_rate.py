@@ -422,18 +422,105 @@ def test_arrivals_on_a_delayed_link_wake_no_one_and_keep_their_arrival_time() ->
 def test_only_links_that_hold_two_periods_are_quiet() -> None:
     from common import keys
     from common.assembly import station_inputs
+    from common.inbox import Inbox
     from common.link import LinkConfig, LinkEvent
-    from common.runtime import quiet_inputs
+    from common.messages import MasterCommand
+    from common.runtime import quiet_input_flags
     from common.scenario import load_scenario
-    from common.signals import SignalLog
 
     assert LinkConfig(delay_s=0.5).min_delay_s == 0.5
     assert LinkConfig(delay_s=0.5, jitter_s=0.1, loss=0.2).min_delay_s == 0.5  # these only add
     assert LinkConfig(delay_s=0.5, events=(LinkEvent(1.0, "delay", delay_s=0.001),)).min_delay_s == 0.001
+
+    def inbox(delay_s: float) -> Inbox:
+        return Inbox("x", MasterCommand, LinkConfig(delay_s=delay_s), SignalLog("slave"))
+
+    estop = keys.estop("r")
+    two_periods = [("a", inbox(0.002)), ("b", inbox(0.0019)), (estop, inbox(0.5))]
+    assert quiet_input_flags(two_periods, 0.001, estop) == [True, False, False]  # never the e-stop
     s = load_scenario(Path(__file__).resolve().parent.parent / "scenarios" / "triple_pilot.toml")
-    for rate_hz in (100.0, 1000.0):
-        inputs = station_inputs("slave", s, "r", SignalLog("slave"))
-        quiet = quiet_inputs(inputs, 1.0 / rate_hz, keys.estop("r"))
-        assert quiet == [k for k, inbox in inputs if inbox.expected.__name__ == "MasterCommand"]
-        assert quiet  # the delayed master commands; the co-pilot (LAN) and the e-stop wake the loop
-    assert quiet_inputs(inputs, 0.5, keys.estop("r")) == []  # a 2 Hz loop: 0.5 s is not two periods
+    delayed = {"slave": "MasterCommand", "master": "SlaveState", "copilot": None}
+    for role, expected in delayed.items():
+        for rate_hz in (100.0, 1000.0):
+            inputs = station_inputs(role, s, "r", SignalLog(role))
+            flags = quiet_input_flags(inputs, 1.0 / rate_hz, estop)
+            # the 0.5 s master<->slave link; the co-pilot's LAN link and the e-stop wake the loop
+            assert flags == [inbox.expected.__name__ == expected for _, inbox in inputs], (role, rate_hz)
+    slave_inputs = station_inputs("slave", s, "r", SignalLog("slave"))
+    assert not any(quiet_input_flags(slave_inputs, 0.5, estop))  # a 2 Hz loop: 0.5 s is one period
+
+
+class _RecordingStation:
+    role, epoch, viz = "slave", 1, None
+
+    def __init__(self) -> None:
+        self.t0_ns = 0
+        self.got: list[tuple[str, int, int]] = []
+        self.k = 0
+
+    def receive(self, msg, now_ns: int) -> None:
+        self.got.append((msg.station, msg.seq, now_ns))
+
+    def step(self, now_ns: int, publish) -> None:
+        self.k += 1
+        if self.k % 5 == 0:  # every fifth step overruns the 1 ms period
+            end = time.perf_counter_ns() + 1_500_000
+            while time.perf_counter_ns() < end:
+                pass
+
+
+def _late_releases_ms(quiet: bool, delay_s: float = 0.5, n: int = 600) -> tuple[list[float], list[int]]:
+    """Run the real `_loop` of a bare runtime at 1 kHz with one input (quiet or waking) receiving n
+    messages 1 ms apart from 0.4 s before t0 on (the first release comes after t0, so before t0 only the
+    input's own arrivals could wake the loop); every fifth step overruns. Returns each release's lateness
+    after arrival + delay (ms) and the input's drop count."""
+    from common.inbox import Inbox, stamp_and_encode
+    from common.link import LinkConfig
+    from common.messages import MasterCommand
+    from common.runtime import LoopStats
+
+    rt = _bare_runtime(60.0)
+    rt.period_ns = 1_000_000
+    rt.stop, rt.stats, rt.run_dir, rt._realtime = threading.Event(), LoopStats(), None, False
+    rt.station_id = "s"
+    rt.signals = SignalLog("slave")
+    rt.station = station = _RecordingStation()
+    rt._inboxes = [Inbox("in", MasterCommand, LinkConfig(delay_s=delay_s), rt.signals, {"m"})]
+    rt._queued, rt._taken, rt._dropped = [0], [0], [0]
+    callback = rt._make_callback(0, quiet=quiet)
+    t0 = time.time_ns() + 400_000_000  # ~0.4 s of arrivals before t0: more than MAX_BACKLOG
+    rt._inboxes[0].set_t0_ns(t0)
+    arrivals: list[int] = []
+    state = [[0.5, 0.0, 0.0], [0.0, 0.0, 0.0], [0.2, 0.0, 0.0]]
+
+    def feed() -> None:
+        for k in range(n):
+            msg = MasterCommand(
+                station="m", epoch=1, seq=k, send_ns=0, state_m=state, n_operators=1, sample_ns=0
+            )
+            arrivals.append(time.time_ns())
+            callback(_Sample(stamp_and_encode(msg, arrivals[-1])))
+            time.sleep(0.001)
+
+    feeder = threading.Thread(target=feed)
+    feeder.start()
+    rt._loop(t0, t0 + 900_000_000, None, t0, t0 + 10**12)  # the last release is ~0.75 s after t0
+    feeder.join()
+    assert not rt.signals.rejected.get("decode") and [seq for _, seq, _ in station.got] == sorted(
+        seq for _, seq, _ in station.got
+    )
+    return [(t - arrivals[seq]) * 1e-6 - delay_s * 1e3 for _, seq, t in station.got], rt._dropped
+
+
+def test_a_quiet_input_is_released_like_a_waking_one_before_t0_and_through_overruns() -> None:
+    """The loop feeds quiet arrivals at least once a period, also while it waits for t0: with the same
+    link and the same arrivals, a quiet input sees the same releases as a waking one and drops nothing
+    (with the loop asleep until t0, the ~370 arrivals before it piled up unfed and ~100 were dropped)."""
+    waking, waking_dropped = _late_releases_ms(quiet=False)
+    quiet, quiet_dropped = _late_releases_ms(quiet=True)
+    assert waking_dropped == quiet_dropped == [0]
+    assert len(quiet) == len(waking) == 600
+    assert min(quiet) >= 0.0  # never before arrival + delay
+    # as late as the waking input, up to scheduling noise
+    assert np.median(quiet) <= np.median(waking) + 2.0
+    assert np.percentile(quiet, 95) <= np.percentile(waking, 95) + 5.0
