@@ -408,12 +408,15 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
         raise RuntimeError(f"teleop up failed ({up.returncode}):\n{output[-3000:]}")
     m = json.loads((out / "metrics.json").read_text())
     res = {"loop": m["loop"], "cpu_percent": cpu, "delay": m["delay"]}
-    rss = {}
+    rss, rss_worker = {}, {}
     for role in ("master", "copilot", "slave"):
         f = out / "signals" / f"{role}.json"
         if f.exists():
-            rss[role] = msgspec.json.decode(f.read_bytes())["meta"].get("peak_rss_mb")
+            meta = msgspec.json.decode(f.read_bytes())["meta"]
+            rss[role] = meta.get("peak_rss_mb")
+            rss_worker[role] = meta.get("rerun_worker_peak_rss_mb")  # the station's Rerun worker process
     res["rss_mb"] = rss
+    res["rss_mb_rerun_worker"] = rss_worker
     rec = out / "recording.rrd"
     res["rerun_mb_per_min"] = rec.stat().st_size / 1e6 / (duration_s / 60.0) if rec.exists() else None
     if bare is not None:
@@ -562,7 +565,10 @@ def contract_summary(res: dict) -> dict:
     s["train_s"] = res["train_s"]
     s["offline_realtime_factor"] = res["offline"]["realtime_factor"]
     s["rss_mb"] = k100["rss_mb"]
-    s["rss_mb_total_up"] = sum(v for v in k100["rss_mb"].values() if v)
+    s["rss_mb_rerun_worker"] = k100.get("rss_mb_rerun_worker", {})
+    s["rss_mb_total_up"] = sum(v for v in k100["rss_mb"].values() if v) + sum(
+        v for v in s["rss_mb_rerun_worker"].values() if v
+    )
     s["rerun_mb_per_min_100hz"] = k100["rerun_mb_per_min"]
     return s
 
@@ -702,6 +708,16 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
         return "n/a" if v is None else f"{v:.{nd}f}"
 
     d1k = res["delay_1khz"]["error_ms"]
+    workers = s.get("rss_mb_rerun_worker") or {}
+
+    def station_rss(role: str) -> float:
+        """A station's peak RSS with its Rerun worker's (both processes are the station)."""
+        own = s["rss_mb"].get(role)
+        return 1e9 if own is None else own + (workers.get(role) or 0.0)
+
+    def rss_text(role: str) -> str:
+        w = workers.get(role)
+        return f(s["rss_mb"].get(role), 0) + (f" + {f(w, 0)}" if w is not None else "")
 
     def pq(d: dict | None, nd: int) -> str:
         return "n/a" if not d else f"{f(d['p50'], nd)} / {f(d['p99'], nd)}"
@@ -772,13 +788,11 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
             verdict(s["offline_realtime_factor"] >= 50),
         ),
         (
-            "peak RSS master / copilot / slave (MB)",
-            " / ".join(f(s["rss_mb"].get(r), 0) for r in ("master", "copilot", "slave")),
+            "peak RSS master / copilot / slave (MB), station + its Rerun worker",
+            " / ".join(rss_text(r) for r in ("master", "copilot", "slave")),
             "≤ 300 / 300 / 500",
             verdict(
-                (s["rss_mb"].get("master") or 1e9) <= 300
-                and (s["rss_mb"].get("copilot") or 1e9) <= 300
-                and (s["rss_mb"].get("slave") or 1e9) <= 500
+                station_rss("master") <= 300 and station_rss("copilot") <= 300 and station_rss("slave") <= 500
             ),
         ),
         (
@@ -899,7 +913,8 @@ then the link's release after the delay; p50 / p99):
   (median of {len(res["offline"].get("runs_wall_s", [0]))} runs of {offline_runs} s);
 - training wall time at the paper's budget (20 × 2000 steps, as recorded when the shipped models were
   trained) and the estimator's fit time (measured in this bench): {train};
-- peak RSS of `teleop up` as a whole (three stations): {f(s["rss_mb_total_up"], 0)} MB.
+- peak RSS of `teleop up` as a whole (three stations and their Rerun workers):
+  {f(s["rss_mb_total_up"], 0)} MB.
 
 ## What bounds the misses
 
