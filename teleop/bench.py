@@ -31,7 +31,7 @@ import msgspec
 import numpy as np
 
 from common.provenance import REPO_ROOT, git_sha, package_versions
-from common.scenario import load_scenario
+from common.scenario import SURFACE_TOP_Z_M, load_scenario
 from common.zenoh_net import free_tcp_endpoint
 
 log = logging.getLogger(__name__)
@@ -140,6 +140,13 @@ def bench_parts(n: int = 400) -> dict:
 
         out[f"ik_physics_{rate}hz"] = _time_calls(ik_and_physics, n // 2)
         out[f"physics_step_{rate}hz"] = _time_calls(robot.step, n // 2)  # substeps + sensors, no IK
+        if rate == 1000:  # the same with the pen 3 mm into the soft silicon: Bullet solves the contact
+            target_m = home.copy()
+            for z_m in np.linspace(home[2], SURFACE_TOP_Z_M - 0.003, 400):
+                target_m[2] = z_m
+                robot.command(target_m)
+                robot.step()
+            out["physics_step_1000hz_in_contact"] = _time_calls(robot.step, n // 2)
         robot.close()
     with IiwaSim(RobotConfig()) as robot:
         q0 = robot.state().joint_pos_rad
@@ -615,7 +622,9 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
             + " Where the CPU figure itself is above 300 µs it is the"
             " step's own work: a full IK solve takes"
             f" {parts['ik_full_solve']['p50']:.0f} µs at once (spread over two ticks here), the"
-            f" slave's 1 kHz physics step {parts['physics_step_1000hz']['p50']:.0f} µs."
+            f" slave's 1 kHz physics step {parts['physics_step_1000hz']['p50']:.0f} µs in free air and"
+            f" {parts['physics_step_1000hz_in_contact']['p50']:.0f} µs with the pen in the surface"
+            " (Bullet's contact solver), which the task makes and breaks along its circle."
         )
     bare = max(L["bare_overrun_ratio"], 1e-4)
     if L["overrun_ratio"] > 2 * bare or L["max_consecutive_overruns"] >= 20:
