@@ -10,12 +10,24 @@ Timelines: `time` is a timestamp on the shared clock (`time.time_ns()`, ns since
 `task_time` a duration since the task start `t0` once `set_t0_ns` was called.
 
 Cost: `rr.log` takes ~30 µs per call in rerun-sdk 0.41, too slow for ~25 signals per tick of a 1 kHz loop.
-Scalars, points and joint transforms are therefore kept in plain Python lists and sent as one Arrow record
-batch per group of entities (`RecordingStream.send_record_batch`) every `flush_ticks` calls of `set_time_ns`,
-or sooner when a live viewer is attached and the shared clock has moved on by `flush_period_s` (and on
-`flush`/`close`). Every send makes one chunk per entity in the file, and small chunks cost ~1 kB each, so
-file-only logging waits for full batches. Path line strips are buffered the same way; text logs are rare
-and go through `rr.log`.
+Scalars, points and joint transforms are therefore kept in plain arrays (`array.array`) and sent as one Arrow
+record batch per group of entities (`RecordingStream.send_record_batch`) every `flush_ticks` calls of
+`set_time_ns`, or sooner when a live viewer is attached and the shared clock has moved on by `flush_period_s`
+(and on `flush`/`close`). Every send makes one chunk per entity in the file, and small chunks cost ~1 kB each,
+so file-only logging waits for full batches. Path line strips are buffered the same way; text logs and the
+URDF are rare, queued with their time and logged with the next batch through `rr.log`.
+
+Front and back: `RunLog` is the front, which buffers on the caller's thread and never touches Rerun; at a
+flush it hands one `_Batch` of raw columns to a back that owns the stream and builds the Arrow batches and
+joint transforms (4-9 ms a flush on the slave). The default back (`_Back`) runs in the same thread, as the
+offline runner and the tests use it. With `worker=True` (the station processes) the same `_Back` runs in a
+worker process (`_worker_main`, started by `subprocess` in the constructor): each batch goes pickled down a
+non-blocking pipe, bytes the pipe does not take wait in a bounded outbox for the next calls, whole batches
+beyond the bound are dropped and counted (`dropped_batches`), and a worker that dies stops the recording, not
+the station. The station process then never imports rerun or pyarrow (~95 MB less RSS), and a flush costs
+the loop thread ~0.6-0.7 ms instead of 7-9 ms (slave-like load on this 2-vCPU machine, measured by
+`teleop.rerun_flush_bench`). A worker thread instead would share the GIL with the loop (tried: +44 µs on
+the loop's median step).
 
 Robot: the URDF goes through Rerun's built-in URDF importer (`log_file_from_path`, static, under
 `world/robot`), which since Rerun 0.28 names one transform frame per link and logs the joint origins to
@@ -36,17 +48,30 @@ with `CI` set.
 from __future__ import annotations
 
 import importlib.util
+import json
 import logging
 import os
+import pickle
 import re
+import select
+import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
+import time
+from array import array
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+try:
+    import fcntl
+except ImportError:  # not on Windows; the pipe keeps its default size there
+    fcntl = None  # type: ignore[assignment]
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +85,17 @@ MOVABLE_JOINT_TYPES = ("revolute", "continuous", "prismatic")
 CLI_TIMEOUT_S = 300.0
 FLUSH_TIMEOUT_S = 30.0
 MAX_PENDING = 100_000  # buffered samples that force a send even before the flush period is up
+WORKER_OUTBOX_BYTES = 64 << 20  # batches a stalled worker may owe before we drop whole ones
+# Size asked of the kernel for the worker's pipe; None keeps Linux's 64 kB. Measured with
+# teleop.rerun_flush_bench: at 1 MB a slave's whole ~1 MB batch goes in one write, which costs that tick
+# 0.3-1 ms of copying; at 64 kB the flush tick writes 64 kB (~50 µs) and the next due ticks the rest.
+WORKER_PIPE_BYTES: int | None = None
+# The worker's niceness: at 0 its wake-ups preempt a loop without real-time priority more often (2 vCPUs,
+# 400 logging ticks/s, worst tick that sends nothing, three pairs of runs: 3.6-5.3 ms at 0, 0.3-3.0 ms at 10).
+WORKER_NICE = 10
+WORKER_START_TIMEOUT_S = 60.0
+WORKER_CLOSE_TIMEOUT_S = 60.0  # for the rest of the batches and the footer
+WORKER_EXIT_TIMEOUT_S = 10.0  # after the close, before the worker is killed
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 # Column kinds of the tick buffer; each maps to one Rerun component.
@@ -188,14 +224,27 @@ def _has_display() -> bool:
 
 
 class _Column:
-    """Buffered samples of one entity component: times (ns) and values."""
+    """Buffered samples of one entity component: times (ns) and values.
 
-    __slots__ = ("kind", "t_ns", "values")
+    Times and numbers go straight into `array.array`s (as cheap to append to as a list): a flush then hands
+    over raw memory, which the worker mode pickles as one copy instead of an object per sample (a slave
+    batch of 200 ticks: 0.27-0.46 ms against ~1.0 ms from lists)."""
+
+    __slots__ = ("kind", "t_ns", "values", "add")
 
     def __init__(self, kind: str) -> None:
         self.kind = kind
-        self.t_ns: list[int] = []
-        self.values: list[Any] = []
+        self.t_ns = array("q")
+        self.values: Any
+        if kind == _SCALAR:
+            self.values = array("d")
+            self.add = self.values.append
+        elif kind == _POINT:  # flat x, y, z
+            self.values = array("f")
+            self.add = self.values.extend
+        else:  # _STRIP: a list of (n, 3) float32 arrays
+            self.values = []
+            self.add = self.values.append
 
 
 class _PathBuffer:
@@ -233,12 +282,45 @@ class _PathBuffer:
         return self.buf[self.start : self.end].copy()
 
 
+@dataclass(frozen=True)
+class _SinkConfig:
+    """Where one station's recording goes; what a back needs to open its stream (picklable for the worker)."""
+
+    run_id: str
+    station: str
+    path: Path | None
+    spawn_viewer: bool
+    serve: bool
+    viewer_port: int
+    grpc_port: int
+    web_port: int
+    bind_ip: str
+
+
+@dataclass
+class _Batch:
+    """What the front hands to the back at a flush: raw buffered samples and the direct logs since the last.
+
+    Arrays of the standard library and numpy only, so the worker mode pickles it without Rerun or pyarrow."""
+
+    t0_ns: int | None
+    ops: list[tuple[Any, ...]]  # ("urdf", path, joint_names) | ("text", entity, text, level, t_ns, t0_ns)
+    columns: list[tuple[str, str, Any, Any]]  # (entity, kind, times ns, values): see _Column
+    joint_t_ns: Any  # array("q")
+    joint_q: Any  # array("d"), the joint values of one sample after another
+
+
 class RunLog:
     """One station's part of the run's Rerun recording (file and, optionally, a live viewer).
 
     With `path=None` and neither `spawn_viewer` nor `serve` the logger is disabled: every method does nothing.
     Time is shared state: call `set_time_ns` before logging a tick's samples (one logging thread at a time).
     Samples are buffered: call `close` (or use `with`) or the last flush period is lost.
+
+    This class is the front: it buffers on the caller's thread and hands each flush as one `_Batch` to a
+    back that owns the Rerun stream, in this process (`_Back`, the default) or, with `worker=True`, in a
+    worker process (`_WorkerClient`), so that a control loop never pays for Rerun nor imports it; see the
+    module doc. `dropped_batches` counts the flushes a stalled or dead worker made us drop.
     """
 
     def __init__(
@@ -259,6 +341,8 @@ class RunLog:
         path_every: int = 5,
         path_min_step_m: float = 1e-3,
         max_rate_hz: float = 100.0,
+        worker: bool = False,
+        worker_outbox_bytes: int = WORKER_OUTBOX_BYTES,
     ) -> None:
         if not run_id:
             raise ValueError("run_id must be a non-empty string")
@@ -272,6 +356,8 @@ class RunLog:
             raise ValueError(f"viewer_port and grpc_port are both {grpc_port}; give them different ports")
         if not max_rate_hz > 0.0:
             raise ValueError(f"max_rate_hz must be > 0, got {max_rate_hz}")
+        if worker_outbox_bytes < 1:
+            raise ValueError(f"worker_outbox_bytes must be >= 1, got {worker_outbox_bytes}")
         self.run_id = run_id
         self.station = station
         self._due_interval_ns = int(round(1e9 / max_rate_hz))
@@ -279,24 +365,22 @@ class RunLog:
         self.path = Path(path) if path is not None else None
         self.enabled = self.path is not None or spawn_viewer or serve
         self.grpc_url: str | None = None  # where a viewer can connect when `serve` is on
-        self._rec: Any = None
+        self._back: _Back | _WorkerClient | None = None
+        self._worker: _WorkerClient | None = None  # kept after close for `dropped_batches`
         self._lock = threading.Lock()
         self._t_ns: int | None = None
         self._t0_ns: int | None = None
-        self._synced_ns: tuple[int | None, int | None] = (None, None)  # time last given to rec.set_time
         self._columns: dict[tuple[str, str], _Column] = {}
         self._key_cache: dict[tuple[str, str, tuple[str, ...]], tuple[tuple[str, str], ...]] = {}
-        self._pending = 0  # buffered samples
+        self._ops: list[tuple[Any, ...]] = []  # direct logs (text, URDF) for the next batch, in call order
+        self._pending = 0  # buffered samples and direct logs
         self._ticks = 0  # set_time_ns calls since the last send
         self._last_flush_ns: int | None = None
         self._flush_ticks = flush_ticks
         self._flush_period_ns: int | None = None  # set when a live sink is attached
-        period_ns = int(round(flush_period_s * 1e9))
-        self._urdf_tree: Any = None  # rr.urdf.UrdfTree of the logged robot
-        self._joints: Any = None  # list of rr.urdf.UrdfJoint in the order of `joint_names`
-        self._joint_names: tuple[str, ...] = ()
-        self._joint_t_ns: list[int] = []
-        self._joint_q: list[list[float]] = []
+        self._joint_names: tuple[str, ...] | None = None  # set by log_robot_urdf
+        self._joint_t_ns = array("q")
+        self._joint_q = array("d")
         self._paths: dict[str, _PathBuffer] = {}
         self._path_new: dict[str, int] = {}
         self._path_max_points = path_max_points
@@ -304,71 +388,43 @@ class RunLog:
         self._path_min_step_m = path_min_step_m
         if not self.enabled:
             return
-        disable_analytics()
-        import numpy as np
-        import pyarrow as pa
-        import rerun as rr
-
-        pa.array(np.zeros(1))  # pulls in pyarrow's lazy imports now, not at the first flush of a control loop
-
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
-        rec.set_log_time_enabled(False)  # `time` already is the wall clock; saves 8 bytes a row
-        sinks: list[Any] = []
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(self.path))
-        if spawn_viewer:
-            viewer = self._spawn_viewer(rr, viewer_port)
-            if viewer is not None:
-                sinks.append(viewer)
-        if serve:
-            if _port_free(bind_ip, grpc_port):  # a taken port fails later, inside Rerun's server thread
-                sinks.append(rr.GrpcServerSink(bind_ip=bind_ip, port=grpc_port))
-                self.grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
-            else:
-                log.warning("port %d taken: no Rerun gRPC server for %s (still saving)", grpc_port, station)
-        if not sinks:  # only a viewer was asked for and none came up: do not buffer in memory forever
+        disable_analytics()  # before any stream is made, and inherited by the worker's environment
+        cfg = _SinkConfig(
+            run_id, station, self.path, spawn_viewer, serve, viewer_port, grpc_port, web_port, bind_ip
+        )
+        back: _Back | _WorkerClient
+        if worker:
+            back = self._worker = _WorkerClient(cfg, worker_outbox_bytes)
+        else:
+            back = _Back(cfg)
+        if not back.has_sinks:  # only a viewer was asked for and none came up: do not buffer for ever
             log.warning("RunLog %s: no file and no live viewer; logging disabled", station)
+            back.close()
             self.enabled = False
             return
-        rec.set_sinks(*sinks)
-        if len(sinks) > 1 or self.path is None:  # someone watches live: keep latency low
-            self._flush_period_ns = period_ns
-        if self.grpc_url is not None:
-            try:
-                rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=self.grpc_url)
-                log.info("Rerun web viewer on http://127.0.0.1:%d (gRPC %s)", web_port, self.grpc_url)
-            except RuntimeError as exc:  # e.g. another station of this machine already serves it
-                log.warning("Rerun web viewer not started on port %d: %s", web_port, exc)
-        rec.send_recording_name(run_id)
-        self._rec = rec
+        self.grpc_url = back.grpc_url
+        if back.live:  # someone watches live: keep latency low
+            self._flush_period_ns = int(round(flush_period_s * 1e9))
+        self._back = back
 
-    def _spawn_viewer(self, rr: Any, port: int) -> Any:
-        """Start (or reuse) a native viewer on `port`; a gRPC sink to it, or None with a warning."""
-        if not _has_display():
-            log.warning("no display ($DISPLAY/$WAYLAND_DISPLAY unset): Rerun viewer not spawned")
-            return None
-        cli = rerun_cli()
-        try:
-            rr.spawn(port=port, connect=False, executable_path=cli[0] if len(cli) == 1 else None)
-        except Exception as exc:  # the viewer is a convenience: never let it stop a run
-            log.warning("could not spawn the Rerun viewer: %s", exc)
-            return None
-        if not _port_open(port):
-            log.warning("Rerun viewer did not come up on port %d; not streaming to it", port)
-            return None
-        return rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy")
+    @property
+    def dropped_batches(self) -> int:
+        """Batches dropped because the worker fell behind (full outbox) or died; 0 in-process."""
+        return self._worker.dropped if self._worker is not None else 0
 
     # --- time -------------------------------------------------------------------------------------------
 
     def set_time_ns(self, t_ns: int) -> None:
         """Stamp what follows with `t_ns` (shared clock, ns since epoch); send full buffers."""
-        if self._rec is None:
+        back = self._back
+        if back is None:
             return
         t_ns = int(t_ns)
         self._t_ns = t_ns
         if self._last_flush_ns is None:
             self._last_flush_ns = t_ns
+        if back.backlog:  # a batch bigger than the pipe: feed the rest as the worker reads, not 2 s later
+            back.pump()
         if not self._pending:
             return
         self._ticks += 1
@@ -378,7 +434,7 @@ class RunLog:
             or self._pending > MAX_PENDING
             or (period is not None and abs(t_ns - self._last_flush_ns) >= period)
         ):
-            self._flush_buffers()  # hands data to Rerun; does not wait for the file
+            self._flush_buffers()  # hands data to the back; does not wait for the file
 
     def due(self, t_ns: int, key: str = "tick") -> bool:
         """Whether to log the tick at t_ns under `key`: at most max_rate_hz ticks a second are logged.
@@ -390,7 +446,7 @@ class RunLog:
         interval before its slot: tick times that jitter by up to that much (a loaded machine's late
         wake-ups) neither skip nor double a slot, so at 100 Hz every tick is logged.
         """
-        if self._rec is None:
+        if self._back is None:
             return False
         interval = self._due_interval_ns
         anchor = self._due_anchor_ns.get(key)
@@ -405,7 +461,7 @@ class RunLog:
 
     def set_t0_ns(self, t0_ns: int) -> None:
         """Start the `task_time` timeline at `t0_ns`; samples buffered before keep only `time`."""
-        if self._rec is None:
+        if self._back is None:
             return
         self._flush_buffers()
         self._t0_ns = int(t0_ns)
@@ -414,20 +470,6 @@ class RunLog:
         if self._t_ns is None:
             raise RuntimeError("RunLog: call set_time_ns before logging time series")
         return self._t_ns
-
-    def _sync_time(self) -> None:
-        """Give the current time to the stream's own clock, for the few direct `rr.log` calls."""
-        import numpy as np
-
-        now = (self._now(), self._t0_ns)
-        if now == self._synced_ns:
-            return
-        self._rec.set_time(TIMELINE, timestamp=np.datetime64(now[0], "ns"))
-        if now[1] is not None:
-            self._rec.set_time(TASK_TIMELINE, duration=np.timedelta64(now[0] - now[1], "ns"))
-        else:
-            self._rec.disable_timeline(TASK_TIMELINE)
-        self._synced_ns = now
 
     # --- buffered time series ---------------------------------------------------------------------------
 
@@ -444,7 +486,7 @@ class RunLog:
                 if col is None:
                     col = columns[key] = _Column(key[1])
                 col.t_ns.append(t_ns)
-                col.values.append(value)
+                col.add(value)
             self._pending += len(keys)
 
     def _keys(self, kind: str, name: str, labels: Sequence[str]) -> tuple[tuple[str, str], ...]:
@@ -464,13 +506,13 @@ class RunLog:
 
     def log_scalar(self, entity: str, value: float) -> None:
         """One sample of a scalar time series, e.g. `weights/copilot_x`, `loop/slave/step_us`."""
-        if self._rec is None:
+        if self._back is None:
             return
         self._append(entity, _SCALAR, float(value))
 
     def log_vector(self, entity: str, values: Sequence[float], labels: Sequence[str]) -> None:
         """A vector as scalars `entity/<label>` (e.g. `force/measured/x`)."""
-        if self._rec is None:
+        if self._back is None:
             return
         if len(values) != len(labels):
             raise ValueError(f"log_vector {entity}: {len(values)} values for {len(labels)} labels")
@@ -478,139 +520,81 @@ class RunLog:
 
     def log_position(self, name: str, xyz_m: Sequence[float]) -> None:
         """A 3-D point at `world/<name>` plus scalars `plots/position/{x,y,z}/<name>`."""
-        if self._rec is None:
+        if self._back is None:
             return
         x, y, z = _xyz(xyz_m, name)
         self._append_all(self._keys(_POINT, name, _AXES), ((x, y, z), x, y, z))
 
     def log_joint_positions(self, q_rad: Sequence[float]) -> None:
         """Joint values (rad; m if prismatic) in the order given to `log_robot_urdf`; moves the model."""
-        if self._rec is None:
+        if self._back is None:
             return
-        if self._joints is None:
+        if self._joint_names is None:
             raise RuntimeError("RunLog: call log_robot_urdf before log_joint_positions")
-        if len(q_rad) != len(self._joints):
+        if len(q_rad) != len(self._joint_names):
             raise ValueError(f"log_joint_positions: {len(q_rad)} values for joints {self._joint_names}")
         t_ns = self._now()
         with self._lock:
             self._joint_t_ns.append(t_ns)
-            self._joint_q.append([float(v) for v in q_rad])
+            self._joint_q.extend([float(v) for v in q_rad])
             self._pending += 1
 
     def flush(self) -> None:
         """Send buffered samples and wait until the sinks (file, viewer) have them."""
-        if self._rec is None:
+        if self._back is None:
             return
-        self._flush_buffers()
-        try:
-            self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-        except RuntimeError as exc:  # a live sink (viewer gone, server down); the file sink is unaffected
-            log.warning("Rerun flush of %s: %s", self.station, exc)
+        self._flush_buffers(wait=True)
+        self._back.flush()
 
-    def _flush_buffers(self) -> None:
+    def _flush_buffers(self, *, wait: bool = False) -> None:
+        """Hand what is buffered to the back as one batch; `wait` (flush, close: off the loop) may wait for
+        a lagging worker rather than drop."""
         with self._lock:
             columns, self._columns = self._columns, {}
             joint_t, joint_q = self._joint_t_ns, self._joint_q
-            self._joint_t_ns, self._joint_q = [], []
+            self._joint_t_ns, self._joint_q = array("q"), array("d")
+            ops, self._ops = self._ops, []
             self._pending = 0
             self._ticks = 0
             self._last_flush_ns = self._t_ns
-        if not columns and not joint_t:
+        if not columns and not joint_t and not ops:
             return
-        import numpy as np
-        import pyarrow as pa
-        import rerun as rr
-
-        groups: dict[tuple[int, ...], list[tuple[str, Any, pa.Array]]] = {}
+        cols = []
+        times: list[Any] = []  # distinct time columns: a tick's columns share one
         for (entity, kind), col in columns.items():
-            if kind == _SCALAR:
-                arr = _list_of_one(pa.array(np.asarray(col.values, dtype=np.float64)))
-                desc = rr.Scalars.descriptor_scalars()
-            elif kind == _POINT:
-                flat = pa.array(np.asarray(col.values, dtype=np.float32).ravel())
-                arr = _list_of_one(pa.FixedSizeListArray.from_arrays(flat, 3))
-                desc = rr.Points3D.descriptor_positions()
-            else:  # _STRIP: one (n, 3) float32 array per row
-                sizes = np.fromiter((len(v) for v in col.values), dtype=np.int32, count=len(col.values))
-                points = pa.FixedSizeListArray.from_arrays(pa.array(np.concatenate(col.values).ravel()), 3)
-                offsets = pa.array(np.concatenate(([0], np.cumsum(sizes))).astype(np.int32))
-                arr = _list_of_one(pa.ListArray.from_arrays(offsets, points))
-                desc = rr.LineStrips3D.descriptor_strips()
-            groups.setdefault(tuple(col.t_ns), []).append((entity, desc, arr))
-        if joint_t:
-            for entity, desc, arr in self._joint_columns(joint_q):
-                groups.setdefault(tuple(joint_t), []).append((entity, desc, arr))
-        for t_ns, cols in groups.items():
-            self._rec.send_record_batch(self._record_batch(np.asarray(t_ns, dtype=np.int64), cols))
-
-    def _joint_columns(self, joint_q: list[list[float]]) -> list[tuple[str, Any, Any]]:
-        """Per joint, Transform3D columns (translation, quaternion, frames) from Rerun's URDF model."""
-        import numpy as np
-        import pyarrow as pa
-        import rerun as rr
-
-        q = np.asarray(joint_q, dtype=np.float64)
-        offsets = pa.array(np.arange(len(q) + 1, dtype=np.int32))  # one joint value per row
-        fields = {
-            "translation": rr.Transform3D.descriptor_translation(),
-            "quaternion": rr.Transform3D.descriptor_quaternion(),
-            "parent_frame": rr.Transform3D.descriptor_parent_frame(),
-            "child_frame": rr.Transform3D.descriptor_child_frame(),
-        }
-        out = []
-        for j, joint in enumerate(self._joint_names):
-            names = pa.ListArray.from_arrays(offsets, pa.array([joint] * len(q)))
-            values = pa.ListArray.from_arrays(offsets, pa.array(q[:, j]))
-            rows = self._urdf_tree.compute_joint_transform_batches(names, values, clamp=False).values
-            for field, desc in fields.items():
-                out.append((f"{JOINT_TRANSFORMS_ENTITY}/{joint}", desc, _list_of_one(rows.field(field))))
-        return out
-
-    def _record_batch(self, t_ns: Any, cols: list[tuple[str, Any, Any]]) -> Any:
-        """An Arrow batch in Rerun's dataframe layout: index columns, then one column per entity component."""
-        import pyarrow as pa
-
-        fields = [pa.field(TIMELINE, pa.timestamp("ns"), metadata=_index_meta(TIMELINE))]
-        arrays = [pa.array(t_ns, type=pa.timestamp("ns"))]
-        if self._t0_ns is not None:
-            fields.append(pa.field(TASK_TIMELINE, pa.duration("ns"), metadata=_index_meta(TASK_TIMELINE)))
-            arrays.append(pa.array(t_ns - self._t0_ns, type=pa.duration("ns")))
-        for entity, desc, arr in cols:
-            meta = {
-                "rerun:kind": "data",
-                "rerun:entity_path": entity,
-                "rerun:archetype": desc.archetype,
-                "rerun:component": desc.component,
-                "rerun:component_type": desc.component_type,
-            }
-            fields.append(pa.field(f"{entity}:{desc.component}", arr.type, metadata=meta))
-            arrays.append(arr)
-        return pa.RecordBatch.from_arrays(arrays, schema=pa.schema(fields))
+            t_ns = next((t for t in times if t == col.t_ns), None)  # a memcmp
+            if t_ns is None:
+                t_ns = col.t_ns
+                times.append(t_ns)
+            # One array per distinct time column: the worker's pickle writes it once, not ~35 times.
+            cols.append((entity, kind, t_ns, col.values))
+        self._back.send(_Batch(self._t0_ns, ops, cols, joint_t, joint_q), wait=wait)
 
     # --- direct logs ------------------------------------------------------------------------------------
 
-    def log_robot_urdf(self, urdf_path: Path, joint_names: Sequence[str]) -> None:
-        """Log the robot model (static) at `world/robot`; `joint_names` fixes the order of joint values."""
-        if self._rec is None:
-            return
-        import rerun as rr
+    def _queue(self, op: tuple[Any, ...]) -> None:
+        with self._lock:
+            self._ops.append(op)
+            self._pending += 1
 
+    def log_robot_urdf(self, urdf_path: Path, joint_names: Sequence[str]) -> None:
+        """Log the robot model (static) at `world/robot`; `joint_names` fixes the order of joint values.
+
+        The joints are checked here with the standard library's XML parser, so that bad names raise at
+        the call in either mode; the back loads the model with Rerun's importer and `UrdfTree`."""
+        if self._back is None:
+            return
         urdf_path = Path(urdf_path).resolve()
         if not urdf_path.is_file():
             raise FileNotFoundError(f"no such URDF: {urdf_path}")
-        tree = rr.urdf.UrdfTree.from_file_path(urdf_path)
-        joints = []
+        types = _urdf_joint_types(urdf_path)
         for name in joint_names:
-            joint = tree.get_joint_by_name(name)
-            if joint is None:
+            if name not in types:
                 raise ValueError(f"{urdf_path.name} has no joint {name!r}")
-            if joint.joint_type not in MOVABLE_JOINT_TYPES:
-                raise ValueError(f"joint {name!r} of {urdf_path.name} is {joint.joint_type}, not movable")
-            joints.append(joint)
+            if types[name] not in MOVABLE_JOINT_TYPES:
+                raise ValueError(f"joint {name!r} of {urdf_path.name} is {types[name]}, not movable")
         self._flush_buffers()  # joint samples buffered for an earlier model
-        self._rec.log_file_from_path(urdf_path, entity_path_prefix=ROBOT_ENTITY, static=True)
-        self._urdf_tree = tree
-        self._joints = joints
+        self._queue(("urdf", urdf_path, tuple(joint_names)))
         self._joint_names = tuple(joint_names)
 
     def log_path_point(self, name: str, xyz_m: Sequence[float]) -> None:
@@ -618,7 +602,7 @@ class RunLog:
 
         The whole strip is re-logged every `path_every` new points, so its cost follows distance moved.
         """
-        if self._rec is None:
+        if self._back is None:
             return
         p = _xyz(xyz_m, name)
         pts = self._paths.get(name)
@@ -645,38 +629,571 @@ class RunLog:
         self._append(f"world/{name}_path", _STRIP, pts.points())
 
     def log_text(self, entity: str, text: str, level: str = "INFO") -> None:
-        """A text log line at `entity` with a Rerun level (CRITICAL, ERROR, WARN, INFO, DEBUG, TRACE)."""
-        if self._rec is None:
-            return
-        import rerun as rr
+        """A text log line at `entity` with a Rerun level (CRITICAL, ERROR, WARN, INFO, DEBUG, TRACE).
 
+        Rare, so it is queued with the time it was logged at and goes out with the next batch."""
+        if self._back is None:
+            return
         level = "WARN" if level.upper() == "WARNING" else level.upper()
         if level not in TEXT_LEVELS:
             raise ValueError(f"log_text level {level!r} is not one of {TEXT_LEVELS}")
-        self._sync_time()
-        self._rec.log(entity, rr.TextLog(text, level=level))
+        self._queue(("text", entity, str(text), level, self._now(), self._t0_ns))
 
     # --- lifetime ---------------------------------------------------------------------------------------
 
     def close(self) -> None:
-        """Send what is buffered, finish the file (footer) and drop the sinks; safe to call twice."""
-        rec = self._rec
-        if rec is None:
+        """Send what is buffered, finish the file (footer) and drop the sinks; safe to call twice.
+
+        In worker mode, raises RuntimeError (after the rest is cleaned up) when the worker died: the file
+        then lacks data and may lack its footer. Batches dropped while it lagged only make a warning."""
+        back = self._back
+        if back is None:
             return
         try:
             for name in self._paths:
                 if self._path_new.get(name):
                     self._log_path(name)  # the last few points
-            self.flush()
+            self._flush_buffers(wait=True)
         finally:
-            self._rec = None
-            rec.disconnect()
+            self._back = None
+            back.close()
 
     def __enter__(self) -> RunLog:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _urdf_joint_types(urdf_path: Path) -> dict[str, str]:
+    """Joint name -> URDF joint type, read with xml.etree (no Rerun on the front's side)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(urdf_path).getroot()
+    except ET.ParseError as exc:
+        raise ValueError(f"{urdf_path.name} is not valid XML: {exc}") from exc
+    return {j.get("name", ""): j.get("type", "") for j in root.iter("joint")}
+
+
+class _Back:
+    """Everything that touches Rerun: the stream and its sinks, batch building, URDF model, text logs.
+
+    Runs in the station's process (default) or in the worker process (`_worker_main`); same code either way,
+    so both modes write the same recording."""
+
+    def __init__(self, cfg: _SinkConfig) -> None:
+        disable_analytics()
+        import numpy as np
+        import pyarrow as pa
+        import rerun as rr
+
+        pa.array(np.zeros(1))  # pulls in pyarrow's lazy imports now, not at the first flush of a control loop
+        self.station = cfg.station
+        self.grpc_url: str | None = None
+        self.backlog = False  # nothing waits to be sent: the stream takes each batch at once
+        self._urdf_tree: Any = None  # rr.urdf.UrdfTree of the logged robot
+        self._joint_names: tuple[str, ...] | None = None
+        self._synced_ns: tuple[int | None, int | None] = (None, None)  # time last given to rec.set_time
+        self._warned_joints = False
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=cfg.run_id)
+        rec.set_log_time_enabled(False)  # `time` already is the wall clock; saves 8 bytes a row
+        sinks: list[Any] = []
+        if cfg.path is not None:
+            cfg.path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(cfg.path))
+        if cfg.spawn_viewer:
+            viewer = _spawn_viewer(rr, cfg.viewer_port)
+            if viewer is not None:
+                sinks.append(viewer)
+        if cfg.serve:
+            if _port_free(
+                cfg.bind_ip, cfg.grpc_port
+            ):  # a taken port fails later, inside Rerun's server thread
+                sinks.append(rr.GrpcServerSink(bind_ip=cfg.bind_ip, port=cfg.grpc_port))
+                self.grpc_url = f"rerun+http://127.0.0.1:{cfg.grpc_port}/proxy"
+            else:
+                log.warning(
+                    "port %d taken: no Rerun gRPC server for %s (still saving)", cfg.grpc_port, cfg.station
+                )
+        self.has_sinks = bool(sinks)
+        self.live = len(sinks) > 1 or cfg.path is None
+        self._rec: Any = rec if sinks else None
+        if not sinks:
+            return
+        rec.set_sinks(*sinks)
+        if self.grpc_url is not None:
+            try:
+                rr.serve_web_viewer(web_port=cfg.web_port, open_browser=False, connect_to=self.grpc_url)
+                log.info("Rerun web viewer on http://127.0.0.1:%d (gRPC %s)", cfg.web_port, self.grpc_url)
+            except RuntimeError as exc:  # e.g. another station of this machine already serves it
+                log.warning("Rerun web viewer not started on port %d: %s", cfg.web_port, exc)
+        rec.send_recording_name(cfg.run_id)
+
+    def pump(self) -> None:
+        """Nothing is ever queued here (the worker client's counterpart feeds its pipe)."""
+
+    def send(self, batch: _Batch, *, wait: bool = False) -> None:
+        """Log the batch's direct logs in order, then its samples as one record batch per time column."""
+        if self._rec is None:
+            return
+        for op in batch.ops:
+            if op[0] == "urdf":
+                self._log_urdf(op[1], op[2])
+            else:
+                self._log_text(*op[1:])
+        if not batch.columns and not batch.joint_t_ns:
+            return
+        import numpy as np
+        import pyarrow as pa
+        import rerun as rr
+
+        groups: dict[tuple[int, ...], list[tuple[str, Any, pa.Array]]] = {}
+        for entity, kind, t_ns, values in batch.columns:
+            if kind == _SCALAR:
+                arr = _list_of_one(pa.array(np.asarray(values, dtype=np.float64)))
+                desc = rr.Scalars.descriptor_scalars()
+            elif kind == _POINT:
+                flat = pa.array(np.asarray(values, dtype=np.float32))
+                arr = _list_of_one(pa.FixedSizeListArray.from_arrays(flat, 3))
+                desc = rr.Points3D.descriptor_positions()
+            else:  # _STRIP: one (n, 3) float32 array per row
+                sizes = np.fromiter((len(v) for v in values), dtype=np.int32, count=len(values))
+                points = pa.FixedSizeListArray.from_arrays(pa.array(np.concatenate(values).ravel()), 3)
+                offsets = pa.array(np.concatenate(([0], np.cumsum(sizes))).astype(np.int32))
+                arr = _list_of_one(pa.ListArray.from_arrays(offsets, points))
+                desc = rr.LineStrips3D.descriptor_strips()
+            groups.setdefault(tuple(t_ns), []).append((entity, desc, arr))
+        if batch.joint_t_ns:
+            if self._urdf_tree is None:
+                if not self._warned_joints:  # the front checked the joints; only a model Rerun refused
+                    log.warning("Rerun %s: joint samples without a loaded URDF dropped", self.station)
+                    self._warned_joints = True
+            else:
+                for entity, desc, arr in self._joint_columns(batch.joint_q):
+                    groups.setdefault(tuple(batch.joint_t_ns), []).append((entity, desc, arr))
+        for t_ns, cols in groups.items():
+            self._rec.send_record_batch(_record_batch(np.asarray(t_ns, dtype=np.int64), batch.t0_ns, cols))
+
+    def _joint_columns(self, joint_q: Any) -> list[tuple[str, Any, Any]]:
+        """Per joint, Transform3D columns (translation, quaternion, frames) from Rerun's URDF model."""
+        import numpy as np
+        import pyarrow as pa
+        import rerun as rr
+
+        q = np.asarray(joint_q, dtype=np.float64).reshape(-1, len(self._joint_names or ()))
+        offsets = pa.array(np.arange(len(q) + 1, dtype=np.int32))  # one joint value per row
+        fields = {
+            "translation": rr.Transform3D.descriptor_translation(),
+            "quaternion": rr.Transform3D.descriptor_quaternion(),
+            "parent_frame": rr.Transform3D.descriptor_parent_frame(),
+            "child_frame": rr.Transform3D.descriptor_child_frame(),
+        }
+        out = []
+        for j, joint in enumerate(self._joint_names or ()):
+            names = pa.ListArray.from_arrays(offsets, pa.array([joint] * len(q)))
+            values = pa.ListArray.from_arrays(offsets, pa.array(q[:, j]))
+            rows = self._urdf_tree.compute_joint_transform_batches(names, values, clamp=False).values
+            for field, desc in fields.items():
+                out.append((f"{JOINT_TRANSFORMS_ENTITY}/{joint}", desc, _list_of_one(rows.field(field))))
+        return out
+
+    def _log_urdf(self, urdf_path: Path, joint_names: tuple[str, ...]) -> None:
+        """The model through Rerun's URDF importer (static) and its `UrdfTree` for the joint transforms."""
+        import rerun as rr
+
+        try:
+            tree = rr.urdf.UrdfTree.from_file_path(urdf_path)
+            missing = [n for n in joint_names if tree.get_joint_by_name(n) is None]
+            if missing:
+                raise ValueError(f"Rerun's URDF model has no joints {missing}")
+        except Exception as exc:  # the front parsed it already; never let the model stop the recording
+            log.error("Rerun %s: URDF %s not loaded: %s", self.station, urdf_path, exc)
+            self._urdf_tree = self._joint_names = None
+            return
+        self._rec.log_file_from_path(urdf_path, entity_path_prefix=ROBOT_ENTITY, static=True)
+        self._urdf_tree = tree
+        self._joint_names = joint_names
+
+    def _log_text(self, entity: str, text: str, level: str, t_ns: int, t0_ns: int | None) -> None:
+        import numpy as np
+        import rerun as rr
+
+        if (t_ns, t0_ns) != self._synced_ns:  # the stream's own clock, for this rare direct `rr.log`
+            self._rec.set_time(TIMELINE, timestamp=np.datetime64(t_ns, "ns"))
+            if t0_ns is not None:
+                self._rec.set_time(TASK_TIMELINE, duration=np.timedelta64(t_ns - t0_ns, "ns"))
+            else:
+                self._rec.disable_timeline(TASK_TIMELINE)
+            self._synced_ns = (t_ns, t0_ns)
+        self._rec.log(entity, rr.TextLog(text, level=level))
+
+    def flush(self) -> None:
+        """Wait until the sinks (file, viewer) have what was sent."""
+        if self._rec is None:
+            return
+        try:
+            self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except RuntimeError as exc:  # a live sink (viewer gone, server down); the file sink is unaffected
+            log.warning("Rerun flush of %s: %s", self.station, exc)
+
+    def close(self) -> None:
+        """Flush, finish the file (footer) and drop the sinks; safe to call twice."""
+        rec = self._rec
+        if rec is None:
+            return
+        try:
+            self.flush()
+        finally:
+            self._rec = None
+            rec.disconnect()
+
+
+def _spawn_viewer(rr: Any, port: int) -> Any:
+    """Start (or reuse) a native viewer on `port`; a gRPC sink to it, or None with a warning."""
+    if not _has_display():
+        log.warning("no display ($DISPLAY/$WAYLAND_DISPLAY unset): Rerun viewer not spawned")
+        return None
+    cli = rerun_cli()
+    try:
+        rr.spawn(port=port, connect=False, executable_path=cli[0] if len(cli) == 1 else None)
+    except Exception as exc:  # the viewer is a convenience: never let it stop a run
+        log.warning("could not spawn the Rerun viewer: %s", exc)
+        return None
+    if not _port_open(port):
+        log.warning("Rerun viewer did not come up on port %d; not streaming to it", port)
+        return None
+    return rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy")
+
+
+def _record_batch(t_ns: Any, t0_ns: int | None, cols: list[tuple[str, Any, Any]]) -> Any:
+    """An Arrow batch in Rerun's dataframe layout: index columns, then one column per entity component."""
+    import pyarrow as pa
+
+    fields = [pa.field(TIMELINE, pa.timestamp("ns"), metadata=_index_meta(TIMELINE))]
+    arrays = [pa.array(t_ns, type=pa.timestamp("ns"))]
+    if t0_ns is not None:
+        fields.append(pa.field(TASK_TIMELINE, pa.duration("ns"), metadata=_index_meta(TASK_TIMELINE)))
+        arrays.append(pa.array(t_ns - t0_ns, type=pa.duration("ns")))
+    for entity, desc, arr in cols:
+        meta = {
+            "rerun:kind": "data",
+            "rerun:entity_path": entity,
+            "rerun:archetype": desc.archetype,
+            "rerun:component": desc.component,
+            "rerun:component_type": desc.component_type,
+        }
+        fields.append(pa.field(f"{entity}:{desc.component}", arr.type, metadata=meta))
+        arrays.append(arr)
+    return pa.RecordBatch.from_arrays(arrays, schema=pa.schema(fields))
+
+
+# A message on the worker's pipe: this header (pickle length, number of out-of-band buffers), one u64 length
+# per buffer, the pickle, then the buffers' bytes.
+_HEADER = struct.Struct("<QI")
+_BUFFER_LEN = struct.Struct("<Q")
+_WORKER_CODE = (
+    "import sys; from common.rerun_log import _worker_main; sys.exit(_worker_main(int(sys.argv[1])))"
+)
+_PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # the folder holding this `common` package
+_F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031) if fcntl is not None else None
+
+
+class _WorkerClient:
+    """The station's side of the worker mode: each batch goes pickled down a non-blocking pipe to a worker
+    process that runs a `_Back`. Never blocks the caller: bytes the pipe does not take wait in a bounded
+    outbox for the next call, and whole messages beyond the bound are dropped and counted."""
+
+    def __init__(self, cfg: _SinkConfig, outbox_max_bytes: int) -> None:
+        self.station = cfg.station
+        self.path = cfg.path
+        self.dropped = 0  # messages (batches) dropped: outbox full or worker gone
+        self.backlog = False  # bytes wait in the outbox
+        self._outbox: deque[tuple[memoryview, bool]] = deque()  # (bytes, ends a batch's message)
+        self._outbox_bytes = 0
+        self._outbox_max = outbox_max_bytes
+        self._dead = False
+        self._warned_full = False
+        self._closed = False
+        self._reply_buf = b""
+        self.has_sinks: bool
+        self.live: bool
+        self.grpc_url: str | None
+        data_r, data_w = os.pipe()
+        reply_r, reply_w = os.pipe()
+        if WORKER_PIPE_BYTES is not None:
+            _set_pipe_size(data_w, WORKER_PIPE_BYTES)
+        # The worker imports this very package, whatever the caller's sys.path was.
+        env = {
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join(filter(None, [str(_PACKAGE_ROOT), os.environ.get("PYTHONPATH")])),
+        }
+        # subprocess is fork+exec at once, safe beside Zenoh's threads (a plain fork is not). It runs here,
+        # before the control loop starts; the loop thread's SCHED_FIFO carries RESET_ON_FORK anyway, and
+        # the worker drops a real-time policy it would still inherit.
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _WORKER_CODE, str(reply_w)], stdin=data_r, pass_fds=(reply_w,), env=env
+            )
+        finally:
+            os.close(data_r)
+            os.close(reply_w)
+        self._fd = data_w
+        self._reply = reply_r
+        self._enqueue((cfg, logging.getLogger().getEffectiveLevel(), WORKER_NICE), force=True, batch=False)
+        os.set_blocking(data_w, False)
+        if cfg.path is not None and not (cfg.spawn_viewer or cfg.serve):
+            # A file is all there is to it: no need to wait for the worker's ~0.5-2 s import of Rerun, which
+            # then overlaps the station's own start (a worker that fails shows at the first send).
+            self._drain(WORKER_START_TIMEOUT_S)
+            self.has_sinks, self.live, self.grpc_url = True, False, None
+            log.info("Rerun worker of %s: pid %d", cfg.station, self._proc.pid)
+            return
+        ready = self._wait_reply(WORKER_START_TIMEOUT_S) if self._drain(WORKER_START_TIMEOUT_S) else None
+        if ready is None:
+            self._kill()
+            os.close(self._fd)
+            os.close(self._reply)
+            raise RuntimeError(
+                f"the Rerun worker of {cfg.station} did not start (exit {self._proc.returncode}); see its log"
+            )
+        self.has_sinks, self.live, self.grpc_url = ready["has_sinks"], ready["live"], ready["grpc_url"]
+        log.info("Rerun worker of %s: pid %d", cfg.station, self._proc.pid)
+
+    @property
+    def pid(self) -> int:
+        return self._proc.pid
+
+    def send(self, batch: _Batch, *, wait: bool = False) -> None:
+        """Queue one batch for the worker and write what the pipe takes now; with `wait`, first wait
+        (up to WORKER_CLOSE_TIMEOUT_S) for the outbox to empty rather than drop the batch."""
+        if wait:
+            self._drain(WORKER_CLOSE_TIMEOUT_S)
+        if self._dead:
+            self.dropped += 1
+            return
+        self._enqueue(batch, force=wait)
+        self.pump()
+
+    def _enqueue(self, obj: object, *, force: bool = False, batch: bool = True) -> None:
+        """Frame one message into the outbox, or drop it (counted) when the outbox is over its bound;
+        `force` skips the bound, `batch=False` marks a command (not counted when lost)."""
+        # Protocol 5 hands the path strips' arrays over as out-of-band buffers, written to the pipe from
+        # where they lie: a copy into the pickle took ~0.4 ms of the slave's ~0.7 ms per flush.
+        buffers: list[pickle.PickleBuffer] = []
+        data = pickle.dumps(obj, protocol=5, buffer_callback=buffers.append)
+        views = [memoryview(data)] + [b.raw() for b in buffers]
+        head = _HEADER.pack(len(data), len(buffers)) + b"".join(_BUFFER_LEN.pack(v.nbytes) for v in views[1:])
+        size = len(head) + sum(v.nbytes for v in views)
+        if not force and self._outbox_bytes + size > self._outbox_max:
+            self.dropped += 1
+            if not self._warned_full:
+                log.warning(
+                    "Rerun worker of %s is %.1f MB behind: dropping batches (see RunLog.dropped_batches)",
+                    self.station,
+                    self._outbox_bytes / 1e6,
+                )
+                self._warned_full = True
+            return
+        self._outbox.append((memoryview(head), False))
+        self._outbox.extend((v, False) for v in views)
+        self._outbox[-1] = (views[-1], batch)
+        self._outbox_bytes += size
+
+    def pump(self) -> None:
+        """Write queued bytes until the pipe is full (never waits)."""
+        out = self._outbox
+        while out:
+            view, last = out[0]
+            try:
+                n = os.write(self._fd, view)
+            except BlockingIOError:
+                break
+            except OSError as exc:  # EPIPE: the worker is gone (Python ignores SIGPIPE, so this raises)
+                self._lost(exc)
+                return
+            self._outbox_bytes -= n
+            if n < len(view):
+                out[0] = (view[n:], last)
+                break
+            out.popleft()
+        self.backlog = bool(out)
+
+    def _lost(self, why: object) -> None:
+        """The worker died: warn once, forget the outbox (counted as dropped), send nothing more."""
+        if self._dead:
+            return
+        self._dead = True
+        self.dropped += sum(last for _, last in self._outbox)
+        self._outbox.clear()
+        self._outbox_bytes = 0
+        self.backlog = False
+        log.warning(
+            "Rerun worker of %s is gone (%s, exit %s): recording stopped, the station goes on",
+            self.station,
+            why,
+            self._proc.poll(),
+        )
+
+    def _drain(self, timeout_s: float) -> bool:
+        """Block until the outbox is written (close, flush, start only); False on timeout or death."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.pump()
+            if self._dead:
+                return False
+            if not self._outbox:
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return False
+            select.select([], [self._fd], [], left)
+
+    def _wait_reply(self, timeout_s: float) -> dict[str, Any] | None:
+        """The worker's next reply line (JSON), or None on timeout or when it exited."""
+        deadline = time.monotonic() + timeout_s
+        while b"\n" not in self._reply_buf:
+            left = deadline - time.monotonic()
+            if left <= 0.0 or not select.select([self._reply], [], [], left)[0]:
+                return None
+            chunk = os.read(self._reply, 4096)
+            if not chunk:
+                return None
+            self._reply_buf += chunk
+        line, self._reply_buf = self._reply_buf.split(b"\n", 1)
+        return json.loads(line)
+
+    def _request(self, command: str, timeout_s: float) -> bool:
+        """Send a command after everything queued and wait for the worker's answer."""
+        if self._dead:
+            return False
+        self._enqueue(command, force=True, batch=False)
+        deadline = time.monotonic() + timeout_s
+        if not self._drain(timeout_s):
+            return False
+        while True:  # skips the start-up reply that nobody waited for
+            reply = self._wait_reply(max(0.0, deadline - time.monotonic()))
+            if reply is None or reply.get("done") == command:
+                return reply is not None
+
+    def flush(self) -> None:
+        """Wait until the worker has sent everything to its sinks (file, viewer)."""
+        if not self._request("flush", FLUSH_TIMEOUT_S) and not self._dead:
+            log.warning("Rerun worker of %s did not flush within %.0f s", self.station, FLUSH_TIMEOUT_S)
+
+    def _kill(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.kill()
+        self._proc.wait()
+
+    def close(self) -> None:
+        """Send the rest, have the worker finish the file, wait for it; RuntimeError if it died."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            finished = self._request("close", WORKER_CLOSE_TIMEOUT_S)
+        finally:
+            self.dropped += sum(last for _, last in self._outbox)  # what a stalled worker never took
+            self._outbox.clear()
+            os.close(self._fd)  # EOF: a worker that missed the request finishes the file too
+            try:
+                self._proc.wait(timeout=WORKER_EXIT_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                log.warning("Rerun worker of %s did not exit; killing it", self.station)
+                self._kill()
+            os.close(self._reply)
+        rc = self._proc.returncode
+        if self._dead or rc != 0:
+            raise RuntimeError(
+                f"the Rerun worker of {self.station} died (exit {rc}); {self.dropped} batches dropped, "
+                f"{self.path} is incomplete"
+            )
+        if not finished or self.dropped:
+            log.warning(
+                "Rerun worker of %s: %d batches dropped%s; %s lacks them",
+                self.station,
+                self.dropped,
+                "" if finished else ", and it did not confirm the close",
+                self.path,
+            )
+
+
+def _set_pipe_size(fd: int, size: int) -> None:
+    """Resize a pipe (Linux F_SETPIPE_SZ); keeps the old size where that is refused or unsupported."""
+    if _F_SETPIPE_SZ is None:
+        return
+    try:
+        fcntl.fcntl(fd, _F_SETPIPE_SZ, size)
+    except OSError as exc:  # above /proc/sys/fs/pipe-max-size or the user's pipe quota
+        log.debug("pipe size not changed: %s", exc)
+
+
+def _read_message(stream: Any) -> Any:
+    """One message framed by `_WorkerClient._enqueue` from a binary stream; None at end of file."""
+    head = stream.read(_HEADER.size)
+    if len(head) < _HEADER.size:
+        return None
+    n, n_buffers = _HEADER.unpack(head)
+    sizes = stream.read(_BUFFER_LEN.size * n_buffers)
+    parts = (
+        [n, *(s for (s,) in _BUFFER_LEN.iter_unpack(sizes))]
+        if len(sizes) == _BUFFER_LEN.size * n_buffers
+        else []
+    )
+    chunks = [stream.read(size) for size in parts]
+    if not parts or any(len(c) < size for c, size in zip(chunks, parts, strict=True)):
+        return None
+    return pickle.loads(chunks[0], buffers=chunks[1:])
+
+
+def _worker_main(reply_fd: int) -> int:
+    """The worker process: run the messages read from stdin on a `_Back`; exit at "close" or end of file."""
+    # The station decides when this ends (close, or end of file when it exits): a Ctrl-C or a SIGTERM sent
+    # to the whole group must not cut the file before its footer.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # never compete with a real-time loop
+    reply = os.fdopen(reply_fd, "w", buffering=1)
+    stdin = sys.stdin.buffer
+    first = _read_message(stdin)
+    if first is None:
+        return 1
+    cfg, level, nice = first
+    if nice:
+        os.nice(nice)  # background work: the station's loop goes first (see WORKER_NICE)
+    logging.basicConfig(
+        level=level,
+        format=f"%(asctime)s [{cfg.station} rerun worker] %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+    def answer(**fields: Any) -> None:
+        try:
+            reply.write(json.dumps(fields) + "\n")
+        except OSError:  # the station stopped listening; the file is what matters
+            pass
+
+    back = _Back(cfg)
+    answer(has_sinks=back.has_sinks, live=back.live, grpc_url=back.grpc_url)
+    try:
+        while True:
+            msg = _read_message(stdin)
+            if msg is None or msg == "close":  # end of file: the station is gone; finish the file
+                break
+            if msg == "flush":
+                back.flush()
+                answer(done="flush")
+                continue
+            try:
+                back.send(msg)
+            except Exception:  # one bad batch must not lose the rest of the recording
+                log.exception("Rerun %s: a batch was not logged", cfg.station)
+    finally:
+        back.close()
+    answer(done="close")
+    return 0
 
 
 def _xyz(xyz_m: Sequence[float], name: str) -> tuple[float, float, float]:

@@ -97,12 +97,15 @@ class StationProcess:
         # else the slave serves a web viewer; the file is written either way.
         live = os.environ.get("TELEOP_VIEWER") == "1"
         has_screen = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+        # Worker mode: Rerun runs in a child process started here, before the loop (and Zenoh) start, so
+        # the loop thread only buffers and never pays a flush's 4-8 ms nor shares the GIL with Rerun.
         self.viz = RunLog(
             self.run_id,
             self.station_id,
             path,
             spawn_viewer=live and has_screen,
             serve=live and not has_screen and role == "slave",
+            worker=True,
         )
 
     @classmethod
@@ -159,7 +162,10 @@ class StationProcess:
             rt.close()
             out = write_signals(self.signals, self.run_dir)
             remove_segments(self.run_dir, self.station_id)  # the complete file supersedes them
-            self.viz.close()
+            try:
+                self.viz.close()
+            except RuntimeError as exc:  # the worker died: the run's signals are whole, the recording is not
+                log.error("%s", exc)
         log.info("done: %d ticks, %d overruns; signals in %s", stats.ticks, stats.overruns, out)
         return 0
 

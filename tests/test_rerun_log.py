@@ -55,14 +55,12 @@ URDF = """<?xml version="1.0"?>
 """
 
 
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One two-station run, recorded once for the tests that read it."""
-    out = tmp_path_factory.mktemp("run")
+def _record(out: Path, *, worker: bool) -> Path:
+    """One two-station run into `out/rerun/{master,slave}.rrd`, in-process or through worker processes."""
     urdf = out / "two_link.urdf"
     urdf.write_text(URDF)
-    master = RunLog(RUN_ID, "master", out / "rerun" / "master.rrd")
-    slave = RunLog(RUN_ID, "slave", out / "rerun" / "slave.rrd")
+    master = RunLog(RUN_ID, "master", out / "rerun" / "master.rrd", worker=worker)
+    slave = RunLog(RUN_ID, "slave", out / "rerun" / "slave.rrd", worker=worker)
     slave.log_robot_urdf(urdf, JOINTS)
     for viz in (master, slave):
         viz.set_t0_ns(T0_NS)
@@ -87,6 +85,18 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One two-station run, recorded once (in-process) for the tests that read it."""
+    return _record(tmp_path_factory.mktemp("run"), worker=False)
+
+
+@pytest.fixture(scope="module")
+def worker_run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same run with each station's Rerun work in a worker process."""
+    return _record(tmp_path_factory.mktemp("worker_run"), worker=True)
+
+
 def _table(path: Path, entity: str):
     """All rows of `entity` in the file's first recording, as one pyarrow table sorted by time."""
     import pyarrow as pa
@@ -96,6 +106,23 @@ def _table(path: Path, entity: str):
     assert batches, f"no chunk for {entity} in {path.name}"
     table = pa.Table.from_batches([b.select([f.name for f in batches[0].schema]) for b in batches])
     return table.sort_by("time") if "time" in table.column_names else table
+
+
+def _contents(path: Path) -> dict[str, list[str]]:
+    """Every entity's rows (all columns but Rerun's row ids), sorted: what a recording holds, not how it
+    was chunked. `/__properties` holds the wall-clock start of the recording and is left out."""
+    import rerun as rr
+
+    rows: dict[str, list[str]] = {}
+    for chunk in rr.chunk.RrdReader(path).stream():
+        if chunk.entity_path == "/__properties":
+            continue
+        batch = chunk.to_record_batch()
+        names = [n for n in batch.schema.names if n != "rerun.controls.RowId"]
+        out = rows.setdefault(chunk.entity_path, [])
+        for row in batch.select(names).to_pylist():
+            out.append(repr(sorted(row.items())))
+    return {entity: sorted(r) for entity, r in rows.items()}
 
 
 def _free_port() -> int:
@@ -374,11 +401,19 @@ def test_no_display_spawn_warns_and_keeps_saving(
     assert _table(path, "/a").num_rows == 1
 
 
-def test_serve_streams_over_grpc_and_web_while_saving(tmp_path: Path) -> None:
+@pytest.mark.parametrize("worker", [False, True], ids=["in_process", "worker"])
+def test_serve_streams_over_grpc_and_web_while_saving(tmp_path: Path, worker: bool) -> None:
     grpc_port, web_port = _free_port(), _free_port()
     path = tmp_path / "served.rrd"
     viz = RunLog(
-        RUN_ID, "slave", path, serve=True, grpc_port=grpc_port, web_port=web_port, bind_ip="127.0.0.1"
+        RUN_ID,
+        "slave",
+        path,
+        serve=True,
+        grpc_port=grpc_port,
+        web_port=web_port,
+        bind_ip="127.0.0.1",
+        worker=worker,
     )
     try:
         assert viz.grpc_url == f"rerun+http://127.0.0.1:{grpc_port}/proxy"
@@ -408,3 +443,146 @@ def test_size_of_2000_ticks_of_20_scalars(tmp_path: Path) -> None:
     size = path.stat().st_size
     assert 0.5e6 < size < 2.5e6
     assert _table(path, "/sig/s7").num_rows == 2000
+
+
+def test_worker_mode_writes_the_same_recording(run_dir: Path, worker_run_dir: Path) -> None:
+    """Entities, timelines and every value (scalars, points, strips, joint transforms, texts, the URDF's
+    static data) equal the in-process recording's."""
+    import rerun as rr
+
+    for station in ("master", "slave"):
+        ours, theirs = run_dir / "rerun" / f"{station}.rrd", worker_run_dir / "rerun" / f"{station}.rrd"
+        verify_recording(theirs)
+        assert describe_recording(theirs) == describe_recording(ours)
+        a, b = _contents(ours), _contents(theirs)
+        assert a.keys() == b.keys()
+        for entity in a:
+            assert a[entity] == b[entity], entity
+    assert len(_contents(worker_run_dir / "rerun" / "slave.rrd")[f"/{JOINT_TRANSFORMS_ENTITY}/joint2"]) == 300
+    # The same batches: the same chunks.
+    for station, entity in (
+        ("master", "/loop/master/step_us"),
+        ("slave", f"/{JOINT_TRANSFORMS_ENTITY}/joint1"),
+    ):
+        sizes = [
+            sorted(
+                c.num_rows
+                for c in rr.chunk.RrdReader(d / "rerun" / f"{station}.rrd").stream()
+                if c.entity_path == entity
+            )
+            for d in (run_dir, worker_run_dir)
+        ]
+        assert sizes[0] == sizes[1] == [100, 200], (station, sizes)
+
+
+def test_worker_mode_station_side_never_imports_rerun(tmp_path: Path) -> None:
+    urdf = tmp_path / "two_link.urdf"
+    urdf.write_text(URDF)
+    path = tmp_path / "w.rrd"
+    code = f"""
+import os, sys
+from common.rerun_log import RunLog
+v = RunLog("r", "slave", {str(path)!r}, worker=True)
+v.log_robot_urdf({str(urdf)!r}, ["joint1", "joint2"])
+v.set_t0_ns(10**18)
+for i in range(450):
+    v.set_time_ns(10**18 + i * 10**7)
+    v.log_vector("f", [1.0, 2.0], ["x", "y"])
+    v.log_position("ee", [0.01 * i, 0.0, 0.0])
+    v.log_path_point("ee", [0.01 * i, 0.0, 0.0])
+    v.log_joint_positions([0.01 * i, 0.0])
+v.log_text("log", "end")
+pid = v._worker.pid
+v.close()
+gone = not os.path.exists(f"/proc/{{pid}}") or open(f"/proc/{{pid}}/stat").read().split()[2] == "Z"
+print("rerun" in sys.modules, "pyarrow" in sys.modules, v.dropped_batches, gone)
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True, timeout=60
+    )
+    assert out.stdout.split() == ["False", "False", "0", "True"], out.stderr
+    verify_recording(path)
+    assert _table(path, "/f/y").num_rows == 450
+    assert _table(path, f"/{JOINT_TRANSFORMS_ENTITY}/joint1").num_rows == 450
+
+
+def _stop_worker(viz: RunLog, sig: int) -> None:
+    assert viz._worker is not None
+    os.kill(viz._worker.pid, sig)
+
+
+def test_full_outbox_drops_and_counts_instead_of_blocking(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A worker that does not read (stopped): the pipe and then the outbox fill, later batches are dropped
+    whole and counted, and no call waits for the worker."""
+    import signal
+    import time
+
+    path = tmp_path / "stalled.rrd"
+    viz = RunLog(
+        RUN_ID, "slave", path, worker=True, flush_ticks=10, path_every=1, worker_outbox_bytes=300_000
+    )
+    _stop_worker(viz, signal.SIGSTOP)
+    worst_s, n = 0.0, 800
+    try:
+        with caplog.at_level(logging.WARNING, logger="common.rerun_log"):
+            for i in range(n):
+                t = time.perf_counter()
+                viz.set_time_ns(T0_NS + i * DT_NS)
+                worst_s = max(worst_s, time.perf_counter() - t)
+                viz.log_scalar("a", float(i))
+                viz.log_path_point("ee", [0.002 * i, 0.0, 0.0])  # ~4 MB of strips: > pipe + outbox
+            dropped = viz.dropped_batches
+    finally:
+        _stop_worker(viz, signal.SIGCONT)
+    assert dropped > 0
+    assert caplog.text.count("dropping batches") == 1
+    assert worst_s < 0.05, worst_s  # a blocked write would wait for ever
+    viz.close()  # waits for the worker: the last batch is not dropped
+    assert viz.dropped_batches == dropped
+    verify_recording(path)
+    # Whole batches of 10 ticks went missing, nothing else: the rest arrived intact.
+    assert _table(path, "/a").num_rows == n - 10 * dropped
+
+
+def test_killed_worker_leaves_the_station_running_and_close_reports_it(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    import signal
+
+    viz = RunLog(RUN_ID, "slave", tmp_path / "killed.rrd", worker=True, flush_ticks=10)
+    assert viz._worker is not None
+    _stop_worker(viz, signal.SIGKILL)
+    viz._worker._proc.wait(timeout=10)
+    with caplog.at_level(logging.WARNING, logger="common.rerun_log"):
+        for i in range(100):
+            viz.set_time_ns(T0_NS + i * DT_NS)
+            viz.log_scalar("a", float(i))
+            viz.log_text("log", "still here")
+    assert caplog.text.count("is gone") == 1
+    assert viz.dropped_batches >= 9
+    with pytest.raises(RuntimeError, match="died"):
+        viz.close()
+    viz.close()  # once is enough: the second call does nothing
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_worker_is_opted_out_of_analytics_and_yields_to_the_loop(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import common.rerun_log
+
+    monkeypatch.delenv("CI", raising=False)
+    with RunLog(RUN_ID, "slave", tmp_path / "a.rrd", worker=True) as viz:
+        assert viz._worker is not None
+        viz.flush()  # answered once the worker has read its configuration
+        pid = viz._worker.pid
+        env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+        ours = os.getpriority(os.PRIO_PROCESS, 0)
+        nice = os.getpriority(os.PRIO_PROCESS, pid)
+        policy = os.sched_getscheduler(pid)
+    assert b"CI=1" in env
+    assert common.rerun_log.WORKER_NICE > 0
+    assert nice == min(19, ours + common.rerun_log.WORKER_NICE)
+    assert policy == os.SCHED_OTHER
