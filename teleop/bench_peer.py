@@ -4,7 +4,9 @@
   stamped `MasterCommand`s on the station key, so both paths are measured interleaved in the same run.
 - `recv`: a raw Zenoh subscriber (latency = callback time − timestamp) beside a StationRuntime whose one
   inbox has a link of `--delay` (latency = the instant our link hands the message to the station − send_ns),
-  exactly the path a station's input takes.
+  exactly the path a station's input takes; each payload's arrival (the callback's stamp) is kept too, so a
+  delayed latency splits into the transport before the link and the link's release lateness (paired by
+  each message's epoch and sequence number).
 - `bare`: the station loop (same sleep-then-spin, same timing records) around a station that does nothing:
   the machine's own floor for loop jitter and overruns.
 """
@@ -43,12 +45,28 @@ class NullStation:
     def __init__(self, signals: SignalLog) -> None:
         self.signals = signals
         self.t0_ns = 0
+        self.received: list[tuple[int, int]] = []  # (epoch, seq) of each message, in receive order
 
     def receive(self, msg, now_ns: int) -> None:
         self.signals.record("latency_ns", now_ns, now_ns - msg.send_ns)
+        self.received.append((msg.epoch, msg.seq))
 
     def step(self, now_ns: int, publish) -> None:
         pass
+
+
+class TimedInbox(Inbox):
+    """An Inbox that also keeps each accepted message's arrival time, by (epoch, seq)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.arrivals_ns: dict[tuple[int, int], int] = {}
+
+    def push_payload(self, payload: bytes, arrival_ns: int):
+        msg = super().push_payload(payload, arrival_ns)
+        if msg is not None:
+            self.arrivals_ns[(msg.epoch, msg.seq)] = arrival_ns
+        return msg
 
 
 def run_pub(args) -> None:
@@ -86,7 +104,7 @@ def run_recv(args) -> None:
     stop = threading.Event()
     with zenoh.open(client_config(args.router)) as session:
         sub = session.declare_subscriber(RAW_KEY, on_raw)
-        inbox = Inbox("bench", MasterCommand, LinkConfig(delay_s=args.delay), signals, {"master"})
+        inbox = TimedInbox("bench", MasterCommand, LinkConfig(delay_s=args.delay), signals, {"master"})
         station = NullStation(signals)
         rt = StationRuntime(
             session,
@@ -108,6 +126,8 @@ def run_recv(args) -> None:
     out = {
         "raw_ns": raw_lat,
         "ours_ns": [int(v[0]) for v in ours.values] if ours else [],
+        "ours_receive_ns": list(ours.t_ns) if ours else [],
+        "ours_arrival_ns": [inbox.arrivals_ns.get(key) for key in station.received],  # paired by seq
         "delay_s": args.delay,
     }
     Path(args.out).write_text(json.dumps(out))
