@@ -15,7 +15,8 @@ record batch per group of entities (`RecordingStream.send_record_batch`) every `
 `set_time_ns`, or sooner when a live viewer is attached and the shared clock has moved on by `flush_period_s`
 (and on `flush`/`close`). Every send makes one chunk per entity in the file, and small chunks cost ~1 kB each,
 so file-only logging waits for full batches. Path line strips are buffered the same way; text logs and the
-URDF are rare, queued with their time and logged with the next batch through `rr.log`.
+URDF are rare, queued with their time and logged with the next batch through `rr.log` (in worker mode as a
+message of their own, which the outbox bound never drops: losing the URDF would lose the robot).
 
 Front and back: `RunLog` is the front, which buffers on the caller's thread and never touches Rerun; at a
 flush it hands one `_Batch` of raw columns to a back that owns the stream and builds the Arrow batches and
@@ -23,11 +24,14 @@ joint transforms (4-9 ms a flush on the slave). The default back (`_Back`) runs 
 offline runner and the tests use it. With `worker=True` (the station processes) the same `_Back` runs in a
 worker process (`_worker_main`, started by `subprocess` in the constructor): each batch goes pickled down a
 non-blocking pipe, bytes the pipe does not take wait in a bounded outbox for the next calls, whole batches
-beyond the bound are dropped and counted (`dropped_batches`), and a worker that dies stops the recording, not
-the station. The station process then never imports rerun or pyarrow (~95 MB less RSS), and a flush costs
-the loop thread ~0.6-0.7 ms instead of 7-9 ms (slave-like load on this 2-vCPU machine, measured by
-`teleop.rerun_flush_bench`). A worker thread instead would share the GIL with the loop (tried: +44 µs on
-the loop's median step).
+beyond the bound are dropped and counted (`dropped_batches`), and a worker that dies, or does not start,
+stops the recording, not the station. `close` has one deadline for all of it (WORKER_CLOSE_TIMEOUT_S, within
+the ~10 s a launcher or `docker stop` gives a station) and kills a worker that would not finish. The
+station process then never imports rerun or pyarrow (34 against 128 MB RSS), and a batch costs the loop
+thread ~1.0-1.1 ms (p50, the sending tick's ~0.55-0.6 ms plus the following ticks that feed the 64 kB pipe)
+instead of 6-7 ms (slave-like load on this 2-vCPU machine, measured by `teleop.rerun_flush_bench`). A worker
+thread instead would share the GIL with the loop (tried: +44 µs on the loop's median step). The worker mode
+needs POSIX (pass_fds, non-blocking pipes); elsewhere `worker=True` runs the back in-process.
 
 Robot: the URDF goes through Rerun's built-in URDF importer (`log_file_from_path`, static, under
 `world/robot`), which since Rerun 0.28 names one transform frame per link and logs the joint origins to
@@ -53,7 +57,7 @@ import logging
 import os
 import pickle
 import re
-import select
+import selectors
 import signal
 import socket
 import struct
@@ -67,11 +71,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-try:
-    import fcntl
-except ImportError:  # not on Windows; the pipe keeps its default size there
-    fcntl = None  # type: ignore[assignment]
 
 log = logging.getLogger(__name__)
 
@@ -94,9 +93,23 @@ WORKER_PIPE_BYTES: int | None = None
 # 400 logging ticks/s, worst tick that sends nothing, three pairs of runs: 3.6-5.3 ms at 0, 0.3-3.0 ms at 10).
 WORKER_NICE = 10
 WORKER_START_TIMEOUT_S = 60.0
-WORKER_CLOSE_TIMEOUT_S = 60.0  # for the rest of the batches and the footer
-WORKER_EXIT_TIMEOUT_S = 10.0  # after the close, before the worker is killed
+# One deadline for the whole of a worker-mode close (rest of the outbox, footer, exit): the launcher
+# (teleop/launcher.py `_stop`) and `docker stop` give a station 10 s before SIGKILL, and the station still
+# has to exit after this.
+WORKER_CLOSE_TIMEOUT_S = 8.0
+# The last part of that deadline, kept for the worker to finish once its input ends: what the pipe still
+# holds (<= 64 kB, about one batch), the footer and its exit. Bytes still in the outbox by then are dropped.
+WORKER_FINISH_S = 2.0
+# How long the worker's own final flush may wait for a live sink (viewer, server) before it drops it
+# and writes the footer: within WORKER_FINISH_S, or the station kills it first.
+WORKER_FINAL_FLUSH_S = 1.0
+# After its input ended, the worker exits by SIGALRM if finishing still hangs: with the station dead
+# nobody else would end it.
+WORKER_WATCHDOG_S = 60
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
+# The worker mode needs POSIX: pass_fds, non-blocking pipes and selectors on them; elsewhere Rerun runs
+# in-process.
+_WORKER_SUPPORTED = os.name == "posix"
 
 # Column kinds of the tick buffer; each maps to one Rerun component.
 _SCALAR = "scalar"  # Scalars:scalars, one float64
@@ -230,10 +243,9 @@ class _Column:
     over raw memory, which the worker mode pickles as one copy instead of an object per sample (a slave
     batch of 200 ticks: 0.27-0.46 ms against ~1.0 ms from lists)."""
 
-    __slots__ = ("kind", "t_ns", "values", "add")
+    __slots__ = ("t_ns", "values", "add")
 
     def __init__(self, kind: str) -> None:
-        self.kind = kind
         self.t_ns = array("q")
         self.values: Any
         if kind == _SCALAR:
@@ -392,6 +404,9 @@ class RunLog:
         cfg = _SinkConfig(
             run_id, station, self.path, spawn_viewer, serve, viewer_port, grpc_port, web_port, bind_ip
         )
+        if worker and not _WORKER_SUPPORTED:
+            log.info("RunLog %s: worker mode needs POSIX; Rerun runs in this process", station)
+            worker = False
         back: _Back | _WorkerClient
         if worker:
             back = self._worker = _WorkerClient(cfg, worker_outbox_bytes)
@@ -399,7 +414,10 @@ class RunLog:
             back = _Back(cfg)
         if not back.has_sinks:  # only a viewer was asked for and none came up: do not buffer for ever
             log.warning("RunLog %s: no file and no live viewer; logging disabled", station)
-            back.close()
+            try:
+                back.close()
+            except RuntimeError as exc:  # a worker that did not start: warned about already
+                log.warning("%s", exc)
             self.enabled = False
             return
         self.grpc_url = back.grpc_url
@@ -411,6 +429,11 @@ class RunLog:
     def dropped_batches(self) -> int:
         """Batches dropped because the worker fell behind (full outbox) or died; 0 in-process."""
         return self._worker.dropped if self._worker is not None else 0
+
+    def worker_peak_rss_mb(self) -> float | None:
+        """The worker's peak resident memory so far (VmHWM, MB) while it runs; None without a running
+        worker or off Linux."""
+        return self._worker.peak_rss_mb() if self._worker is not None else None
 
     # --- time -------------------------------------------------------------------------------------------
 
@@ -543,12 +566,13 @@ class RunLog:
         """Send buffered samples and wait until the sinks (file, viewer) have them."""
         if self._back is None:
             return
-        self._flush_buffers(wait=True)
-        self._back.flush()
+        deadline = time.monotonic() + FLUSH_TIMEOUT_S
+        self._flush_buffers(deadline=deadline)
+        self._back.flush(deadline)
 
-    def _flush_buffers(self, *, wait: bool = False) -> None:
-        """Hand what is buffered to the back as one batch; `wait` (flush, close: off the loop) may wait for
-        a lagging worker rather than drop."""
+    def _flush_buffers(self, *, deadline: float | None = None) -> None:
+        """Hand what is buffered to the back as one batch; with a `deadline` (flush, close: off the loop)
+        wait until then for a lagging worker rather than drop."""
         with self._lock:
             columns, self._columns = self._columns, {}
             joint_t, joint_q = self._joint_t_ns, self._joint_q
@@ -568,7 +592,7 @@ class RunLog:
                 times.append(t_ns)
             # One array per distinct time column: the worker's pickle writes it once, not ~35 times.
             cols.append((entity, kind, t_ns, col.values))
-        self._back.send(_Batch(self._t0_ns, ops, cols, joint_t, joint_q), wait=wait)
+        self._back.send(_Batch(self._t0_ns, ops, cols, joint_t, joint_q), deadline=deadline)
 
     # --- direct logs ------------------------------------------------------------------------------------
 
@@ -644,19 +668,26 @@ class RunLog:
     def close(self) -> None:
         """Send what is buffered, finish the file (footer) and drop the sinks; safe to call twice.
 
-        In worker mode, raises RuntimeError (after the rest is cleaned up) when the worker died: the file
-        then lacks data and may lack its footer. Batches dropped while it lagged only make a warning."""
+        In worker mode all of it takes at most WORKER_CLOSE_TIMEOUT_S, and it raises RuntimeError (after
+        the rest is cleaned up) when the worker died or had to be killed: the file then lacks data and may
+        lack its footer. Batches dropped while it lagged only make a warning."""
         back = self._back
         if back is None:
             return
+        start = time.monotonic()
+        if self._worker is not None:
+            deadline = start + WORKER_CLOSE_TIMEOUT_S
+            drain_by = deadline - WORKER_FINISH_S  # the rest is the worker's, to finish the file
+        else:
+            deadline = drain_by = start + FLUSH_TIMEOUT_S
         try:
             for name in self._paths:
                 if self._path_new.get(name):
                     self._log_path(name)  # the last few points
-            self._flush_buffers(wait=True)
+            self._flush_buffers(deadline=drain_by)
         finally:
             self._back = None
-            back.close()
+            back.close(deadline, started=start)
 
     def __enter__(self) -> RunLog:
         return self
@@ -673,7 +704,8 @@ def _urdf_joint_types(urdf_path: Path) -> dict[str, str]:
         root = ET.parse(urdf_path).getroot()
     except ET.ParseError as exc:
         raise ValueError(f"{urdf_path.name} is not valid XML: {exc}") from exc
-    return {j.get("name", ""): j.get("type", "") for j in root.iter("joint")}
+    # Direct children only: a <transmission> names its joints with <joint name=...> too, without a type.
+    return {j.get("name", ""): j.get("type", "") for j in root.findall("joint")}
 
 
 class _Back:
@@ -733,7 +765,7 @@ class _Back:
     def pump(self) -> None:
         """Nothing is ever queued here (the worker client's counterpart feeds its pipe)."""
 
-    def send(self, batch: _Batch, *, wait: bool = False) -> None:
+    def send(self, batch: _Batch, *, deadline: float | None = None) -> None:
         """Log the batch's direct logs in order, then its samples as one record batch per time column."""
         if self._rec is None:
             return
@@ -828,22 +860,23 @@ class _Back:
             self._synced_ns = (t_ns, t0_ns)
         self._rec.log(entity, rr.TextLog(text, level=level))
 
-    def flush(self) -> None:
-        """Wait until the sinks (file, viewer) have what was sent."""
+    def flush(self, deadline: float | None = None) -> None:
+        """Wait until the sinks (file, viewer) have what was sent, at most until `deadline` (monotonic)."""
         if self._rec is None:
             return
+        timeout_s = FLUSH_TIMEOUT_S if deadline is None else max(0.05, deadline - time.monotonic())
         try:
-            self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            self._rec.flush(timeout_sec=timeout_s)
         except RuntimeError as exc:  # a live sink (viewer gone, server down); the file sink is unaffected
             log.warning("Rerun flush of %s: %s", self.station, exc)
 
-    def close(self) -> None:
-        """Flush, finish the file (footer) and drop the sinks; safe to call twice."""
+    def close(self, deadline: float | None = None, *, started: float | None = None) -> None:
+        """Flush (until `deadline`), finish the file (footer) and drop the sinks; safe to call twice."""
         rec = self._rec
         if rec is None:
             return
         try:
-            self.flush()
+            self.flush(deadline)
         finally:
             self._rec = None
             rec.disconnect()
@@ -892,11 +925,32 @@ def _record_batch(t_ns: Any, t0_ns: int | None, cols: list[tuple[str, Any, Any]]
 # per buffer, the pickle, then the buffers' bytes.
 _HEADER = struct.Struct("<QI")
 _BUFFER_LEN = struct.Struct("<Q")
+# argv: data fd, reply fd, package root. SIGINT/SIGTERM are ignored before any import (the station decides
+# when the worker ends: a Ctrl-C or SIGTERM sent to the whole group must not cut the file before its
+# footer). The package root goes on sys.path only when the child does not find this very `common` as is:
+# appended when it finds none (a root inside site-packages, a non-editable install, must not precede the
+# standard library), first when it finds another copy (another checkout's editable install), whose
+# protocol may differ. PYTHONPATH is left alone.
 _WORKER_CODE = (
-    "import sys; from common.rerun_log import _worker_main; sys.exit(_worker_main(int(sys.argv[1])))"
+    "import signal\n"
+    "signal.signal(signal.SIGINT, signal.SIG_IGN); signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+    "import importlib.util, os, sys\n"
+    "spec, root = importlib.util.find_spec('common'), sys.argv[3]\n"
+    "here = [os.path.realpath(p) for p in (spec.submodule_search_locations or [])] if spec else []\n"
+    "if os.path.join(root, 'common') not in here:\n"
+    "    sys.path.insert(len(sys.path) if spec is None else 0, root)\n"
+    "from common.rerun_log import _worker_main\n"
+    "sys.exit(_worker_main(int(sys.argv[1]), int(sys.argv[2])))"
 )
 _PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # the folder holding this `common` package
-_F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031) if fcntl is not None else None
+
+
+def _wait_fd(fd: int, events: int, timeout_s: float) -> bool:
+    """Whether `fd` is ready for `events` (selectors.EVENT_READ/WRITE) within `timeout_s`; a selector, not
+    select.select, so that fds above FD_SETSIZE (1024) work."""
+    with selectors.DefaultSelector() as sel:
+        sel.register(fd, events)
+        return bool(sel.select(max(0.0, timeout_s)))
 
 
 class _WorkerClient:
@@ -916,6 +970,7 @@ class _WorkerClient:
         self._warned_full = False
         self._closed = False
         self._reply_buf = b""
+        self._seq = 0  # numbers the requests, so that a late answer to an earlier one is not taken for ours
         self.has_sinks: bool
         self.live: bool
         self.grpc_url: str | None
@@ -923,17 +978,16 @@ class _WorkerClient:
         reply_r, reply_w = os.pipe()
         if WORKER_PIPE_BYTES is not None:
             _set_pipe_size(data_w, WORKER_PIPE_BYTES)
-        # The worker imports this very package, whatever the caller's sys.path was.
-        env = {
-            **os.environ,
-            "PYTHONPATH": os.pathsep.join(filter(None, [str(_PACKAGE_ROOT), os.environ.get("PYTHONPATH")])),
-        }
         # subprocess is fork+exec at once, safe beside Zenoh's threads (a plain fork is not). It runs here,
         # before the control loop starts; the loop thread's SCHED_FIFO carries RESET_ON_FORK anyway, and
-        # the worker drops a real-time policy it would still inherit.
+        # the worker drops a real-time policy it would still inherit. stdin is /dev/null and the pipes are
+        # passed as extra fds, which the worker makes non-inheritable at once: a viewer it spawns must not
+        # hold them (the reply pipe would never see EOF, the data pipe never EPIPE).
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-c", _WORKER_CODE, str(reply_w)], stdin=data_r, pass_fds=(reply_w,), env=env
+                [sys.executable, "-c", _WORKER_CODE, str(data_r), str(reply_w), str(_PACKAGE_ROOT)],
+                stdin=subprocess.DEVNULL,
+                pass_fds=(data_r, reply_w),
             )
         finally:
             os.close(data_r)
@@ -942,21 +996,21 @@ class _WorkerClient:
         self._reply = reply_r
         self._enqueue((cfg, logging.getLogger().getEffectiveLevel(), WORKER_NICE), force=True, batch=False)
         os.set_blocking(data_w, False)
+        deadline = time.monotonic() + WORKER_START_TIMEOUT_S
         if cfg.path is not None and not (cfg.spawn_viewer or cfg.serve):
             # A file is all there is to it: no need to wait for the worker's ~0.5-2 s import of Rerun, which
             # then overlaps the station's own start (a worker that fails shows at the first send).
-            self._drain(WORKER_START_TIMEOUT_S)
+            self._drain(deadline)
             self.has_sinks, self.live, self.grpc_url = True, False, None
             log.info("Rerun worker of %s: pid %d", cfg.station, self._proc.pid)
             return
-        ready = self._wait_reply(WORKER_START_TIMEOUT_S) if self._drain(WORKER_START_TIMEOUT_S) else None
-        if ready is None:
-            self._kill()
-            os.close(self._fd)
-            os.close(self._reply)
-            raise RuntimeError(
-                f"the Rerun worker of {cfg.station} did not start (exit {self._proc.returncode}); see its log"
-            )
+        ready = self._wait_reply(deadline) if self._drain(deadline) else None
+        if ready is None:  # degrade as in file-only mode: no recording, the station goes on
+            if self._proc.poll() is None:
+                self._kill()
+            self._lost("it did not start")
+            self.has_sinks, self.live, self.grpc_url = cfg.path is not None, False, None
+            return
         self.has_sinks, self.live, self.grpc_url = ready["has_sinks"], ready["live"], ready["grpc_url"]
         log.info("Rerun worker of %s: pid %d", cfg.station, self._proc.pid)
 
@@ -964,15 +1018,33 @@ class _WorkerClient:
     def pid(self) -> int:
         return self._proc.pid
 
-    def send(self, batch: _Batch, *, wait: bool = False) -> None:
-        """Queue one batch for the worker and write what the pipe takes now; with `wait`, first wait
-        (up to WORKER_CLOSE_TIMEOUT_S) for the outbox to empty rather than drop the batch."""
-        if wait:
-            self._drain(WORKER_CLOSE_TIMEOUT_S)
+    def peak_rss_mb(self) -> float | None:
+        """VmHWM of the running worker in MB; None once it exited (poll reaps it: its pid may be reused)."""
+        if self._proc.poll() is not None:
+            return None
+        try:
+            status = Path(f"/proc/{self._proc.pid}/status").read_text()
+        except OSError:  # not Linux
+            return None
+        for line in status.splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+        return None
+
+    def send(self, batch: _Batch, *, deadline: float | None = None) -> None:
+        """Queue one batch for the worker and write what the pipe takes now; with a `deadline`, first wait
+        (until then) for the outbox to empty rather than drop the batch."""
+        if deadline is not None:
+            self._drain(deadline)
         if self._dead:
             self.dropped += 1
             return
-        self._enqueue(batch, force=wait)
+        if batch.ops and (batch.columns or batch.joint_t_ns):
+            # The URDF and text logs are tiny and rare, and losing the URDF loses the robot for the whole
+            # run: they go as a message of their own that the outbox bound never drops.
+            self._enqueue(_Batch(batch.t0_ns, batch.ops, [], array("q"), array("d")), force=True)
+            batch = _Batch(batch.t0_ns, [], batch.columns, batch.joint_t_ns, batch.joint_q)
+        self._enqueue(batch, force=deadline is not None or not (batch.columns or batch.joint_t_ns))
         self.pump()
 
     def _enqueue(self, obj: object, *, force: bool = False, batch: bool = True) -> None:
@@ -1024,10 +1096,7 @@ class _WorkerClient:
         if self._dead:
             return
         self._dead = True
-        self.dropped += sum(last for _, last in self._outbox)
-        self._outbox.clear()
-        self._outbox_bytes = 0
-        self.backlog = False
+        self._drop_outbox()
         log.warning(
             "Rerun worker of %s is gone (%s, exit %s): recording stopped, the station goes on",
             self.station,
@@ -1035,9 +1104,14 @@ class _WorkerClient:
             self._proc.poll(),
         )
 
-    def _drain(self, timeout_s: float) -> bool:
-        """Block until the outbox is written (close, flush, start only); False on timeout or death."""
-        deadline = time.monotonic() + timeout_s
+    def _drop_outbox(self) -> None:
+        self.dropped += sum(last for _, last in self._outbox)
+        self._outbox.clear()
+        self._outbox_bytes = 0
+        self.backlog = False
+
+    def _drain(self, deadline: float) -> bool:
+        """Block until the outbox is written (close, flush, start only); False at the deadline or death."""
         while True:
             self.pump()
             if self._dead:
@@ -1047,14 +1121,13 @@ class _WorkerClient:
             left = deadline - time.monotonic()
             if left <= 0.0:
                 return False
-            select.select([], [self._fd], [], left)
+            _wait_fd(self._fd, selectors.EVENT_WRITE, left)
 
-    def _wait_reply(self, timeout_s: float) -> dict[str, Any] | None:
-        """The worker's next reply line (JSON), or None on timeout or when it exited."""
-        deadline = time.monotonic() + timeout_s
+    def _wait_reply(self, deadline: float) -> dict[str, Any] | None:
+        """The worker's next reply line (JSON), or None at the deadline or when it exited."""
         while b"\n" not in self._reply_buf:
             left = deadline - time.monotonic()
-            if left <= 0.0 or not select.select([self._reply], [], [], left)[0]:
+            if left <= 0.0 or not _wait_fd(self._reply, selectors.EVENT_READ, left):
                 return None
             chunk = os.read(self._reply, 4096)
             if not chunk:
@@ -1063,68 +1136,81 @@ class _WorkerClient:
         line, self._reply_buf = self._reply_buf.split(b"\n", 1)
         return json.loads(line)
 
-    def _request(self, command: str, timeout_s: float) -> bool:
-        """Send a command after everything queued and wait for the worker's answer."""
+    def flush(self, deadline: float | None = None) -> None:
+        """Wait (until `deadline`) until the worker has sent everything to its sinks (file, viewer)."""
         if self._dead:
-            return False
-        self._enqueue(command, force=True, batch=False)
-        deadline = time.monotonic() + timeout_s
-        if not self._drain(timeout_s):
-            return False
-        while True:  # skips the start-up reply that nobody waited for
-            reply = self._wait_reply(max(0.0, deadline - time.monotonic()))
-            if reply is None or reply.get("done") == command:
-                return reply is not None
-
-    def flush(self) -> None:
-        """Wait until the worker has sent everything to its sinks (file, viewer)."""
-        if not self._request("flush", FLUSH_TIMEOUT_S) and not self._dead:
-            log.warning("Rerun worker of %s did not flush within %.0f s", self.station, FLUSH_TIMEOUT_S)
+            return
+        deadline = time.monotonic() + FLUSH_TIMEOUT_S if deadline is None else deadline
+        self._seq += 1
+        self._enqueue(("flush", self._seq), force=True, batch=False)
+        if self._drain(deadline):
+            while True:  # skips the start-up reply and answers to earlier requests that timed out
+                reply = self._wait_reply(deadline)
+                if reply is None:
+                    break
+                if reply.get("done") == "flush" and reply.get("seq") == self._seq:
+                    return
+        if not self._dead:
+            log.warning("Rerun worker of %s did not confirm a flush in time", self.station)
 
     def _kill(self) -> None:
         if self._proc.poll() is None:
             self._proc.kill()
         self._proc.wait()
 
-    def close(self) -> None:
-        """Send the rest, have the worker finish the file, wait for it; RuntimeError if it died."""
+    def close(self, deadline: float | None = None, *, started: float | None = None) -> None:
+        """Send the rest, end the worker's input, wait for it to finish the file, all until `deadline`
+        (default WORKER_CLOSE_TIMEOUT_S from now; `started`: when the caller's close began, for the
+        message); RuntimeError if it died or had to be killed."""
         if self._closed:
             return
         self._closed = True
+        start = time.monotonic() if started is None else started
+        deadline = start + WORKER_CLOSE_TIMEOUT_S if deadline is None else deadline
+        killed_after: float | None = None
         try:
-            finished = self._request("close", WORKER_CLOSE_TIMEOUT_S)
+            # The end of the input (EOF) is the worker's signal to finish the file; it needs the last
+            # WORKER_FINISH_S for that, so the outbox gets only what is left before.
+            drained = self._drain(deadline - WORKER_FINISH_S)
         finally:
-            self.dropped += sum(last for _, last in self._outbox)  # what a stalled worker never took
-            self._outbox.clear()
-            os.close(self._fd)  # EOF: a worker that missed the request finishes the file too
+            if self._outbox:
+                log.warning(
+                    "Rerun worker of %s: out of time, the rest of the outbox is dropped", self.station
+                )
+            self._drop_outbox()
+            os.close(self._fd)
             try:
-                self._proc.wait(timeout=WORKER_EXIT_TIMEOUT_S)
+                self._proc.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                log.warning("Rerun worker of %s did not exit; killing it", self.station)
                 self._kill()
+                killed_after = time.monotonic() - start
             os.close(self._reply)
         rc = self._proc.returncode
-        if self._dead or rc != 0:
+        what = f"{self.path} is incomplete" if self.path is not None else "the live view lacks the rest"
+        lost = f"{self.dropped} batches dropped, and the worker may not have written the last ones sent"
+        if killed_after is not None:
             raise RuntimeError(
-                f"the Rerun worker of {self.station} died (exit {rc}); {self.dropped} batches dropped, "
-                f"{self.path} is incomplete"
+                f"the Rerun worker of {self.station} did not finish and was killed after {killed_after:.1f} s"
+                f" of closing; {lost}; {what}"
             )
-        if not finished or self.dropped:
+        if self._dead or rc != 0:
+            raise RuntimeError(f"the Rerun worker of {self.station} died (exit {rc}); {lost}; {what}")
+        if not drained or self.dropped:
+            where = self.path if self.path is not None else "the live view"
             log.warning(
-                "Rerun worker of %s: %d batches dropped%s; %s lacks them",
-                self.station,
-                self.dropped,
-                "" if finished else ", and it did not confirm the close",
-                self.path,
+                "Rerun worker of %s: %d batches dropped; %s lacks them", self.station, self.dropped, where
             )
 
 
 def _set_pipe_size(fd: int, size: int) -> None:
     """Resize a pipe (Linux F_SETPIPE_SZ); keeps the old size where that is refused or unsupported."""
-    if _F_SETPIPE_SZ is None:
+    import fcntl  # POSIX, as the worker mode is
+
+    op = getattr(fcntl, "F_SETPIPE_SZ", None)  # Linux only
+    if op is None:
         return
     try:
-        fcntl.fcntl(fd, _F_SETPIPE_SZ, size)
+        fcntl.fcntl(fd, op, size)
     except OSError as exc:  # above /proc/sys/fs/pipe-max-size or the user's pipe quota
         log.debug("pipe size not changed: %s", exc)
 
@@ -1147,16 +1233,28 @@ def _read_message(stream: Any) -> Any:
     return pickle.loads(chunks[0], buffers=chunks[1:])
 
 
-def _worker_main(reply_fd: int) -> int:
-    """The worker process: run the messages read from stdin on a `_Back`; exit at "close" or end of file."""
-    # The station decides when this ends (close, or end of file when it exits): a Ctrl-C or a SIGTERM sent
-    # to the whole group must not cut the file before its footer.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # never compete with a real-time loop
-    reply = os.fdopen(reply_fd, "w", buffering=1)
-    stdin = sys.stdin.buffer
+def _leave_realtime() -> str | None:
+    """Drop an inherited real-time policy (FIFO, RR, DEADLINE): the worker must never preempt a real-time
+    loop. BATCH and IDLE stay: they already yield, and leaving IDLE needs CAP_SYS_NICE. An error message,
+    or None."""
+    if not hasattr(os, "sched_getscheduler"):
+        return None
+    realtime = {os.SCHED_FIFO, os.SCHED_RR, getattr(os, "SCHED_DEADLINE", os.SCHED_FIFO)}
+    try:
+        policy = os.sched_getscheduler(0)
+        if policy in realtime:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError as exc:
+        return f"could not leave the real-time scheduling policy it inherited: {exc}"
+    return None
+
+
+def _worker_main(data_fd: int, reply_fd: int) -> int:
+    """The worker process: run the messages read from `data_fd` on a `_Back`; exit at end of file."""
+    os.set_inheritable(data_fd, False)  # first: a viewer spawned later must not hold our pipes
+    os.set_inheritable(reply_fd, False)
+    sched_error = _leave_realtime()
+    stdin = os.fdopen(data_fd, "rb")
     first = _read_message(stdin)
     if first is None:
         return 1
@@ -1168,10 +1266,14 @@ def _worker_main(reply_fd: int) -> int:
         format=f"%(asctime)s [{cfg.station} rerun worker] %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    if sched_error:
+        log.warning("Rerun worker of %s %s", cfg.station, sched_error)
 
     def answer(**fields: Any) -> None:
+        # Raw writes on the fd, not a file object: one left with unflushed bytes after a broken pipe
+        # prints "Exception ignored" at exit.
         try:
-            reply.write(json.dumps(fields) + "\n")
+            os.write(reply_fd, (json.dumps(fields) + "\n").encode())
         except OSError:  # the station stopped listening; the file is what matters
             pass
 
@@ -1180,19 +1282,20 @@ def _worker_main(reply_fd: int) -> int:
     try:
         while True:
             msg = _read_message(stdin)
-            if msg is None or msg == "close":  # end of file: the station is gone; finish the file
+            if msg is None:  # end of file: the station closes us or is gone; finish the file
                 break
-            if msg == "flush":
+            if isinstance(msg, tuple) and msg[0] == "flush":
                 back.flush()
-                answer(done="flush")
+                answer(done="flush", seq=msg[1])
                 continue
             try:
                 back.send(msg)
             except Exception:  # one bad batch must not lose the rest of the recording
                 log.exception("Rerun %s: a batch was not logged", cfg.station)
     finally:
-        back.close()
-    answer(done="close")
+        signal.alarm(WORKER_WATCHDOG_S)  # SIGALRM ends a finish that hangs, with nobody left to kill us
+        back.close(time.monotonic() + WORKER_FINAL_FLUSH_S)
+        os.close(reply_fd)
     return 0
 
 

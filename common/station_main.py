@@ -160,6 +160,9 @@ class StationProcess:
             stats = rt.run()
         finally:
             rt.close()
+            # Beside the station's own peak_rss_mb (teleop.bench reports both); read before the close,
+            # while the worker still runs, and before the signals are written.
+            self.signals.meta["rerun_worker_peak_rss_mb"] = self.viz.worker_peak_rss_mb()
             out = write_signals(self.signals, self.run_dir)
             remove_segments(self.run_dir, self.station_id)  # the complete file supersedes them
             try:

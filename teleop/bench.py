@@ -408,12 +408,15 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
         raise RuntimeError(f"teleop up failed ({up.returncode}):\n{output[-3000:]}")
     m = json.loads((out / "metrics.json").read_text())
     res = {"loop": m["loop"], "cpu_percent": cpu, "delay": m["delay"]}
-    rss = {}
+    rss, worker_rss = {}, {}
     for role in ("master", "copilot", "slave"):
         f = out / "signals" / f"{role}.json"
         if f.exists():
-            rss[role] = msgspec.json.decode(f.read_bytes())["meta"].get("peak_rss_mb")
+            meta = msgspec.json.decode(f.read_bytes())["meta"]
+            rss[role] = meta.get("peak_rss_mb")
+            worker_rss[role] = meta.get("rerun_worker_peak_rss_mb")
     res["rss_mb"] = rss
+    res["rerun_worker_rss_mb"] = worker_rss  # each station's Rerun worker process, beside its own
     rec = out / "recording.rrd"
     res["rerun_mb_per_min"] = rec.stat().st_size / 1e6 / (duration_s / 60.0) if rec.exists() else None
     if bare is not None:
@@ -563,6 +566,7 @@ def contract_summary(res: dict) -> dict:
     s["offline_realtime_factor"] = res["offline"]["realtime_factor"]
     s["rss_mb"] = k100["rss_mb"]
     s["rss_mb_total_up"] = sum(v for v in k100["rss_mb"].values() if v)
+    s["rerun_worker_rss_mb"] = k100.get("rerun_worker_rss_mb")  # beside rss_mb: the stations' Rerun workers
     s["rerun_mb_per_min_100hz"] = k100["rerun_mb_per_min"]
     return s
 

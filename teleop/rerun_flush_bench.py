@@ -5,11 +5,18 @@ RSS says what it imported) and logs like the slave at each logging tick: ~30 sca
 values and the end effector's path strip; it times every `set_time_ns` (the call that triggers a flush every
 `flush_ticks` = 200 ticks) and the whole tick's logging. Ticks are paced at `--rate` (default 400/s, four
 times the slave's 100 logging ticks/s, to keep the run short; a batch holds the same 200 ticks either way).
+
+In worker mode a batch bigger than the pipe (64 kB) is written over several ticks: the sending tick writes
+what the pipe takes and the next ticks' `set_time_ns` the rest, as the worker reads. `batch_total` is the
+loop thread's whole time for one batch: the sending tick's `set_time_ns` plus those of the ticks that found
+bytes of it still waiting (`retry_ticks` of them). Automatic GC is off and everything allocated before is
+frozen during the measured loop, as in `common.runtime`'s loop.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import os
@@ -58,15 +65,29 @@ def run_mode(mode: str, flushes: int, rate_hz: float, out: Path) -> dict:
     t0 = 1_800_000_000_000_000_000
     viz.set_t0_ns(t0)
     flush_dt, other_dt, tick_dt = [], [], []
+    batch_total: list[float] = []  # per batch: its sending tick's set_time_ns + the retries that fed it
+    retries: list[int] = []
+    back = viz._back
     period = 1.0 / rate_hz
+    # As the station's loop does (common.runtime): no collection may land in a measured tick.
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     next_wake = time.perf_counter()
     for i in range(flushes * 200):
         a = 0.02 * i
         p = (0.5 + 0.1 * np.cos(a), 0.1 * np.sin(a), 0.4 + 0.01 * np.sin(3 * a))  # 2 mm a tick: path grows
+        owed = back is not None and back.backlog  # this call feeds the pipe with the last batch's rest
         start = time.perf_counter()
         viz.set_time_ns(t0 + i * 10_000_000)
         mid = time.perf_counter()
         sent = viz._pending == 0 and i > 0  # set_time_ns just sent the buffers
+        if sent:
+            batch_total.append(mid - start)
+            retries.append(0)
+        elif owed and batch_total:
+            batch_total[-1] += mid - start
+            retries[-1] += 1
         for name in ("target", "delayed", "restored", "copilot", "final"):
             viz.log_position(name, p)
         viz.log_vector("weights/copilot", (0.5, 0.5, 0.5), ("x", "y", "z"))
@@ -81,10 +102,13 @@ def run_mode(mode: str, flushes: int, rate_hz: float, out: Path) -> dict:
         tick_dt.append(end - start)
         next_wake += period
         time.sleep(max(0.0, next_wake - time.perf_counter()))
+    gc.enable()
+    gc.unfreeze()
     res = {
         "mode": mode,
         "first_flush_us": flush_dt[0] * 1e6,  # warm-up (first use of Rerun's code paths), kept apart
         "flush_set_time_ns": _pct(flush_dt[1:]) | {"n": len(flush_dt) - 1},
+        "batch_total": _pct(batch_total[1:]) | {"retry_ticks_max": max(retries[1:], default=0)},
         "other_set_time_ns": _pct(other_dt),
         "tick_logging": _pct(tick_dt),
         "station_rss_mb": _rss_mb(),
@@ -93,6 +117,7 @@ def run_mode(mode: str, flushes: int, rate_hz: float, out: Path) -> dict:
     }
     if viz._worker is not None:
         res["worker_rss_mb"] = _rss_mb(viz._worker.pid)
+        res["worker_peak_rss_mb"] = viz.worker_peak_rss_mb()
     t = time.perf_counter()
     viz.close()
     res["close_s"] = time.perf_counter() - t

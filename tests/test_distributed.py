@@ -131,6 +131,9 @@ def test_up_recording_verifies(up_run):
     rec = up_run / "recording.rrd"
     assert rec.exists() and rec.stat().st_size > 10_000
     verify_recording(rec)
+    for role in ("master", "copilot", "slave"):  # each station's Rerun worker, measured while it ran
+        meta = json.loads((up_run / "signals" / f"{role}.json").read_text())["meta"]
+        assert 20.0 < meta["rerun_worker_peak_rss_mb"] < 4000.0, role
 
 
 def test_metrics_command_reproduces_metrics_json(up_run, tmp_path):

@@ -421,12 +421,17 @@ def test_serve_streams_over_grpc_and_web_while_saving(tmp_path: Path, worker: bo
             pass
         with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=5.0) as page:
             assert page.status == 200 and b"<html" in page.read().lower()
-        viz.set_time_ns(T0_NS)
-        viz.log_scalar("a", 1.0)
+        for i in range(100):  # 1 s of shared clock: five live flush periods of 0.2 s, far below 200 ticks
+            viz.set_time_ns(T0_NS + i * DT_NS)
+            viz.log_scalar("a", float(i))
     finally:
         viz.close()
     verify_recording(path)
-    assert _table(path, "/a").num_rows == 1
+    assert _table(path, "/a").num_rows == 100
+    import rerun as rr
+
+    chunks = [c.num_rows for c in rr.chunk.RrdReader(path).stream() if c.entity_path == "/a"]
+    assert len(chunks) >= 4, chunks  # sent every flush period, not only at close
 
 
 def test_size_of_2000_ticks_of_20_scalars(tmp_path: Path) -> None:
@@ -517,6 +522,7 @@ def test_full_outbox_drops_and_counts_instead_of_blocking(
     """A worker that does not read (stopped): the pipe and then the outbox fill, later batches are dropped
     whole and counted, and no call waits for the worker."""
     import signal
+    import threading
     import time
 
     path = tmp_path / "stalled.rrd"
@@ -524,6 +530,10 @@ def test_full_outbox_drops_and_counts_instead_of_blocking(
         RUN_ID, "slave", path, worker=True, flush_ticks=10, path_every=1, worker_outbox_bytes=300_000
     )
     _stop_worker(viz, signal.SIGSTOP)
+    # A write that blocked on the stopped worker would hang for ever: resume it after 30 s, so that such a
+    # write shows as a ~30 s tick below instead of a hung test.
+    rescue = threading.Timer(30.0, _stop_worker, (viz, signal.SIGCONT))
+    rescue.start()
     worst_s, n = 0.0, 800
     try:
         with caplog.at_level(logging.WARNING, logger="common.rerun_log"):
@@ -535,10 +545,12 @@ def test_full_outbox_drops_and_counts_instead_of_blocking(
                 viz.log_path_point("ee", [0.002 * i, 0.0, 0.0])  # ~4 MB of strips: > pipe + outbox
             dropped = viz.dropped_batches
     finally:
+        rescue.cancel()
         _stop_worker(viz, signal.SIGCONT)
     assert dropped > 0
     assert caplog.text.count("dropping batches") == 1
-    assert worst_s < 0.05, worst_s  # a blocked write would wait for ever
+    # No write waited for the worker (that would take 30 s); generous, for a loaded 2-core machine.
+    assert worst_s < 5.0, worst_s
     viz.close()  # waits for the worker: the last batch is not dropped
     assert viz.dropped_batches == dropped
     verify_recording(path)
@@ -551,20 +563,76 @@ def test_killed_worker_leaves_the_station_running_and_close_reports_it(
 ) -> None:
     import signal
 
-    viz = RunLog(RUN_ID, "slave", tmp_path / "killed.rrd", worker=True, flush_ticks=10)
+    path = tmp_path / "killed.rrd"
+    viz = RunLog(RUN_ID, "slave", path, worker=True, flush_ticks=10)
     assert viz._worker is not None
+    for i in range(20):
+        viz.set_time_ns(T0_NS + i * DT_NS)
+        viz.log_scalar("a", float(i))
+    viz.flush()  # these 20 are in the file
     _stop_worker(viz, signal.SIGKILL)
     viz._worker._proc.wait(timeout=10)
     with caplog.at_level(logging.WARNING, logger="common.rerun_log"):
-        for i in range(100):
+        for i in range(20, 120):
             viz.set_time_ns(T0_NS + i * DT_NS)
             viz.log_scalar("a", float(i))
             viz.log_text("log", "still here")
     assert caplog.text.count("is gone") == 1
     assert viz.dropped_batches >= 9
-    with pytest.raises(RuntimeError, match="died"):
+    with pytest.raises(
+        RuntimeError, match="died .*may not have written the last ones.*killed.rrd is incomplete"
+    ):
         viz.close()
     viz.close()  # once is enough: the second call does nothing
+    verify_recording(path, check_footers=False)  # what it wrote before it died is readable
+    with pytest.raises(RuntimeError, match="footer"):
+        verify_recording(path)
+    assert _table(path, "/a").num_rows == 20
+
+
+_POLICY_CODE = """
+import os, sys
+from pathlib import Path
+from common.rerun_log import RunLog, verify_recording
+policy = getattr(os, sys.argv[1])
+try:
+    os.sched_setscheduler(0, policy, os.sched_param(1 if policy == os.SCHED_FIFO else 0))
+except PermissionError:
+    print("refused")
+    raise SystemExit(0)
+viz = RunLog("r", "slave", Path(sys.argv[2]), worker=True)
+if policy == os.SCHED_FIFO:
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # only the worker's start needed it
+viz.set_time_ns(10**18)
+viz.log_scalar("a", 1.0)
+viz.flush()
+worker_policy = os.sched_getscheduler(viz._worker.pid)
+viz.close()
+verify_recording(Path(sys.argv[2]))
+print(worker_policy)
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="needs sched_setscheduler")
+@pytest.mark.parametrize(
+    ("inherited", "expected"), [("SCHED_FIFO", "SCHED_OTHER"), ("SCHED_IDLE", "SCHED_IDLE")]
+)
+def test_worker_leaves_a_real_time_policy_and_keeps_idle(
+    tmp_path: Path, inherited: str, expected: str
+) -> None:
+    """A station that starts the worker under SCHED_FIFO: the worker drops it (never preempts the loop).
+    Under SCHED_IDLE (allowed unprivileged, and leaving it is not): the worker keeps it and records."""
+    out = subprocess.run(
+        [sys.executable, "-c", _POLICY_CODE, inherited, str(tmp_path / "p.rrd")],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    if out.stdout.strip() == "refused":
+        pytest.skip(f"{inherited} not permitted here")
+    assert out.stdout.split()[-1] == str(getattr(os, expected)), out.stderr
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
@@ -581,8 +649,243 @@ def test_worker_is_opted_out_of_analytics_and_yields_to_the_loop(
         env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
         ours = os.getpriority(os.PRIO_PROCESS, 0)
         nice = os.getpriority(os.PRIO_PROCESS, pid)
-        policy = os.sched_getscheduler(pid)
     assert b"CI=1" in env
     assert common.rerun_log.WORKER_NICE > 0
     assert nice == min(19, ours + common.rerun_log.WORKER_NICE)
-    assert policy == os.SCHED_OTHER
+
+
+def test_urdf_with_a_transmission_loads(tmp_path: Path) -> None:
+    """ROS URDFs name their joints again in <transmission> (no type): only <robot>'s own joints count."""
+    urdf = tmp_path / "trans.urdf"
+    urdf.write_text(
+        URDF.replace(
+            "</robot>",
+            """  <transmission name="t1"><type>transmission_interface/SimpleTransmission</type>
+    <joint name="joint1">
+      <hardwareInterface>hardware_interface/PositionJointInterface</hardwareInterface>
+    </joint>
+    <actuator name="m1"><mechanicalReduction>1</mechanicalReduction></actuator>
+  </transmission>
+</robot>""",
+        )
+    )
+    path = tmp_path / "t.rrd"
+    with RunLog(RUN_ID, "slave", path) as viz:
+        viz.log_robot_urdf(urdf, JOINTS)
+        viz.set_time_ns(T0_NS)
+        viz.log_joint_positions([0.1, 0.2])
+    assert _table(path, f"/{JOINT_TRANSFORMS_ENTITY}/joint1").num_rows == 1
+
+
+def test_close_keeps_one_deadline_and_says_when_it_killed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A stopped worker with megabytes to read: close gives up at its one deadline (shortened here), kills
+    the worker and says so, instead of waiting for each step in turn."""
+    import signal
+    import time
+
+    import common.rerun_log as rl
+
+    monkeypatch.setattr(rl, "WORKER_CLOSE_TIMEOUT_S", 3.0)
+    monkeypatch.setattr(rl, "WORKER_FINISH_S", 1.0)
+    viz = RunLog(RUN_ID, "slave", tmp_path / "c.rrd", worker=True, flush_ticks=10, path_every=1)
+    viz.flush()
+    _stop_worker(viz, signal.SIGSTOP)
+    for i in range(400):
+        viz.set_time_ns(T0_NS + i * DT_NS)
+        viz.log_scalar("a", 1.0)
+        viz.log_path_point("ee", [0.002 * i, 0.0, 0.0])
+    assert viz._worker is not None and viz._worker.backlog
+    t = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"killed after 3\.\d s of closing; \d+ batches dropped"):
+        viz.close()
+    assert time.monotonic() - t < 3.0 + 1.0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_worker_pipes_are_not_inherited_by_what_it_spawns(tmp_path: Path) -> None:
+    """The worker's ends of both pipes are close-on-exec: a viewer it spawns must not hold them open."""
+    with RunLog(RUN_ID, "slave", tmp_path / "f.rrd", worker=True) as viz:
+        viz.flush()
+        w = viz._worker
+        assert w is not None
+        ours = {os.readlink(f"/proc/self/fd/{fd}") for fd in (w._fd, w._reply)}
+        theirs = {}
+        for fd in os.listdir(f"/proc/{w.pid}/fd"):
+            target = os.readlink(f"/proc/{w.pid}/fd/{fd}")
+            if target in ours:
+                info = Path(f"/proc/{w.pid}/fdinfo/{fd}").read_text()
+                flags = int(next(x for x in info.splitlines() if x.startswith("flags:")).split()[1], 8)
+                theirs[target] = flags & os.O_CLOEXEC
+    assert theirs.keys() == ours
+    assert all(theirs.values()), theirs
+
+
+@pytest.mark.parametrize("mode", ["file", "serve", "serve_no_file"])
+def test_a_worker_that_does_not_start_stops_the_recording_not_the_station(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, mode: str
+) -> None:
+    import common.rerun_log as rl
+
+    monkeypatch.setattr(rl, "_WORKER_CODE", "import sys; sys.exit(3)")
+    path = None if mode == "serve_no_file" else tmp_path / "x.rrd"
+    with caplog.at_level(logging.WARNING, logger="common.rerun_log"):
+        viz = RunLog(RUN_ID, "slave", path, serve=mode != "file", grpc_port=_free_port(), worker=True)
+        assert viz.grpc_url is None
+        for i in range(50):
+            viz.set_time_ns(T0_NS + i * DT_NS)
+            viz.log_scalar("a", float(i))
+        if mode == "serve_no_file":
+            assert not viz.enabled  # nothing left to record to
+            assert "the live view lacks the rest" in caplog.text  # no "None is incomplete"
+            viz.close()
+        else:
+            with pytest.raises(RuntimeError, match="died"):
+                viz.close()
+    if mode != "file":  # file-only: the death shows at the first write after it, here perhaps only at close
+        assert caplog.text.count("is gone") == 1
+
+
+def test_a_full_outbox_still_delivers_the_urdf_and_texts(tmp_path: Path) -> None:
+    """The outbox bound drops sample batches, never the robot model nor the text logs riding with them."""
+    urdf = tmp_path / "two_link.urdf"
+    urdf.write_text(URDF)
+    path = tmp_path / "u.rrd"
+    viz = RunLog(RUN_ID, "slave", path, worker=True, flush_ticks=10, worker_outbox_bytes=1)  # always full
+    viz.set_time_ns(T0_NS)
+    viz.log_scalar("a", 0.0)
+    viz.log_robot_urdf(urdf, JOINTS)
+    for i in range(1, 50):
+        viz.set_time_ns(T0_NS + i * DT_NS)
+        viz.log_scalar("a", float(i))
+        viz.log_joint_positions([0.0, 0.0])
+        if i == 25:
+            viz.log_text("log", "mid-run")
+    dropped = viz.dropped_batches
+    viz.close()
+    assert dropped >= 4
+    verify_recording(path)
+    entities = describe_recording(path).entity_paths
+    assert {"/tf_static", "/log"} <= entities
+    assert "/world/robot/two_link/visual_geometries/link1/visual_0" in entities
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_worker_keeps_the_environment_and_finds_the_package_from_anywhere(tmp_path: Path) -> None:
+    """Started from a folder where `common` is not importable as this checkout's (not at all, or, in a venv
+    with another checkout installed in editable mode, only as that one's) and without PYTHONPATH, the
+    worker still runs this checkout's code, and its PYTHONPATH is left as it was: a package root inside
+    site-packages (a non-editable install) must not precede the standard library."""
+    path = tmp_path / "e.rrd"
+    code = f"""
+import sys
+sys.path.insert(0, {str(REPO)!r})
+from pathlib import Path
+from common.rerun_log import RunLog
+v = RunLog("r", "slave", Path({str(path)!r}), worker=True)
+v.set_time_ns(10**18)
+v.log_scalar("a", 1.0)
+v.flush()
+env = Path(f"/proc/{{v._worker.pid}}/environ").read_bytes().split(b"\\0")
+v.close()
+print(any(e.startswith(b"PYTHONPATH=") for e in env))
+"""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False"], out.stderr
+    verify_recording(path)
+    assert _table(path, "/a").num_rows == 1
+
+
+def test_off_posix_worker_mode_falls_back_to_in_process(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    import common.rerun_log as rl
+
+    monkeypatch.setattr(rl, "_WORKER_SUPPORTED", False)
+    path = tmp_path / "n.rrd"
+    with caplog.at_level(logging.INFO, logger="common.rerun_log"):
+        with RunLog(RUN_ID, "slave", path, worker=True) as viz:
+            assert viz._worker is None
+            viz.set_time_ns(T0_NS)
+            viz.log_scalar("a", 1.0)
+    assert caplog.text.count("worker mode needs POSIX") == 1
+    assert _table(path, "/a").num_rows == 1
+
+
+def test_a_stale_flush_answer_does_not_confirm_a_later_flush(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The answer to an earlier request that timed out is in the reply pipe; a stopped worker cannot answer
+    the new one, so the new flush must time out, not take the old answer."""
+    import signal
+    import time
+
+    with RunLog(RUN_ID, "slave", tmp_path / "s.rrd", worker=True) as viz:
+        viz.flush()
+        w = viz._worker
+        assert w is not None
+        w._seq += 1
+        w._enqueue(("flush", w._seq), force=True, batch=False)  # a request whose answer nobody reads
+        w.pump()
+        deadline = time.monotonic() + 10.0
+        while not select_readable(w._reply) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        _stop_worker(viz, signal.SIGSTOP)
+        try:
+            with caplog.at_level(logging.WARNING, logger="common.rerun_log"):
+                w.flush(time.monotonic() + 0.5)
+        finally:
+            _stop_worker(viz, signal.SIGCONT)
+        assert "did not confirm a flush" in caplog.text
+        viz.flush()  # and the next one gets its own answer
+    assert caplog.text.count("did not confirm a flush") == 1
+
+
+def select_readable(fd: int) -> bool:
+    import select
+
+    return bool(select.select([fd], [], [], 0)[0])
+
+
+def test_worker_outlives_sigint_and_sigterm_and_exits_quietly_on_a_broken_reply_pipe(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """SIGINT/SIGTERM (a Ctrl-C or a stop sent to the whole group) do not cut the file; a station that
+    stopped reading replies makes no "Exception ignored" noise at the worker's exit."""
+    import signal
+
+    path = tmp_path / "q.rrd"
+    viz = RunLog(RUN_ID, "slave", path, worker=True, flush_ticks=10)
+    viz.flush()
+    assert viz._worker is not None
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        _stop_worker(viz, sig)
+    w = viz._worker
+    os.close(w._reply)  # the station no longer reads: the worker's next answer hits a broken pipe
+    w._reply, closed_end = os.pipe()  # something to wait on and close that reads as EOF at once
+    os.close(closed_end)
+    for i in range(30):
+        viz.set_time_ns(T0_NS + i * DT_NS)
+        viz.log_scalar("a", float(i))
+    viz.flush()  # answered into the broken pipe
+    viz.close()
+    assert w._proc.returncode == 0
+    verify_recording(path)
+    assert _table(path, "/a").num_rows == 30
+    assert "Exception ignored" not in capfd.readouterr().err
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_worker_peak_rss_is_read_while_it_runs(tmp_path: Path) -> None:
+    with RunLog(RUN_ID, "slave", tmp_path / "m.rrd", worker=True) as viz:
+        viz.flush()  # the worker has imported Rerun by now
+        peak = viz.worker_peak_rss_mb()
+    assert peak is not None and 20.0 < peak < 4000.0
+    assert viz.worker_peak_rss_mb() is None  # exited
+    with RunLog(RUN_ID, "slave", tmp_path / "i.rrd") as viz:
+        assert viz.worker_peak_rss_mb() is None  # in-process: no worker
