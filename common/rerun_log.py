@@ -100,6 +100,9 @@ WORKER_CLOSE_TIMEOUT_S = 8.0
 # The last part of that deadline, kept for the worker to finish once its input ends: what the pipe still
 # holds (<= 64 kB, about one batch), the footer and its exit. Bytes still in the outbox by then are dropped.
 WORKER_FINISH_S = 2.0
+# With a live sink (viewer, gRPC server) the worker's finish gets this much of the deadline instead:
+# Rerun's gRPC sink waits up to 5 s for a final connection attempt when the viewer is gone (measured).
+WORKER_FINISH_LIVE_S = 6.5
 # How long the worker's own final flush may wait for a live sink (viewer, server) before it drops it
 # and writes the footer: within WORKER_FINISH_S, or the station kills it first.
 WORKER_FINAL_FLUSH_S = 1.0
@@ -888,11 +891,21 @@ def _spawn_viewer(rr: Any, port: int) -> Any:
         log.warning("no display ($DISPLAY/$WAYLAND_DISPLAY unset): Rerun viewer not spawned")
         return None
     cli = rerun_cli()
+    # A worker ignores SIGINT/SIGTERM (the station ends it), and exec keeps ignored signals: give the
+    # viewer the default handlers back, so Ctrl-C or kill still stop it.
+    ignored = {
+        sig: signal.signal(sig, signal.SIG_DFL)
+        for sig in (signal.SIGINT, signal.SIGTERM)
+        if signal.getsignal(sig) is signal.SIG_IGN
+    }
     try:
         rr.spawn(port=port, connect=False, executable_path=cli[0] if len(cli) == 1 else None)
     except Exception as exc:  # the viewer is a convenience: never let it stop a run
         log.warning("could not spawn the Rerun viewer: %s", exc)
         return None
+    finally:
+        for sig in ignored:
+            signal.signal(sig, signal.SIG_IGN)
     if not _port_open(port):
         log.warning("Rerun viewer did not come up on port %d; not streaming to it", port)
         return None
@@ -1170,8 +1183,8 @@ class _WorkerClient:
         killed_after: float | None = None
         try:
             # The end of the input (EOF) is the worker's signal to finish the file; it needs the last
-            # WORKER_FINISH_S for that, so the outbox gets only what is left before.
-            drained = self._drain(deadline - WORKER_FINISH_S)
+            # WORKER_FINISH_S for that (more with a live sink), so the outbox gets only what is left before.
+            drained = self._drain(deadline - (WORKER_FINISH_LIVE_S if self.live else WORKER_FINISH_S))
         finally:
             if self._outbox:
                 log.warning(

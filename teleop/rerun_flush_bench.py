@@ -73,37 +73,40 @@ def run_mode(mode: str, flushes: int, rate_hz: float, out: Path) -> dict:
     gc.collect()
     gc.freeze()
     gc.disable()
-    next_wake = time.perf_counter()
-    for i in range(flushes * 200):
-        a = 0.02 * i
-        p = (0.5 + 0.1 * np.cos(a), 0.1 * np.sin(a), 0.4 + 0.01 * np.sin(3 * a))  # 2 mm a tick: path grows
-        owed = back is not None and back.backlog  # this call feeds the pipe with the last batch's rest
-        start = time.perf_counter()
-        viz.set_time_ns(t0 + i * 10_000_000)
-        mid = time.perf_counter()
-        sent = viz._pending == 0 and i > 0  # set_time_ns just sent the buffers
-        if sent:
-            batch_total.append(mid - start)
-            retries.append(0)
-        elif owed and batch_total:
-            batch_total[-1] += mid - start
-            retries[-1] += 1
-        for name in ("target", "delayed", "restored", "copilot", "final"):
-            viz.log_position(name, p)
-        viz.log_vector("weights/copilot", (0.5, 0.5, 0.5), ("x", "y", "z"))
-        viz.log_vector("force/measured", (0.1, 0.2, 9.8), ("x", "y", "z"))
-        viz.log_scalar("loop/slave/step_us", 500.0)
-        viz.log_scalar("loop/slave/start_lateness_us", 20.0)
-        viz.log_joint_positions([0.01 * a] * 7)
-        viz.log_position("ee", p)
-        viz.log_path_point("ee", p)
-        end = time.perf_counter()
-        (flush_dt if sent else other_dt).append(mid - start)
-        tick_dt.append(end - start)
-        next_wake += period
-        time.sleep(max(0.0, next_wake - time.perf_counter()))
-    gc.enable()
-    gc.unfreeze()
+    try:
+        next_wake = time.perf_counter()
+        for i in range(flushes * 200):
+            a = 0.02 * i
+            # 2 mm a tick: the path grows
+            p = (0.5 + 0.1 * np.cos(a), 0.1 * np.sin(a), 0.4 + 0.01 * np.sin(3 * a))
+            owed = back is not None and back.backlog  # this call feeds the pipe with the last batch's rest
+            start = time.perf_counter()
+            viz.set_time_ns(t0 + i * 10_000_000)
+            mid = time.perf_counter()
+            sent = viz._pending == 0 and i > 0  # set_time_ns just sent the buffers
+            if sent:
+                batch_total.append(mid - start)
+                retries.append(0)
+            elif owed and batch_total:
+                batch_total[-1] += mid - start
+                retries[-1] += 1
+            for name in ("target", "delayed", "restored", "copilot", "final"):
+                viz.log_position(name, p)
+            viz.log_vector("weights/copilot", (0.5, 0.5, 0.5), ("x", "y", "z"))
+            viz.log_vector("force/measured", (0.1, 0.2, 9.8), ("x", "y", "z"))
+            viz.log_scalar("loop/slave/step_us", 500.0)
+            viz.log_scalar("loop/slave/start_lateness_us", 20.0)
+            viz.log_joint_positions([0.01 * a] * 7)
+            viz.log_position("ee", p)
+            viz.log_path_point("ee", p)
+            end = time.perf_counter()
+            (flush_dt if sent else other_dt).append(mid - start)
+            tick_dt.append(end - start)
+            next_wake += period
+            time.sleep(max(0.0, next_wake - time.perf_counter()))
+    finally:
+        gc.enable()
+        gc.unfreeze()
     res = {
         "mode": mode,
         "first_flush_us": flush_dt[0] * 1e6,  # warm-up (first use of Rerun's code paths), kept apart

@@ -133,7 +133,9 @@ def test_up_recording_verifies(up_run):
     verify_recording(rec)
     for role in ("master", "copilot", "slave"):  # each station's Rerun worker, measured while it ran
         meta = json.loads((up_run / "signals" / f"{role}.json").read_text())["meta"]
-        assert 20.0 < meta["rerun_worker_peak_rss_mb"] < 4000.0, role
+        rss = meta.get("rerun_worker_peak_rss_mb")
+        assert isinstance(rss, float), (role, rss)
+        assert 20.0 < rss < 4000.0, role
 
 
 def test_metrics_command_reproduces_metrics_json(up_run, tmp_path):

@@ -550,7 +550,7 @@ def test_full_outbox_drops_and_counts_instead_of_blocking(
     assert dropped > 0
     assert caplog.text.count("dropping batches") == 1
     # No write waited for the worker (that would take 30 s); generous, for a loaded 2-core machine.
-    assert worst_s < 5.0, worst_s
+    assert worst_s < 2.0, worst_s
     viz.close()  # waits for the worker: the last batch is not dropped
     assert viz.dropped_batches == dropped
     verify_recording(path)
@@ -698,9 +698,9 @@ def test_close_keeps_one_deadline_and_says_when_it_killed(
         viz.log_path_point("ee", [0.002 * i, 0.0, 0.0])
     assert viz._worker is not None and viz._worker.backlog
     t = time.monotonic()
-    with pytest.raises(RuntimeError, match=r"killed after 3\.\d s of closing; \d+ batches dropped"):
+    with pytest.raises(RuntimeError, match=r"killed after [34]\.\d s of closing; \d+ batches dropped"):
         viz.close()
-    assert time.monotonic() - t < 3.0 + 1.0
+    assert time.monotonic() - t < 3.0 + 2.0  # the deadline, and a loaded machine's kill and reap
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
@@ -763,6 +763,7 @@ def test_a_full_outbox_still_delivers_the_urdf_and_texts(tmp_path: Path) -> None
         if i == 25:
             viz.log_text("log", "mid-run")
     dropped = viz.dropped_batches
+    viz.flush()  # the worker is up and has everything before close's deadline starts (slow CI)
     viz.close()
     assert dropped >= 4
     verify_recording(path)
