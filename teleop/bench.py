@@ -622,9 +622,10 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
             + " Where the CPU figure itself is above 300 µs it is the"
             " step's own work: a full IK solve takes"
             f" {parts['ik_full_solve']['p50']:.0f} µs at once (spread over two ticks here), the"
-            f" slave's 1 kHz physics step {parts['physics_step_1000hz']['p50']:.0f} µs in free air and"
-            f" {parts['physics_step_1000hz_in_contact']['p50']:.0f} µs with the pen in the surface"
-            " (Bullet's contact solver), which the task makes and breaks along its circle."
+            f" slave's 1 kHz physics step (one substep, the motors and the sensors)"
+            f" {parts['physics_step_1000hz']['p50']:.0f} µs while moving in free air and"
+            f" {parts['physics_step_1000hz_in_contact']['p50']:.0f} µs holding the pen 3 mm in the"
+            " surface (the task makes and breaks contact along its circle)."
         )
     bare = max(L["bare_overrun_ratio"], 1e-4)
     if L["overrun_ratio"] > 2 * bare or L["max_consecutive_overruns"] >= 20:
