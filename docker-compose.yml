@@ -5,6 +5,8 @@
 # TLS with mutual authentication, user/password authentication and access control (deny by default; each
 # station may publish only its own keys). So its port may be published. Stations run in client mode with
 # scouting off. Without --t0-ns the master announces the shared start t0 once the slave and co-pilot are alive.
+# Each station container also runs its Rerun worker (a child process writing that station's .rrd); `docker
+# stop` gives a station 10 s, of which closing the recording takes at most 8.
 # Run:  docker compose up --build     → signals and recordings in ./runs/compose/
 # Then: teleop metrics runs/compose   → runs/compose/metrics.json (measured exactly as `teleop up`)
 # New credentials: docker compose down -v (drops the volume), then up again.

@@ -128,7 +128,8 @@ def set_realtime_priority(priority: int) -> bool:
     their control threads (libfranka, Force Dimension SDK). False where not permitted (no CAP_SYS_NICE,
     RLIMIT_RTPRIO 0), which only costs timing: the thread stays in the normal scheduler.
 
-    Why: at 1 kHz three stations, the router and their Zenoh threads share two vCPUs here, and under the
+    Why: at 1 kHz three stations, their Rerun workers, the router and their Zenoh threads share two vCPUs
+    here, and under the
     normal scheduler a step is preempted mid-tick by whichever of them woke up; a FIFO thread is not
     preempted by normal threads, so its step takes its own CPU time. The kernel's real-time throttling
     (sched_rt_runtime_us, 95 % by default) still leaves the normal threads time if a loop never sleeps."""
@@ -394,11 +395,13 @@ class StationRuntime:
     # ------------------------------------------------------------ loop
 
     def _wait_until(self, wake_ns: int, spin: bool = True) -> None:
-        """Sleep, then spin, until `wake_ns` or the next arrival, whichever comes first.
+        """Sleep, then spin, until `wake_ns` or the next arrival on an input that wakes the loop (not a quiet
+        one: `_make_callback`), whichever comes first.
 
         Sleep-then-spin: a timed wait wakes up late (~60 µs here even with a 1 ns timer slack), so the loop
         blocks on the arrival queue until `spin_ns` before the deadline and polls for the rest (at most
-        `spin_ns` of CPU per wake-up). An arrival ends the wait at once, since it may be due for release now.
+        `spin_ns` of CPU per wake-up). Such an arrival ends the wait at once, since it may be due for release
+        now.
         The spin adapts to the measured oversleep of the timed waits (`_adapt_spin`). `spin=False` (a link
         release, which a timed wait meets well within its 1 ms budget) only sleeps: at 1 kHz the releases
         fall between the ticks, and spinning for both would double the spin's CPU.

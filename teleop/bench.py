@@ -605,8 +605,9 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
             + " / ".join(f"{r} {wall[r]:.0f}" for r in roles if wall[r] is not None)
             + " µs against CPU time "
             + " / ".join(f"{r} {cpu[r]:.0f}" for r in roles if cpu[r] is not None)
-            + f" µs. The three stations use {cpu_total:.0f} % CPU of {n_cpu}00 %, beside the router,"
-            " the launcher, the bare loop and the Zenoh threads; "
+            + f" µs. The three stations use {cpu_total:.0f} % CPU of {n_cpu}00 % (their Rerun worker"
+            " processes, at nice 10, not counted), beside the router, the launcher, the bare loop, the"
+            " Rerun workers and the Zenoh threads; "
             + (
                 "the loop threads ran under SCHED_FIFO, so no normal thread preempts a step, and what the"
                 " wall figure adds to the CPU figure is time waiting for a CPU held by another station's"
@@ -868,7 +869,7 @@ The bench took {res["bench_wall_s"]:.0f} s.
 Step compute is wall time from the tick's start to the end of the station's step; "CPU time" is the
 loop thread's own CPU time over the same step (`time.thread_time_ns`), so the difference is time the step
 spent preempted or waiting for the GIL. "Longest run" is the longest run of consecutive overruns, "CPU %"
-the station process's CPU use at 1 kHz.
+the station process's own CPU use at 1 kHz (not its Rerun worker's; here and in the scaling table).
 
 Bare loop at 1 kHz beside it (same sleep-then-spin, no work): overrun ratio
 {f(res["up_1khz"]["bare"]["overrun_ratio"], 4)}, start jitter p50 / p99

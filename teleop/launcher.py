@@ -20,7 +20,8 @@ from common.zenoh_net import wait_for_port
 log = logging.getLogger(__name__)
 
 STARTUP_MARGIN_S = 4.0
-"""t0 lies this far in the future when the stations start (imports of PyBullet and Rerun take a while)."""
+"""t0 lies this far in the future when the stations start (PyBullet's import takes a while, and with
+`--viewer` each station waits for its Rerun worker to import Rerun and start)."""
 
 
 class LaunchError(RuntimeError):
