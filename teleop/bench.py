@@ -386,7 +386,7 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
             "--out",
             str(out / "bare_loop.json"),
         )
-    # sample the stations' CPU time over the run from /proc
+    # sample the stations' CPU time over the run from /proc, and their children's (each one's Rerun worker)
     pids: dict[str, int] = {}
     t_first: dict[str, tuple[float, float]] = {}
     deadline = time.monotonic() + duration_s + 120
@@ -399,6 +399,13 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
             for role in ("master", "copilot", "slave"):
                 if f"-m {role}_station" in c:
                     pids[role] = int(pid_s)
+        for role in ("master", "copilot", "slave"):
+            if role in pids and f"{role}_rerun_worker" not in pids:
+                children = subprocess.run(
+                    ["pgrep", "-P", str(pids[role])], capture_output=True, text=True
+                ).stdout.split()
+                if children:
+                    pids[f"{role}_rerun_worker"] = int(children[0])
         for role, pid in pids.items():
             try:
                 now_cpu = _cpu_s(pid)
@@ -414,7 +421,9 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
     if up.returncode != 0:
         raise RuntimeError(f"teleop up failed ({up.returncode}):\n{output[-3000:]}")
     m = json.loads((out / "metrics.json").read_text())
-    res = {"loop": m["loop"], "cpu_percent": cpu, "delay": m["delay"]}
+    workers = {k.removesuffix("_rerun_worker"): v for k, v in cpu.items() if k.endswith("_rerun_worker")}
+    cpu = {k: v for k, v in cpu.items() if not k.endswith("_rerun_worker")}
+    res = {"loop": m["loop"], "cpu_percent": cpu, "cpu_percent_rerun_worker": workers, "delay": m["delay"]}
     rss, rss_worker = {}, {}
     for role in ("master", "copilot", "slave"):
         f = out / "signals" / f"{role}.json"
@@ -527,7 +536,10 @@ def run_bench(
     res["scaling"] = []
     for n_m, n_c in ((2, 1), (4, 2), (8, 4)):
         r = run_up(_scenario_file(tmp, 1000.0, n_m, n_c), tmp / f"scale_{n_m}m{n_c}c", scaling_s)
-        res["scaling"].append({"masters": n_m, "copilots": n_c, **{k: r[k] for k in ("loop", "cpu_percent")}})
+        res["scaling"].append(
+            {"masters": n_m, "copilots": n_c}
+            | {k: r.get(k) for k in ("loop", "cpu_percent", "cpu_percent_rerun_worker")}
+        )
     res["train_s"] = trained_model_times()
     res["bench_wall_s"] = time.monotonic() - t_start
     summary = contract_summary(res)
@@ -597,6 +609,8 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
     parts, k1k, n_cpu = res["parts_us"], res["up_1khz"]["loop"], res["provenance"]["cpus"]
     L = res["loop_1khz"]
     roles = ("master", "copilot", "slave")
+    worker_cpu = res["up_1khz"].get("cpu_percent_rerun_worker") or {}
+    workers = f" and their Rerun workers (nice 10) {sum(worker_cpu.values()):.0f} %" if worker_cpu else ""
     wall = {r: (k1k.get(r) or {}).get("step_us_p99") for r in roles}
     cpu = {r: (k1k.get(r) or {}).get("step_cpu_us_p99") for r in roles}
     if any(v is None or v > 300 for v in wall.values()):
@@ -605,9 +619,8 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
             + " / ".join(f"{r} {wall[r]:.0f}" for r in roles if wall[r] is not None)
             + " µs against CPU time "
             + " / ".join(f"{r} {cpu[r]:.0f}" for r in roles if cpu[r] is not None)
-            + f" µs. The three stations use {cpu_total:.0f} % CPU of {n_cpu}00 % (their Rerun worker"
-            " processes, at nice 10, not counted), beside the router, the launcher, the bare loop, the"
-            " Rerun workers and the Zenoh threads; "
+            + f" µs. The three stations use {cpu_total:.0f} % CPU of {n_cpu}00 %{workers}, beside the"
+            " router, the launcher, the bare loop and the Zenoh threads; "
             + (
                 "the loop threads ran under SCHED_FIFO, so no normal thread preempts a step, and what the"
                 " wall figure adds to the CPU figure is time waiting for a CPU held by another station's"
@@ -816,13 +829,19 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
     parts = "\n".join(f"| {k} | {f(v['p50'])} | {f(v['p99'])} |" for k, v in res["parts_us"].items())
     k100 = res["up_100hz"]["loop"]
     k1k = res["up_1khz"]["loop"]
+
+    def cpu_text(run: dict, role: str) -> str:
+        """A station's CPU %, with its Rerun worker's after a plus where it was measured."""
+        w = (run.get("cpu_percent_rerun_worker") or {}).get(role)
+        return f(run["cpu_percent"].get(role), 0) + (f" (+{f(w, 0)})" if w is not None else "")
+
     loops = "\n".join(
         f"| {role} | {f(k100[role]['step_us_p50'], 0)} / {f(k100[role]['step_us_p99'], 0)} | "
         f"{f(k1k[role]['step_us_p50'], 0)} / {f(k1k[role]['step_us_p99'], 0)} | "
         f"{f(k1k[role].get('step_cpu_us_p50'), 0)} / {f(k1k[role].get('step_cpu_us_p99'), 0)} | "
         f"{f(k1k[role]['rate_hz'], 0)} | "
         f"{f(k1k[role]['overrun_ratio'], 4)} | {k1k[role]['max_consecutive_overruns']} | "
-        f"{f(res['up_1khz']['cpu_percent'].get(role), 0)} |"
+        f"{cpu_text(res['up_1khz'], role)} |"
         for role in ("master", "copilot", "slave")
         if k100.get(role) and k1k.get(role)
     )
@@ -833,7 +852,7 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
             for role in ("master", "copilot", "slave")
         )
         + f" | {f(max((lp or {}).get('overrun_ratio', 0) for lp in r['loop'].values()), 4)} | "
-        + " / ".join(f(r["cpu_percent"].get(role), 0) for role in ("master", "copilot", "slave"))
+        + " / ".join(cpu_text(r, role) for role in ("master", "copilot", "slave"))
         + " |"
         for r in res["scaling"]
     )
@@ -869,7 +888,8 @@ The bench took {res["bench_wall_s"]:.0f} s.
 Step compute is wall time from the tick's start to the end of the station's step; "CPU time" is the
 loop thread's own CPU time over the same step (`time.thread_time_ns`), so the difference is time the step
 spent preempted or waiting for the GIL. "Longest run" is the longest run of consecutive overruns, "CPU %"
-the station process's own CPU use at 1 kHz (not its Rerun worker's; here and in the scaling table).
+the station process's own CPU use at 1 kHz, its Rerun worker's in brackets (here and in the scaling
+table).
 
 Bare loop at 1 kHz beside it (same sleep-then-spin, no work): overrun ratio
 {f(res["up_1khz"]["bare"]["overrun_ratio"], 4)}, start jitter p50 / p99
