@@ -458,8 +458,7 @@ class StationRuntime:
                 role, station_id, present = payload
                 self.station.presence(role, station_id, present, arrival_ns)
             else:
-                self._taken[idx] += 1
-                self._inboxes[idx].push_payload(payload, arrival_ns)
+                self._push(idx, payload, arrival_ns)
             try:
                 item = self._arrivals.get_nowait()
             except queue.Empty:
@@ -469,9 +468,12 @@ class StationRuntime:
         """Feed the arrivals of the quiet inputs into their inboxes (at their own arrival times)."""
         quiet = self._quiet_arrivals
         while quiet:
-            idx, payload, arrival_ns = quiet.popleft()
-            self._taken[idx] += 1
-            self._inboxes[idx].push_payload(payload, arrival_ns)
+            self._push(*quiet.popleft())
+
+    def _push(self, idx: int, payload: bytes, arrival_ns: int) -> None:
+        """Feed one queued payload into input `idx`'s inbox (its link) at the callback's arrival stamp."""
+        self._taken[idx] += 1
+        self._inboxes[idx].push_payload(payload, arrival_ns)
 
     def _release(self) -> None:
         for inbox in self._inboxes:
