@@ -37,7 +37,9 @@ class SafetyLimits:
     """Configured limits, units in the names."""
 
     stale_after_s: float = 1.0  # a command older than this is not executed (must exceed delay + jitter)
-    watchdog_timeout_ms: float = 200.0  # no fresh command for this long → hold
+    # No fresh command for this long → hold. On a lossy TCP-like link it must exceed one retransmission plus a
+    # period, or every lost message trips it for a tick (load_scenario warns).
+    watchdog_timeout_ms: float = 200.0
     copilot_takeover: bool = True  # masters gone → the co-pilot alone may drive
     max_ee_speed_m_s: float = 0.25  # reduced speed, ISO 10218-1
     hold_decel_m_s2: float = 2.0  # deceleration to standstill when holding
@@ -115,7 +117,8 @@ class MotionGovernor:
 
     - running: the target, at most `max_ee_speed_m_s` away per second;
     - holding (hold or e-stop): decelerate at `hold_decel_m_s2` to zero velocity, then keep that position;
-    - after a hold: re-acquire the command at `reacquire_speed_m_s` (no jump), then run normally;
+    - after a hold: re-acquire the command at `reacquire_speed_m_s` faster than the command itself moves
+      (no jump, and a moving command is caught up too), then run normally;
     - contact: while the measured normal force exceeds `max_force_n`, no further motion into the surface.
     """
 
@@ -137,9 +140,12 @@ class MotionGovernor:
         dt_s: float,
         force_n: np.ndarray | None = None,
         reacquire_after: bool = True,
+        command_speed_m_s: float = 0.0,
     ) -> np.ndarray:
         """The safe target this tick. `reacquire_after=False` for an idle hold (nothing commanded yet):
-        the first approach runs at the normal speed limit."""
+        the first approach runs at the normal speed limit. `command_speed_m_s`: how fast the command itself
+        moves (‖ẋ_sc‖); a re-acquisition's cap is that plus `reacquire_speed_m_s`, because at a fixed cap
+        below the command's speed the target would fall further behind and never catch up."""
         if self.x_m is None:
             raise RuntimeError("MotionGovernor.reset(x) first")
         lim = self.limits
@@ -149,7 +155,9 @@ class MotionGovernor:
             self.v_m_s = self.v_m_s * (new_speed / speed) if speed > 0 else np.zeros(3)
             self.reacquiring = self.reacquiring or reacquire_after
         else:
-            cap = lim.reacquire_speed_m_s if self.reacquiring else lim.max_ee_speed_m_s
+            cap = lim.max_ee_speed_m_s
+            if self.reacquiring:
+                cap = min(cap, float(command_speed_m_s) + lim.reacquire_speed_m_s)
             d = np.asarray(x_wanted_m, dtype=np.float64) - self.x_m
             dist = vector_norm(d)
             v = d / dt_s

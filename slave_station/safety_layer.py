@@ -83,8 +83,21 @@ class SlaveSafety:
         self.signals.record("authority", now_ns, float(AUTHORITY_CODES[auth]))
         return auth
 
-    def safe_target(self, x_wanted_m: np.ndarray | None, hold: bool, dt_s: float, force_n) -> np.ndarray:
-        """Holding before anything was ever commanded is idle, not a fault: no slow re-acquisition after."""
+    def safe_target(
+        self,
+        x_wanted_m: np.ndarray | None,
+        hold: bool,
+        dt_s: float,
+        force_n,
+        command_speed_m_s: float = 0.0,
+    ) -> np.ndarray:
+        """Holding before anything was ever commanded is idle, not a fault: no slow re-acquisition after.
+        `command_speed_m_s`: ‖ẋ_sc‖ of the final command (a re-acquisition catches up with it)."""
         return self.governor.step(
-            x_wanted_m, hold, dt_s, np.asarray(force_n), reacquire_after=self._ever_commanded
+            x_wanted_m,
+            hold,
+            dt_s,
+            np.asarray(force_n),
+            reacquire_after=self._ever_commanded,
+            command_speed_m_s=command_speed_m_s,
         )

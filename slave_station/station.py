@@ -20,7 +20,7 @@ from common.control import (
     clip_to_box,
 )
 from common.messages import CopilotCommand, MasterCommand, Message, SlaveState, state_array
-from common.numerics import clip
+from common.numerics import clip, vector_norm
 from common.provenance import sha256_file
 from common.rerun_log import RunLog
 from common.safety import Authority
@@ -142,14 +142,16 @@ class SlaveStation:
         ee_now = np.asarray(self.robot_state.ee_pos_m)
         hold = X_sc is None
         x_wanted = None
+        command_speed_m_s = 0.0
         if not hold:
             if self._held:  # resuming: no integral or derivative memory from before the hold
                 self.pid.reset()
             v_cmd = self.pid.step(X_sc[:, 0], X_sc[:, 1], ee_now, dt)
             x_wanted = clip_to_box(ee_now + v_cmd * dt, self._box_lo_m, self._box_hi_m)
+            command_speed_m_s = vector_norm(X_sc[:, 1])
         self._held = hold
         # Speed limit, hold (decelerate, keep position), rate-limited re-acquisition, contact-force limit.
-        x_target = self.safety.safe_target(x_wanted, hold, dt, self.robot_state.force_n)
+        x_target = self.safety.safe_target(x_wanted, hold, dt, self.robot_state.force_n, command_speed_m_s)
         x_target = clip_to_box(x_target, self._box_lo_m, self._box_hi_m)
         if hold:
             X_sc = np.zeros((3, 3))

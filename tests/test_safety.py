@@ -43,8 +43,8 @@ def test_liveliness_loss_means_not_fresh():
 
 def test_derive_stale_after_from_measured_ages():
     ages = np.full(1000, 0.502)
-    ages[-5:] = 0.56
-    assert derive_stale_after_s(ages) == pytest.approx(0.502 + 0.25, abs=0.06)
+    ages[-5:] = 0.56  # the slowest 0.5 %: above the p99, so they must not set the threshold
+    assert derive_stale_after_s(ages) == pytest.approx(0.502 + 0.25, abs=1e-9)  # the max would give 0.81
     assert derive_stale_after_s(np.array([0.001]), margin_s=0.0) == 0.1
     with pytest.raises(ValueError):
         derive_stale_after_s(np.array([]))
@@ -94,6 +94,28 @@ def test_reacquisition_is_rate_limited_then_normal():
     steps = np.linalg.norm(np.diff(np.vstack([np.zeros(3), xs]), axis=0), axis=1)
     assert np.max(steps) <= 0.05 * 0.01 + 1e-12
     assert np.allclose(xs[-1], target) and not g.reacquiring
+
+
+def test_reacquisition_catches_up_with_a_command_moving_faster_than_the_approach_speed():
+    """After a hold the command moves on at 0.1 m/s, twice the 0.05 m/s approach speed: the target closes
+    in at the approach speed relative to the command (a fixed 0.05 m/s cap would fall further behind for
+    ever), without a jump, and then runs normally."""
+    lim = SafetyLimits(reacquire_speed_m_s=0.05, max_ee_speed_m_s=0.25)
+    g = MotionGovernor(lim)
+    g.reset(np.zeros(3))
+    dt, v_cmd = 0.01, 0.1
+    g.step(None, hold=True, dt_s=dt)
+    xs, x_cmd = [np.zeros(3)], np.array([0.02, 0.0, 0.0])  # 2 cm ahead when commands resume
+    for _ in range(300):
+        x_cmd = x_cmd + np.array([v_cmd * dt, 0.0, 0.0])
+        xs.append(g.step(x_cmd, hold=False, dt_s=dt, command_speed_m_s=v_cmd))
+        if not g.reacquiring:
+            break
+    assert not g.reacquiring, f"still re-acquiring after 3 s, {(x_cmd - xs[-1])[0] * 1e3:.1f} mm behind"
+    steps = np.linalg.norm(np.diff(np.vstack(xs), axis=0), axis=1)
+    assert np.max(steps) <= (v_cmd + 0.05) * dt + 1e-12
+    assert len(xs) - 1 < 0.02 / 0.05 / dt + 60  # 0.4 s at the relative speed, plus the acceleration ramp
+    assert np.linalg.norm(x_cmd - xs[-1]) < 1e-3
 
 
 def test_speed_limit_and_force_limit():

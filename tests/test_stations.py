@@ -44,7 +44,7 @@ def test_master_features_equal_the_estimators_state_features():
         np.testing.assert_array_equal(state_features_one(X, st._material_code), want)
 
 
-def test_master_publishes_fused_state_and_reflects_received_force():
+def test_master_publishes_fused_state_and_logs_received_force():
     s = scenario_from_dict({"kalman": {"preset": "consistent"}})
     sig = SignalLog("master")
     st = MasterStation(MasterConfig.from_scenario(s), master_operators(s), t0_ns=T0, epoch=7, signals=sig)
@@ -154,16 +154,22 @@ def test_slave_holds_home_until_the_first_master_command():
 def test_slave_restores_blends_and_tracks():
     st = slave()
     out, pub = collect()
-    now = T0 + 100 * DT_NS
-    st.receive(command(0, 0.50, v=0.1, send_ns=now - 500_000_000), now)  # sent 0.5 s ago
-    st.receive(command(0, 0.60, station="copilot", cls=CopilotCommand, send_ns=now), now)
-    for k in range(300):
-        st.step(now + k * DT_NS, pub)
-    final = st.signals.signals["final"].values[0]
-    # linear extrapolation: 0.50 + 0.1·0.5 = 0.55; Eq. 13 with w = 0.5: 0.5·0.60 + 0.5·0.55
-    assert final[0] == pytest.approx(0.575)
-    assert st.signals.signals["weight"].values[0].tolist() == [0.5, 0.5, 0.5]
-    assert st.signals.signals["forward_delay_s"].values[0].tolist() == [pytest.approx(0.5)]
+    t_start = T0 + 100 * DT_NS
+    for k in range(300):  # a fresh master command every tick, moving at 0.02 m/s; the co-pilot at rest
+        now = t_start + k * DT_NS
+        st.receive(command(k, 0.50 + 0.02 * k * 0.01, v=0.02, send_ns=now - 500_000_000), now)  # 0.5 s ago
+        st.receive(command(k, 0.60, station="copilot", cls=CopilotCommand, send_ns=now), now)
+        st.step(now, pub)
+    sig = st.signals.signals
+    final = sig["final"].values[0]
+    # linear extrapolation: 0.50 + 0.02·0.5 = 0.51; Eq. 13 with w = 0.5: 0.5·0.60 + 0.5·0.51
+    assert final[0] == pytest.approx(0.555)
+    assert sig["weight"].values[0].tolist() == [0.5, 0.5, 0.5]
+    assert sig["forward_delay_s"].values[0].tolist() == [pytest.approx(0.5)]
+    assert (np.asarray(sig["authority"].values)[:, 0] == 0.0).all()  # blending throughout
+    # and tracks: the tool, starting at home 5 mm away, is on the moving final command (0.01 m/s)
+    assert sig["ee"].values[-1][0] == pytest.approx(sig["final"].values[-1][0], abs=1e-3)
+    assert sig["final"].values[-1][0] == pytest.approx(0.555 + 0.5 * 0.02 * 2.99)
 
 
 def test_slave_limits_speed_and_workspace():
@@ -282,7 +288,7 @@ def test_master_renders_zero_force_when_the_stream_stops_or_the_slave_is_gone():
         st.step(T0 + k * DT_NS, pub)
     rendered = [v[2] for v in sig.signals["force_rendered"].values[10:]]
     assert rendered[0] == 3.0 and rendered[-1] == 0.0
-    assert sum(r == 3.0 for r in rendered) <= 31
+    assert 29 <= sum(r == 3.0 for r in rendered) <= 31  # zeroed 300 ms after the last state, not before
     n_before = len(out)
     st.presence("slave", "slave", False, T0 + 60 * DT_NS)
     st.receive(slave_state_msg(60, T0 + 60 * DT_NS), T0 + 60 * DT_NS)
@@ -322,6 +328,30 @@ def test_slave_holds_when_commands_stop_and_reacquires_without_a_jump():
     steps = np.linalg.norm(np.diff(np.asarray(xs), axis=0), axis=1)
     assert np.max(steps) <= 0.05 * 0.01 + 1e-9
     assert st.robot.x[0] == pytest.approx(0.55, abs=1e-3)
+
+
+def test_slave_catches_up_with_a_moving_command_after_a_hold():
+    """The command moves at 0.07 m/s, faster than the 0.05 m/s re-acquisition speed (the task's circle
+    moves at 0.063 m/s): after a hold the robot approaches at that speed relative to the command, catches
+    up, and tracks again (with a fixed 0.05 m/s cap it fell further behind for the rest of the run)."""
+    st = slave(arbitration=FixedArbitration(0.0))
+    out, pub = collect()
+    v = 0.07
+    x_at = lambda k: 0.30 + v * k * 0.01  # noqa: E731
+    for k in range(100):
+        st.step(fresh_master(st, k, x=x_at(k), v=v), pub)
+    for k in range(100, 150):  # commands stop: the watchdog holds
+        st.step(T0 + k * DT_NS, pub)
+    assert st.signals.signals["authority"].values[-1][0] == 3.0  # HOLD
+    xs = []
+    for k in range(150, 500):
+        st.step(fresh_master(st, k, x=x_at(k), v=v), pub)
+        xs.append(st.robot.x.copy())
+    steps = np.linalg.norm(np.diff(np.asarray(xs), axis=0), axis=1)
+    assert np.max(steps) <= (v + 0.05) * 0.01 + 1e-9  # never faster than the command plus the approach
+    final = st.signals.signals["final"].values[-1][0]  # restored: x + v·0.5 s (linear extrapolation)
+    assert not st.safety.governor.reacquiring
+    assert st.robot.x[0] == pytest.approx(final, abs=1e-3)
 
 
 def test_stale_commands_are_rejected_and_counted():
