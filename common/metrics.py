@@ -96,6 +96,19 @@ def loop_stats(st: StationSignals) -> dict | None:
     step_cpu_ns = v[:, 3] if v.shape[1] > 3 else np.zeros(0)
     period_ns = st.meta.get("control_dt_s", 0.01) * 1e9
     span_ns = float(t[-1] - t[0]) + period_ns if len(t) else 0.0
+    if st.meta.get("mode") == "offline":  # simulated time: no lateness or overrun exists to be measured
+        return {
+            "simulated": True,
+            "rate_hz": len(t) / (span_ns * 1e-9) if span_ns > 0 else None,  # the simulated control rate
+            "overrun_ratio": None,
+            "step_us_p50": _pct(step_ns / 1e3, 50),
+            "step_us_p99": _pct(step_ns / 1e3, 99),
+            "step_cpu_us_p50": _pct(step_cpu_ns / 1e3, 50),
+            "step_cpu_us_p99": _pct(step_cpu_ns / 1e3, 99),
+            "start_lateness_us_p99": None,
+            "max_consecutive_overruns": None,
+            "missed_ticks": None,
+        }
     return {
         "rate_hz": len(t) / (span_ns * 1e-9) if span_ns > 0 else None,
         "overrun_ratio": float(np.mean(overrun)) if len(t) else None,
@@ -132,7 +145,11 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
     t0 = int(slave.meta["t0_ns"])
     ticks, final_flat = slave.get("final")
     if "delayed" not in slave.signals:
-        raise ValueError("the slave never received a master command; nothing to measure")
+        rejected = ", ".join(f"{k}={v}" for k, v in sorted(slave.rejected.items())) or "none"
+        raise ValueError(
+            "the slave never executed a master command; nothing to measure "
+            f"(messages it rejected: {rejected}; `stale` means older than safety.stale_after_s)"
+        )
     first_cmd_ns = int(slave.get("delayed")[0][0])
     at = ticks[ticks >= first_cmd_ns + int(s.warmup_s * 1e9)]
     if len(at) == 0:

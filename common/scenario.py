@@ -8,12 +8,15 @@ afterwards and reported the same way: one line naming the key.
 
 from __future__ import annotations
 
+import logging
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
 import msgspec
 from msgspec import Meta
+
+log = logging.getLogger(__name__)
 
 NonNegFloat = Annotated[float, Meta(ge=0.0)]
 PosFloat = Annotated[float, Meta(gt=0.0)]
@@ -218,6 +221,25 @@ def _check_values(s: Scenario) -> None:
                 raise ScenarioError(f"{where}.errors[{j}].amplitude_m: |{e.amplitude_m}| exceeds 1 m")
 
 
+def scenario_warnings(s: Scenario) -> list[str]:
+    """Settings that are valid but defeat themselves: the operator's safety bounds against the link."""
+    out = []
+    link, safety = s.link, s.safety
+    delay_s = link.forward_delay_s + link.jitter_s
+    if safety.stale_after_s <= delay_s:
+        out.append(
+            f"safety.stale_after_s {safety.stale_after_s} s does not exceed the forward delay plus jitter "
+            f"({delay_s} s): every master command will be stale and the slave holds"
+        )
+    gap_ms = (link.retransmit_timeout_s + s.control_dt_s) * 1e3
+    if link.mode == "tcp" and link.loss > 0 and safety.watchdog_timeout_ms <= gap_ms:
+        out.append(
+            f"safety.watchdog_timeout_ms {safety.watchdog_timeout_ms} does not exceed one retransmission "
+            f"plus a period ({gap_ms:.0f} ms): each lost message trips it"
+        )
+    return out
+
+
 def scenario_from_dict(data: dict, *, name: str = "scenario") -> Scenario:
     """Validate a parsed scenario mapping; raise ScenarioError naming the offending key."""
     try:
@@ -240,6 +262,9 @@ def load_scenario(path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
     try:
-        return scenario_from_dict(data, name=path.stem)
+        s = scenario_from_dict(data, name=path.stem)
     except ScenarioError as exc:
         raise ScenarioError(f"{path}: {exc}") from None
+    for text in scenario_warnings(s):
+        log.warning("%s: %s", path, text)
+    return s

@@ -78,8 +78,9 @@ def summary(m: dict) -> str:
     )
     for name, lp in m["loop"].items():
         if lp:
+            timing = "simulated time" if lp.get("simulated") else f"overrun {lp['overrun_ratio']:.3f}"
             rows.append(
-                f"  loop {name:<8} {lp['rate_hz']:7.1f} Hz, overrun {lp['overrun_ratio']:.3f}, "
+                f"  loop {name:<8} {lp['rate_hz']:7.1f} Hz, {timing}, "
                 f"step p50 {lp['step_us_p50']:.0f} us p99 {lp['step_us_p99']:.0f} us"
             )
     if m["rejected"]:
@@ -123,7 +124,10 @@ def cmd_up(args) -> int:
         return _fail("interrupted", 130)
     log.info("stations finished in %.1f s", time.monotonic() - t)
     rec = finish_recording(out)
-    m = write_metrics(out)
+    try:
+        m = write_metrics(out)
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        return _fail(f"cannot compute metrics for {out}: {exc}", 1)
     print(summary(m))
     if rec:
         viewer = Path(sys.executable).parent / "rerun"
@@ -142,14 +146,22 @@ def cmd_experiment(args) -> int:
         s = _load(args.scenario)
     except ScenarioError as exc:
         return _fail(str(exc))
-    if args.seed is not None:
-        s = msgspec.structs.replace(s, seed=args.seed)
-    if args.duration is not None:
-        s = msgspec.structs.replace(s, duration_s=args.duration)
+    try:
+        if args.seed is not None:
+            s = msgspec.structs.replace(s, seed=args.seed)
+        if args.duration is not None:
+            s = msgspec.structs.replace(s, duration_s=args.duration)
+    except (ScenarioError, ValueError) as exc:
+        return _fail(str(exc))
+    if s.duration_s <= s.warmup_s:
+        return _fail(f"duration {s.duration_s} must exceed the scenario's warmup_s {s.warmup_s}")
     out = Path(args.out)
     facts = run_offline(s, out, rerun=not args.no_rerun)
     rec = finish_recording(out) if not args.no_rerun else None
-    m = write_metrics(out)
+    try:
+        m = write_metrics(out)
+    except (ValueError, KeyError) as exc:
+        return _fail(f"cannot compute metrics for {out}: {exc}", 1)
     if not args.no_plots:
         from teleop.plots import plot_run
 

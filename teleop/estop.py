@@ -27,14 +27,20 @@ def send_estop(
     reason: str = "",
     secure_dir: str | None = None,
     repeats: int = 3,
-) -> None:
-    """Publish the stop (or the reset) a few times, 50 ms apart (each is idempotent)."""
+    match_timeout_s: float = 2.0,
+) -> bool:
+    """Publish the stop (or the reset) a few times, 50 ms apart (each is idempotent). Returns whether a
+    subscriber matched the key within `match_timeout_s` (Zenoh's matching status, through the router):
+    False means no station of that run heard it (wrong run id or router, or the system is down)."""
     import zenoh
 
     conf = secure_client_config(secure_dir, role, router) if secure_dir else client_config(router)
     with zenoh.open(conf) as session:
         pub = session.declare_publisher(keys.estop(run_id), congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(0.3)  # let the subscriptions reach this session
+        deadline = time.monotonic() + match_timeout_s
+        while not pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        matched = pub.matching_status.matching
         epoch = time.time_ns()
         for seq in range(repeats):
             msg = EmergencyStop(station=role, epoch=epoch, seq=seq, send_ns=0, engaged=engaged, reason=reason)
@@ -43,6 +49,7 @@ def send_estop(
     log.info(
         "emergency stop %s sent on %s as %s", "ENGAGED" if engaged else "reset", keys.estop(run_id), role
     )
+    return matched
 
 
 def register(subparsers) -> None:
@@ -57,7 +64,9 @@ def register(subparsers) -> None:
 
 
 def cmd_estop(args) -> int:
-    send_estop(
+    import sys
+
+    heard = send_estop(
         args.router,
         args.run_id,
         engaged=not args.reset,
@@ -65,4 +74,11 @@ def cmd_estop(args) -> int:
         reason=args.reason,
         secure_dir=args.secure,
     )
+    if not heard:
+        print(
+            f"teleop: no station subscribes to {keys.estop(args.run_id)} through {args.router}: "
+            "check the run id and the router (sent anyway)",
+            file=sys.stderr,
+        )
+        return 1
     return 0

@@ -188,3 +188,18 @@ def test_bad_scenario_fails_with_one_line(tmp_path):
     res = teleop("up", str(bad), "--out", str(tmp_path / "x"))
     assert res.returncode != 0
     assert "forward_delay_s" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_experiment_bad_duration_and_unmeasurable_run_fail_with_one_line(tmp_path):
+    """A --duration inside the warm-up, and a run whose every command was stale (a 1.2 s delay against
+    stale_after_s = 1 s), each end in one line naming the reason, not a traceback."""
+    res = teleop("experiment", str(SCENARIO), "--duration", "0.5", "--out", str(tmp_path / "a"), "--no-rerun")
+    assert res.returncode == 2 and res.stderr.strip().splitlines()[-1].startswith("teleop: duration 0.5")
+    assert "Traceback" not in res.stderr
+    slow = tmp_path / "slow.toml"
+    slow.write_text(SCENARIO.read_text().replace("forward_delay_s = 0.5", "forward_delay_s = 1.2"))
+    res = teleop(
+        "experiment", str(slow), "--duration", "3", "--out", str(tmp_path / "b"), "--no-rerun", "--no-plots"
+    )
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    assert "never executed a master command" in res.stderr and "stale=" in res.stderr

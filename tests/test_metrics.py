@@ -1,6 +1,10 @@
 """Metrics maths on synthetic signals with known answers."""
 
+from pathlib import Path
+
+import msgspec
 import numpy as np
+import pytest
 
 from common.metrics import force_errors, oracle_blend, rmse_3d, rmse_x, zoh
 
@@ -40,3 +44,17 @@ def test_force_errors():
     rendered[:, 2] += 1.0
     e = force_errors(rendered, measured)
     assert e["rmse_n"] == 1.0 and e["nrmse"] == 0.25
+
+
+def test_offline_loop_figures_are_marked_simulated(tmp_path):
+    """Simulated time has no lateness or overruns: an offline run reports null, not a measured 0."""
+    from common.scenario import load_scenario
+    from teleop.cli import write_metrics
+    from teleop.offline import run_offline
+
+    s = load_scenario(Path(__file__).resolve().parent.parent / "scenarios" / "dual_pilot.toml")
+    s = msgspec.structs.replace(s, duration_s=2.0)
+    run_offline(s, tmp_path, rerun=False)
+    for lp in write_metrics(tmp_path)["loop"].values():
+        assert lp["simulated"] is True and lp["overrun_ratio"] is None and lp["missed_ticks"] is None
+        assert lp["rate_hz"] == pytest.approx(1.0 / s.control_dt_s) and lp["step_us_p50"] > 0

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from common.scenario import ScenarioError, load_scenario, scenario_from_dict
+from common.scenario import ScenarioError, load_scenario, scenario_from_dict, scenario_warnings
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -91,3 +91,14 @@ def test_name_defaults_to_file_stem_and_resolved_dict_round_trips(tmp_path):
     assert s.master_seed(0) == 7
     again = scenario_from_dict(s.to_dict())
     assert again == s
+
+
+def test_self_defeating_safety_settings_are_warned_about():
+    """Valid but self-defeating: stale_after_s inside the delay, a watchdog within one retransmission."""
+    assert scenario_warnings(scenario_from_dict({})) == []
+    slow = scenario_from_dict({"link": {"forward_delay_s": 1.2}})
+    assert [w for w in scenario_warnings(slow) if "stale_after_s" in w]
+    lossy = scenario_from_dict({"link": {"loss": 0.01}})
+    assert [w for w in scenario_warnings(lossy) if "watchdog_timeout_ms" in w]
+    fine = scenario_from_dict({"link": {"loss": 0.01}, "safety": {"watchdog_timeout_ms": 300.0}})
+    assert scenario_warnings(fine) == []

@@ -153,5 +153,14 @@ def test_teleop_estop_command_publishes_a_latched_stop_and_its_reset():
             assert res.returncode == 0, res.stderr
         time.sleep(0.3)
         sub.undeclare()
+        # No subscriber of that run: the stop is not known to be heard, and the command says so.
+        res = subprocess.run(
+            [sys.executable, "-m", "teleop.cli", "estop", "--run-id", "no-such-run", "--router", ep],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert res.returncode == 1 and "no station subscribes to teleop/no-such-run/estop" in res.stderr
     assert [m.engaged for m in got] == [True] * 3 + [False] * 3
     assert all(m.station == "copilot" for m in got)
