@@ -94,7 +94,7 @@ class LearnedRestoration(_Memoryless):
         X_mf = np.array(X_d, dtype=np.float64)
         rows = X_mf.tolist()
         a = actor_forward_rows(self.actor, restoration_obs_rows(self.name, rows, float(age_s)))
-        X_mf[:, 0] += a  # Eq. 11
+        X_mf[:, 0] += a  # X_mf = X_d + DDPG1 output (§II-B, the text before Eq. 7; unnumbered)
         return X_mf
 
 
@@ -175,8 +175,8 @@ class FixedArbitration:
 class LearnedArbitration:
     """DDPG2: the actor's tanh output → absolute co-pilot weight in `weight_bounds` (Remark 3), applied from
     `initial_copilot_weight` through a rate limiter. Needs the task target (the paper's premise); the
-    observation (`common.ddpg.arbitration_obs`) carries the per-step least-squares weight and both errors'
-    magnitudes against it."""
+    observation (`common.ddpg.arbitration_obs`) is one number per axis, φ = atanh(2·w_ls − 1), with w_ls the
+    per-step least-squares weight against that target."""
 
     name = "ddpg"
 

@@ -7,7 +7,7 @@ slave has besides is everything the masters sent before: operators' motions are 
 excursion that rises and falls over seconds), so a few past samples say where the motion is going. Mode
 `history_lstsq` predicts the correction
 
-    a = Σ_j Σ_k β_jk · d_k · h^j        (x_mf = x_d + a, as Eq. 11)
+    a = Σ_j Σ_k β_jk · d_k · h^j        (x_mf = x_d + a, as DDPG1 in §II-B)
 
 per axis, weights shared across axes, with h the horizon from the latest state's sample time to now
 (clipped to [0, MAX_AGE_S]) and the base features d = (x_d − x_d(s − τ_k) for τ_k in HISTORY_LAGS_S, ẋ_d,

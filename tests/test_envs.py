@@ -6,7 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import teleop.envs  # noqa: F401  (registers the ids)
-from common.ddpg import OBS_DIM, PaperDdpgSettings, load_actor, save_actor
+from common.ddpg import OBS_DIM, PaperDdpgSettings, actor_forward, load_actor, restoration_obs, save_actor
 from slave_station.config import SlaveConfig, make_arbitration, make_restoration
 from teleop.envs import ArbitrationEnv, EpisodeSpec, RestorationEnv, simulate_episode
 
@@ -73,12 +73,20 @@ def test_a_short_training_run_saves_actors_that_load_and_act_within_bounds(tmp_p
         save_actor(path, export_actor(model, low, high, {"kind": kind}))
         p = load_actor(path, kind=kind)
         assert p.obs_dim == OBS_DIM[kind] and [w.shape[0] for w in p.weights] == [3, 1]
+        # The exported numpy actor acts as the trained SB3 policy does (its action space is [-1, 1]).
+        space = make().observation_space
+        space.seed(1)
+        obs = np.stack([space.sample() for _ in range(64)])
+        sb3_action, _ = model.predict(obs, deterministic=True)
+        assert np.allclose(actor_forward(p, obs.astype(np.float64)), sb3_action, atol=1e-5)
     X = np.random.default_rng(0).normal(scale=0.1, size=(50, 3, 3))
     rest = make_restoration(
         SlaveConfig(restoration="ddpg_age", restoration_model=str(tmp_path / "ddpg_age.npz"))
     )
-    for Xk in X:
-        assert np.all(np.abs(rest.restore(Xk, 0.5)[:, 0] - Xk[:, 0]) <= 1.0)  # |a| ≤ 1 m
+    p_age = load_actor(tmp_path / "ddpg_age.npz", kind="ddpg_age")
+    for Xk in X:  # the station's factory loads that file: x_mf = x_d + the actor's correction
+        a = actor_forward(p_age, restoration_obs("ddpg_age", Xk, 0.5))[:, 0]
+        assert np.allclose(rest.restore(Xk, 0.5)[:, 0], Xk[:, 0] + a, atol=1e-12)
     arb = make_arbitration(
         SlaveConfig(
             arbitration="ddpg", arbitration_model=str(tmp_path / "arbitration.npz"), weight_bounds=(0, 0.5)
@@ -86,7 +94,7 @@ def test_a_short_training_run_saves_actors_that_load_and_act_within_bounds(tmp_p
     )
     from common.control import ArbitrationInput
 
-    for Xk in X:
+    for Xk in X:  # the factory passes weight_bounds on (the limiter starts at 0.5 and the actor may want 1)
         w = arb.weights(ArbitrationInput(Xk, -Xk, np.zeros(3), 0.01))
         assert np.all((w >= 0.0) & (w <= 0.5))
 

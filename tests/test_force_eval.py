@@ -78,8 +78,9 @@ def test_force_eval_writes_the_contract(small_eval) -> None:
     assert m["inference"]["p99_us"] > 0 and m["fit_s"] > 0
     for png in ("clustering.png", "estimates.png"):
         assert (out / png).stat().st_size > 10_000
-    # train and test trials are disjoint and drawn per material
-    assert all(len(v) == 2 and max(v) < 4 for v in m["split"].values())
+    # two distinct training trials per material out of the four; the test set is the other two
+    assert all(len(set(v)) == 2 and set(v) <= set(range(4)) for v in m["split"].values())
+    assert all(e["n_train"] + e["n_test"] == 4 for e in m["materials"].values())
     # errors by contact phase: every test row and every model's squared error in exactly one phase,
     # and every material's test trials have all four phases
     for by in m["error_by_phase"].values():

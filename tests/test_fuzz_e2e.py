@@ -24,7 +24,9 @@ import zenoh
 from test_faults import BLEND, DT_S, ESTOP, LIMITS, make_run, record_figure  # noqa: F401 (fixture)
 
 from common import keys
-from common.assembly import ROLES
+from common.assembly import ROLES, task_path
+from common.inbox import Inbox
+from common.link import LinkConfig
 from common.messages import (
     MAX_PAYLOAD_BYTES,
     SCHEMA_VERSION,
@@ -36,6 +38,8 @@ from common.messages import (
     decode,
     encode,
 )
+from common.scenario import load_scenario
+from common.signals import SignalLog
 from common.zenoh_net import MAX_MESSAGE_BYTES, client_config
 
 SEED = 20261214
@@ -184,7 +188,15 @@ def test_generator_makes_only_invalid_payloads_of_every_reason():
     reasons = {r for _, r in expected}
     assert {"oversized", "malformed", "bad_version", "bad_shape", "non_finite", "out_of_range"} <= reasons
     assert {"unknown_station", "wrong_type"} <= reasons
-    assert all(expected_reason(b, s) is not None for s, b in payloads)
+    # Each kept payload through the receiving stations' own Inbox (decode and validation on arrival, the
+    # stream guard on release): nothing comes out, and it is counted for the reason the generator expects.
+    for stream, payload in payloads:
+        msg_type, allowed, _ = STREAMS[stream]
+        signals = SignalLog("receiver")
+        inbox = Inbox(stream, msg_type, LinkConfig(), signals, allowed)
+        inbox.push_payload(payload, 0)
+        assert inbox.pop_ready(10**18) == []
+        assert dict(signals.rejected) == {expected_reason(payload, stream): 1}, (stream, signals.rejected)
     assert any(len(b) > MAX_PAYLOAD_BYTES for _, b in payloads)
     assert max(len(b) for _, b in payloads) < MAX_MESSAGE_BYTES
     assert generate(SEED, 3000)[0] == payloads, "not deterministic"
@@ -238,8 +250,12 @@ def test_fuzzed_payloads_at_every_subscriber_are_all_rejected_and_none_executes(
     assert not (code == ESTOP).any(), "a fuzzed emergency stop executed"
     blending = code[(t_a > run.t0_ns + int(1.2e9)) & (t_a < run.t0_ns + int((RUN_S - 0.2) * 1e9))]
     assert blending.size > 0.9 * (RUN_S - 1.4) / DT_S and (blending == BLEND).all(), "left blend"
-    t_e, ee = slave.get("ee")
-    assert np.abs(ee).max() < 2.0, "the tool went somewhere a fuzzed position points"
+    t_e, ee = slave.get("ee")  # on the task throughout (offline this scenario stays within 6.5 mm of it)
+    task = task_path(load_scenario(run.scenario))
+    after = t_e > run.t0_ns + int(1.2e9)
+    ref = np.array([task.position_m((t - run.t0_ns) * 1e-9) for t in t_e[after]])
+    off_task_m = np.linalg.norm(ee[after] - ref, axis=1).max()
+    assert off_task_m < 0.02, f"the tool left the task by {off_task_m * 1e3:.1f} mm: a fuzzed command ran"
 
     receptions = sum(expected.values())
     by_reason = Counter()

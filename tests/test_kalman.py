@@ -344,8 +344,9 @@ def _circle_run(preset_name: str, seed: int = 0) -> dict[str, float]:
 
 def test_fusion_tracks_circle_consistent() -> None:
     res = _circle_run("consistent")
-    assert res["rmse_m"] < 2e-3  # measured ≈ 0.035 mm
-    assert res["vel_rel_max"] < 0.10  # at every step after 1 s; measured ≈ 1.5 %
+    # The issue's 2 mm / 10 % with room only for noise: measured 0.034 mm and 1.4 % (seeded, deterministic)
+    assert res["rmse_m"] < 1e-4
+    assert res["vel_rel_max"] < 0.03  # at every step after 1 s
     assert res["acc_ratio"] == pytest.approx(1.0, abs=0.05)
 
 
@@ -358,8 +359,8 @@ def test_fusion_tracks_circle_paper() -> None:
     right (the mean acceleration magnitude matches ω² r).
     """
     res = _circle_run("paper")
-    assert res["rmse_m"] < 3e-3
-    assert res["vel_rel_max"] < 0.25
+    assert 2e-3 < res["rmse_m"] < 3e-3  # misses 2 mm (measured 2.29 mm)
+    assert 0.10 < res["vel_rel_max"] < 0.25  # misses 10 % (measured 18.6 %)
     assert res["acc_ratio"] == pytest.approx(1.0, abs=0.05)
 
 

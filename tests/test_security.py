@@ -290,14 +290,22 @@ def test_identity_needs_both_certificate_and_password_of_one_role(profile, route
     conf = station(good, "master", ep)
     user, password = read_credentials(SecureFiles(good, "copilot").credentials)
     conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
-    with zenoh.open(station(good, "slave", ep)) as slave, zenoh.open(conf) as mixed:
+    with (
+        zenoh.open(station(good, "slave", ep)) as slave,
+        zenoh.open(station(good, "master", ep)) as master,
+        zenoh.open(conf) as mixed,
+    ):
         n, on_sample = _counter()
         sub = slave.declare_subscriber(keys.master_commands(RUN), on_sample)
         time.sleep(0.3)
+        # Positive control: the real master's messages on the same key reach the slave through this router.
+        for _ in range(N_MSGS):
+            master.put(keys.master_command(RUN), b"ok")
+        assert _wait(lambda: n[0] == N_MSGS, 5.0), f"real master: {n[0]} of {N_MSGS} arrived"
         for _ in range(N_MSGS):
             mixed.put(keys.master_command(RUN), b"x")
-        time.sleep(0.6)
-        assert n[0] == 0
+        time.sleep(0.6)  # what the router would forward has had time to arrive
+        assert n[0] == N_MSGS, f"{n[0] - N_MSGS} messages of the mixed identity were delivered"
         sub.undeclare()
 
 
