@@ -157,7 +157,9 @@ class MotionGovernor:
         else:
             cap = lim.max_ee_speed_m_s
             if self.reacquiring:
-                cap = min(cap, float(command_speed_m_s) + lim.reacquire_speed_m_s)
+                cs = float(command_speed_m_s)
+                cs = min(max(cs, 0.0), cap) if math.isfinite(cs) else cap  # an untrusted field: bounded
+                cap = min(cap, cs + lim.reacquire_speed_m_s)
             d = np.asarray(x_wanted_m, dtype=np.float64) - self.x_m
             dist = vector_norm(d)
             v = d / dt_s
@@ -165,14 +167,17 @@ class MotionGovernor:
             limited = speed > cap
             if limited:
                 v = v * (cap / speed)
-                # A speed-limited move (a long approach, a jump in the command) also gets a bounded
-                # acceleration, so a standing arm does not leap to full speed and overshoot the cap.
-                # Ordinary tracking passes through untouched: the PID's small corrections stay immediate.
+            if limited or self.reacquiring:
+                # A speed-limited move (a long approach, a jump in the command) and every re-acquisition
+                # tick also get a bounded acceleration, so a standing arm does not leap to speed (not even
+                # onto a moving command a tick away) and does not overshoot the cap. Ordinary tracking
+                # passes through untouched: the PID's small corrections stay immediate.
                 dv = v - self.v_m_s
                 dv_norm = vector_norm(dv)
                 if dv_norm > lim.max_ee_accel_m_s2 * dt_s:
                     v = self.v_m_s + dv * (lim.max_ee_accel_m_s2 * dt_s / dv_norm)
-            elif self.reacquiring:
+                    limited = True
+            if self.reacquiring and not limited:
                 self.reacquiring = False  # caught up with the command: normal speed from now on
             self.v_m_s = v
         if force_n is not None and float(force_n[2]) > lim.max_force_n and self.v_m_s[2] < 0.0:

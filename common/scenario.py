@@ -158,7 +158,7 @@ class SafetyConfig(_Base):
     max_force_n: PosFloat = 30.0  # above this contact force the tool presses no further
     hold_decel_m_s2: PosFloat = 2.0  # deceleration to standstill when holding
     max_ee_accel_m_s2: PosFloat = 2.5  # bound on the tool acceleration of speed-limited moves
-    reacquire_speed_m_s: PosFloat = 0.05  # approach speed back onto the command after a hold
+    reacquire_speed_m_s: PosFloat = 0.05  # approach speed after a hold, beyond the command's own speed
 
 
 class Scenario(_Base):
@@ -225,11 +225,18 @@ def scenario_warnings(s: Scenario) -> list[str]:
     """Settings that are valid but defeat themselves: the operator's safety bounds against the link."""
     out = []
     link, safety = s.link, s.safety
-    delay_s = link.forward_delay_s + link.jitter_s
-    if safety.stale_after_s <= delay_s:
+    delays_s = [link.forward_delay_s] + [
+        e.delay_s for e in link.events if e.kind == "delay" and e.direction in ("forward", "both")
+    ]
+    if safety.stale_after_s <= min(delays_s):
         out.append(
-            f"safety.stale_after_s {safety.stale_after_s} s does not exceed the forward delay plus jitter "
-            f"({delay_s} s): every master command will be stale and the slave holds"
+            f"safety.stale_after_s {safety.stale_after_s} s does not exceed the forward delay "
+            f"({min(delays_s)} s): every master command will be stale and the slave holds"
+        )
+    elif safety.stale_after_s <= max(delays_s) + link.jitter_s:
+        out.append(
+            f"safety.stale_after_s {safety.stale_after_s} s does not exceed the largest forward delay plus "
+            f"jitter ({max(delays_s) + link.jitter_s} s): some master commands will be stale"
         )
     gap_ms = (link.retransmit_timeout_s + s.control_dt_s) * 1e3
     if link.mode == "tcp" and link.loss > 0 and safety.watchdog_timeout_ms <= gap_ms:

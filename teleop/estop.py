@@ -29,9 +29,10 @@ def send_estop(
     repeats: int = 3,
     match_timeout_s: float = 2.0,
 ) -> bool:
-    """Publish the stop (or the reset) a few times, 50 ms apart (each is idempotent). Returns whether a
-    subscriber matched the key within `match_timeout_s` (Zenoh's matching status, through the router):
-    False means no station of that run heard it (wrong run id or router, or the system is down)."""
+    """Publish the stop (or the reset) a few times, 50 ms apart (each is idempotent). Returns whether any
+    subscriber matched the key within `match_timeout_s` (Zenoh's matching status, through the router).
+    True means some station of the run subscribes (every role does), not that the slave heard it; False
+    means none does (wrong run id or router, or the system is down)."""
     import zenoh
 
     conf = secure_client_config(secure_dir, role, router) if secure_dir else client_config(router)

@@ -118,6 +118,34 @@ def test_reacquisition_catches_up_with_a_command_moving_faster_than_the_approach
     assert np.linalg.norm(x_cmd - xs[-1]) < 1e-3
 
 
+@pytest.mark.parametrize("dt", [0.01, 0.001])
+def test_reacquisition_onto_a_moving_command_nearby_ramps_from_rest(dt):
+    """Resuming from rest onto a command that starts at the held point and moves at 0.2 m/s: its next
+    point is within a tick's reach at the cap, yet the speed still ramps at max_ee_accel_m_s2 (no one-tick
+    leap to 0.2 m/s), and the re-acquisition ends once it has caught up. An untrusted command speed cannot
+    lift the cap."""
+    lim = SafetyLimits(reacquire_speed_m_s=0.05, max_ee_speed_m_s=0.25, max_ee_accel_m_s2=2.5)
+    g = MotionGovernor(lim)
+    g.reset(np.zeros(3))
+    g.step(None, hold=True, dt_s=dt)
+    x_cmd, xs = np.zeros(3), [np.zeros(3)]
+    for _ in range(int(1.0 / dt)):
+        x_cmd = x_cmd + np.array([0.2 * dt, 0.0, 0.0])
+        xs.append(g.step(x_cmd, hold=False, dt_s=dt, command_speed_m_s=0.2))
+        if not g.reacquiring:
+            break
+    v = np.linalg.norm(np.diff(np.vstack(xs), axis=0), axis=1) / dt
+    assert v[0] <= 2.5 * dt + 1e-9 and np.all(np.diff(v) <= 2.5 * dt + 1e-9)
+    assert not g.reacquiring and np.linalg.norm(x_cmd - xs[-1]) < 2e-3
+    for bad in (float("nan"), float("inf"), -5.0, 1e300):
+        h = MotionGovernor(lim)
+        h.reset(np.zeros(3))
+        h.step(None, hold=True, dt_s=0.01)
+        for _ in range(100):
+            x = h.step(np.array([1.0, 0.0, 0.0]), hold=False, dt_s=0.01, command_speed_m_s=bad)
+        assert x[0] <= 0.25 * 1.0 + 1e-9  # never beyond the normal speed limit
+
+
 def test_speed_limit_and_force_limit():
     # the acceleration bound is tested on its own below; here it is out of the way
     g = MotionGovernor(SafetyLimits(max_ee_speed_m_s=0.25, max_force_n=10.0, max_ee_accel_m_s2=1e6))
