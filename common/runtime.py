@@ -24,7 +24,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +33,7 @@ import zenoh
 from common import keys
 from common.inbox import Inbox, stamp_and_encode
 from common.messages import Message, Rejected, StartAnnouncement, decode
-from common.signals import SignalLog, write_segment
+from common.signals import SignalLog, segment_pieces, write_segment_bytes
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +42,9 @@ PRESENCE = -1
 
 SEGMENT_S = 1.0
 """Signals are written as an append-only segment this often, so a killed station loses at most this much."""
+SEGMENT_PIECE_SLACK_NS = 300_000
+"""The loop encodes a piece of the pending signal segment (tens of µs) only when its next tick or release
+is further away than this."""
 
 SPIN_MIN_NS = 30_000
 SPIN_MARGIN_NS = 20_000
@@ -250,7 +253,9 @@ class StationRuntime:
             realtime_priority = realtime_priority_for(rate_hz)
         self.realtime_priority = realtime_priority
         """SCHED_FIFO priority of the loop thread while it runs (0: normal scheduling); default: 500 Hz up."""
-        self._segments: queue.SimpleQueue[dict | None] = queue.SimpleQueue()
+        self._segments: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()  # encoded, for the writer
+        self._pieces: Iterator[bytes] | None = None  # the segment being encoded, piece by piece
+        self._encoded: list[bytes] = []
         self._arrivals: queue.SimpleQueue[tuple[int, bytes, int]] = queue.SimpleQueue()
         self._quiet_arrivals: deque[tuple[int, bytes, int]] = deque()  # arrivals that wake no one
         self._inboxes = [inbox for _, inbox in inputs]
@@ -556,6 +561,9 @@ class StationRuntime:
                 r = inbox.next_release_ns()
                 if r is not None and r < wake:
                     wake = r
+            if self._pieces is not None and wake - now > SEGMENT_PIECE_SLACK_NS:
+                self._encode_piece()  # in the slack before the next tick or release, then look again
+                continue
             # A release only sleeps, unless the tick follows within the spin: then waking late would
             # make the tick late too.
             self._wait_until(wake, spin=next_tick - wake <= self.spin_ns)
@@ -593,8 +601,12 @@ class StationRuntime:
                 self._count_dropped()
                 next_announce += 1_000_000_000
             if self.run_dir is not None and step_end >= next_segment:
-                self._segments.put(self.signals.take_segment())  # slices only; the writer thread encodes
+                while self._pieces is not None:  # the last one is not done (no slack for a second): finish it
+                    self._encode_piece()
+                self._pieces = segment_pieces(self.signals.take_segment())  # block slices: ~0.2 ms
                 next_segment += int(SEGMENT_S * 1e9)
+        while self._pieces is not None:
+            self._encode_piece()
         self._count_dropped()
         self.signals.meta["loop"] = {
             "ticks": self.stats.ticks,
@@ -620,12 +632,21 @@ class StationRuntime:
             REALTIME_OVERLOAD_S,
         )
 
+    def _encode_piece(self) -> None:
+        """Encode the next piece of the pending segment (loop thread); a finished one goes to the writer."""
+        try:
+            self._encoded.append(next(self._pieces))
+        except StopIteration:
+            self._segments.put(b"".join(self._encoded))
+            self._pieces, self._encoded = None, []
+
     def _write_segments(self) -> None:
-        """Writer thread: one append-only signal segment per second, so a killed station loses ≤ 1 s."""
+        """Writer thread: one append-only signal segment per second, so a killed station loses ≤ 1 s. The loop
+        encodes them (`segment_pieces`); this thread only writes the bytes, which releases the GIL."""
         index = 0
-        while (seg := self._segments.get()) is not None:
+        while (body := self._segments.get()) is not None:
             try:
-                write_segment(seg, self.run_dir, index)
+                write_segment_bytes(body, self.run_dir, self.signals.station, index)
                 index += 1
             except OSError as exc:
                 log.warning("could not write a signal segment: %s", exc)

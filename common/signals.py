@@ -16,22 +16,80 @@ complete file is written and the segments removed; `read_signals` reads either f
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
 import numpy as np
 
+BLOCK_ROWS = 1024
+"""Samples per storage block of a signal: appending never moves what is stored, and a segment or the
+final file reads each block once."""
 
-@dataclass
+
 class Signal:
-    """One named signal: sample times (ns, shared clock) and a fixed-length vector per sample."""
+    """One named signal: sample times (ns, shared clock) and a fixed-length float64 vector per sample,
+    stored in contiguous blocks of BLOCK_ROWS samples.
 
-    t_ns: list[int] = field(default_factory=list)
-    values: list[np.ndarray] = field(default_factory=list)
+    Contiguous storage is for the 1 kHz loops. The one-second segment is a few block slices, and encoding it
+    needs no per-sample conversion. With a list of small arrays, building a segment held the GIL for 7-8 ms a
+    second; the station's loop thread waited for that, and at 1 kHz those waits were most of the stalls
+    longer than 5 ms."""
+
+    def __init__(self) -> None:
+        self.n = 0  # samples recorded
+        self.dim: int | None = None  # values per sample, fixed by the first one
+        self._t: list[np.ndarray] = []  # int64 (BLOCK_ROWS,)
+        self._v: list[np.ndarray] = []  # float64 (BLOCK_ROWS, dim)
+        self._tb = self._vb = None  # the block being filled, and the next row in it
+        self._i = BLOCK_ROWS
+
+    def append(self, t_ns: int, row: np.ndarray) -> None:
+        """Add one sample; `row` is a 1-D array of `dim` values (converted to float64)."""
+        if row.size != self.dim:
+            if self.dim is not None:
+                raise ValueError(f"a sample of {row.size} values in a signal of {self.dim}")
+            self.dim = row.size
+        i = self._i
+        if i == BLOCK_ROWS:
+            self._tb = np.empty(BLOCK_ROWS, dtype=np.int64)
+            self._vb = np.empty((BLOCK_ROWS, self.dim), dtype=np.float64)
+            self._t.append(self._tb)
+            self._v.append(self._vb)
+            i = 0
+        self._tb[i] = t_ns
+        self._vb[i] = row
+        self._i = i + 1
+        self.n += 1
+
+    def rows(self, start: int = 0, stop: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of samples [start, stop): times (n,) int64 and values (n, dim) float64."""
+        stop = self.n if stop is None else min(stop, self.n)
+        dim = self.dim or 0
+        if stop <= start:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, dim))
+        first, last = start // BLOCK_ROWS, (stop - 1) // BLOCK_ROWS
+        ts, vs = [], []
+        for b in range(first, last + 1):
+            lo = start - b * BLOCK_ROWS if b == first else 0
+            hi = stop - b * BLOCK_ROWS if b == last else BLOCK_ROWS
+            ts.append(self._t[b][lo:hi])
+            vs.append(self._v[b][lo:hi])
+        return np.concatenate(ts), np.concatenate(vs)
+
+    @property
+    def t_ns(self) -> np.ndarray:
+        """All sample times (a copy)."""
+        return self.rows()[0]
+
+    @property
+    def values(self) -> np.ndarray:
+        """All samples, one row each (a copy)."""
+        return self.rows()[1]
 
     def array(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.asarray(self.t_ns, dtype=np.int64), np.asarray(self.values, dtype=np.float64)
+        return self.rows()
 
 
 class SignalLog:
@@ -48,25 +106,23 @@ class SignalLog:
         sig = self.signals.get(name)
         if sig is None:
             sig = self.signals[name] = Signal()
-        sig.t_ns.append(int(t_ns))
-        # Keep a float64 copy as it is; converting to lists happens once, when the file is written. The
-        # common case, an array, takes a fast path (a 1 kHz station records ~10 signals a tick).
-        if type(values) is np.ndarray:
-            sig.values.append(values.ravel().astype(np.float64))  # astype copies
-        else:
-            sig.values.append(np.array(values, dtype=np.float64).reshape(-1))
+        # An array (the common case: a 1 kHz station records ~10 signals a tick) is copied into the block
+        # as it is; anything else (floats, lists) is converted first.
+        if type(values) is not np.ndarray:
+            values = np.asarray(values, dtype=np.float64)
+        sig.append(t_ns, values if values.ndim == 1 else values.reshape(-1))
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] += 1
 
     def take_segment(self) -> dict:
-        """The samples recorded since the last call (cheap: list slices; encode elsewhere)."""
+        """The samples recorded since the last call, as arrays (block slices; encode elsewhere)."""
         out = {}
         for k, sig in self.signals.items():
             start = self._written.get(k, 0)
-            n = len(sig.t_ns)
+            n = sig.n
             if n > start:
-                out[k] = (sig.t_ns[start:n], sig.values[start:n])
+                out[k] = sig.rows(start, n)
                 self._written[k] = n
         return {
             "meta": {"station": self.station, **self.meta},
@@ -75,12 +131,13 @@ class SignalLog:
         }
 
     def to_builtins(self) -> dict:
+        signals = {}
+        for k, sig in self.signals.items():
+            t, v = sig.rows()
+            signals[k] = {"t_ns": t.tolist(), "values": v.tolist()}
         return {
             "meta": {"station": self.station, **self.meta},
-            "signals": {
-                k: {"t_ns": s.t_ns, "values": np.asarray(s.values, dtype=np.float64).tolist()}
-                for k, s in self.signals.items()
-            },
+            "signals": signals,
             "rejected": dict(self.rejected),
         }
 
@@ -95,24 +152,45 @@ def write_signals(log: SignalLog, run_dir: str | Path) -> Path:
     return out
 
 
-def write_segment(segment: dict, run_dir: str | Path, index: int) -> Path:
-    """Write one segment from `SignalLog.take_segment` as `signals/<station>.parts/<index>.json`."""
-    station = segment["meta"]["station"]
+SEGMENT_PIECE_ROWS = 64
+"""Samples of one signal per piece of `segment_pieces` (tens of µs to encode)."""
+
+
+def segment_pieces(segment: dict, rows_per_piece: int = SEGMENT_PIECE_ROWS) -> Iterator[bytes]:
+    """The JSON of a segment from `SignalLog.take_segment`, in pieces of at most `rows_per_piece` samples
+    of one signal. Joined, they are exactly `msgspec.json.encode` of the segment's layout (module docstring).
+
+    A station's loop encodes one piece at a time, in its own thread, when its next tick or release is further
+    away than the piece takes (`common.runtime`). On a writer thread the encoding held the GIL for 7-8 ms a
+    second, and the loop thread waited: at 1 kHz that gave the slave about 30 gaps of more than 5 ms between
+    steps in a 20 s run, against about 2 without the segments."""
+    enc = msgspec.json.encode
+    yield b'{"meta":' + enc(segment["meta"]) + b',"signals":{'
+    sep = b""
+    for name, (t, v) in segment["signals"].items():
+        head = sep + enc(name) + b':{"t_ns":' + enc(t.tolist()) + b',"values":['
+        sep = b","
+        for a in range(0, len(v), rows_per_piece):
+            yield (head if a == 0 else b",") + enc(v[a : a + rows_per_piece].tolist())[1:-1]
+        yield b"]}"
+    yield b'},"rejected":' + enc(segment["rejected"]) + b"}"
+
+
+def write_segment_bytes(body: bytes, run_dir: str | Path, station: str, index: int) -> Path:
+    """Write one encoded segment as `signals/<station>.parts/<index>.json` (write then rename)."""
     folder = Path(run_dir) / "signals" / f"{station}.parts"
     folder.mkdir(parents=True, exist_ok=True)
-    body = {
-        "meta": segment["meta"],
-        "signals": {
-            k: {"t_ns": t, "values": np.asarray(v, dtype=np.float64).tolist()}
-            for k, (t, v) in segment["signals"].items()
-        },
-        "rejected": segment["rejected"],
-    }
     out = folder / f"{index:06d}.json"
     tmp = out.with_suffix(".tmp")
-    tmp.write_bytes(msgspec.json.encode(body))
+    tmp.write_bytes(body)
     tmp.replace(out)
     return out
+
+
+def write_segment(segment: dict, run_dir: str | Path, index: int) -> Path:
+    """Encode and write one segment from `SignalLog.take_segment` at once."""
+    body = b"".join(segment_pieces(segment))
+    return write_segment_bytes(body, run_dir, segment["meta"]["station"], index)
 
 
 def remove_segments(run_dir: str | Path, station: str) -> None:

@@ -125,8 +125,8 @@ def run_recv(args) -> None:
     ours = signals.signals.get("latency_ns")
     out = {
         "raw_ns": raw_lat,
-        "ours_ns": [int(v[0]) for v in ours.values] if ours else [],
-        "ours_receive_ns": list(ours.t_ns) if ours else [],
+        "ours_ns": [int(v) for v in ours.values[:, 0].tolist()] if ours else [],
+        "ours_receive_ns": ours.t_ns.tolist() if ours else [],
         "ours_arrival_ns": [inbox.arrivals_ns.get(key) for key in station.received],  # paired by seq
         "delay_s": args.delay,
     }

@@ -123,6 +123,7 @@ def _bare_runtime(spin_us: float) -> StationRuntime:
     rt.spin_max_ns = rt.spin_ns
     rt._oversleep_ns = []
     rt._running = True
+    rt._pieces, rt._encoded = None, []
     return rt
 
 
