@@ -43,8 +43,11 @@ PRESENCE = -1
 SEGMENT_S = 1.0
 """Signals are written as an append-only segment this often, so a killed station loses at most this much."""
 SEGMENT_PIECE_SLACK_NS = 300_000
-"""The loop encodes a piece of the pending signal segment (tens of µs) only when its next tick or release
-is further away than this."""
+"""In its slack, the loop encodes a piece of the pending signal segment (tens of µs) when its next tick or
+release is further away than this."""
+SEGMENT_PIECES_PER_TICK_NS = 30_000
+"""And after every step it encodes pieces for this long, so that a loop without slack still finishes each
+segment well within its second (a 1 kHz slave's segment is ~500 pieces, ~10 ms in all)."""
 
 SPIN_MIN_NS = 30_000
 SPIN_MARGIN_NS = 20_000
@@ -562,6 +565,10 @@ class StationRuntime:
                 if r is not None and r < wake:
                     wake = r
             if self._pieces is not None and wake - now > SEGMENT_PIECE_SLACK_NS:
+                try:  # what woke-up arrivals queued first (the wait below is where they are taken)
+                    self._accept(self._arrivals.get_nowait())
+                except queue.Empty:
+                    pass
                 self._encode_piece()  # in the slack before the next tick or release, then look again
                 continue
             # A release only sleeps, unless the tick follows within the spin: then waking late would
@@ -601,10 +608,16 @@ class StationRuntime:
                 self._count_dropped()
                 next_announce += 1_000_000_000
             if self.run_dir is not None and step_end >= next_segment:
-                while self._pieces is not None:  # the last one is not done (no slack for a second): finish it
-                    self._encode_piece()
-                self._pieces = segment_pieces(self.signals.take_segment())  # block slices: ~0.2 ms
+                if self._pieces is not None:  # not done within its second: finish it now, and count it
+                    meta["segments_finished_at_once"] = meta.get("segments_finished_at_once", 0) + 1
+                    while self._pieces is not None:
+                        self._encode_piece()
+                self._pieces = segment_pieces(self.signals.take_segment())  # bounds only, no copy
                 next_segment += int(SEGMENT_S * 1e9)
+            if self._pieces is not None:  # progress without slack too: SEGMENT_PIECES_PER_TICK_NS a tick
+                spent_until = time.perf_counter_ns() + SEGMENT_PIECES_PER_TICK_NS
+                while self._pieces is not None and time.perf_counter_ns() < spent_until:
+                    self._encode_piece()
         while self._pieces is not None:
             self._encode_piece()
         self._count_dropped()

@@ -19,6 +19,7 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import msgspec
 import numpy as np
@@ -92,6 +93,24 @@ class Signal:
         return self.rows()
 
 
+class SegmentRows(NamedTuple):
+    """Samples [start, stop) of one signal, read when needed (`rows`, or `arrays` for all of them)."""
+
+    signal: Signal
+    start: int
+    stop: int
+
+    def rows(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of samples [start + a, start + b) of the segment."""
+        return self.signal.rows(self.start + a, min(self.start + b, self.stop))
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.signal.rows(self.start, self.stop)
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+
 class SignalLog:
     """In-memory signals of one station, plus its rejected-message counts."""
 
@@ -116,13 +135,14 @@ class SignalLog:
         self.rejected[reason] += 1
 
     def take_segment(self) -> dict:
-        """The samples recorded since the last call, as arrays (block slices; encode elsewhere)."""
+        """The samples recorded since the last call, as `SegmentRows` bounds (nothing is copied: stored
+        blocks never move, so `segment_pieces` reads them later, piece by piece)."""
         out = {}
         for k, sig in self.signals.items():
             start = self._written.get(k, 0)
             n = sig.n
             if n > start:
-                out[k] = sig.rows(start, n)
+                out[k] = SegmentRows(sig, start, n)
                 self._written[k] = n
         return {
             "meta": {"station": self.station, **self.meta},
@@ -157,8 +177,9 @@ SEGMENT_PIECE_ROWS = 64
 
 
 def segment_pieces(segment: dict, rows_per_piece: int = SEGMENT_PIECE_ROWS) -> Iterator[bytes]:
-    """The JSON of a segment from `SignalLog.take_segment`, in pieces of at most `rows_per_piece` samples
-    of one signal. Joined, they are exactly `msgspec.json.encode` of the segment's layout (module docstring).
+    """The JSON of a segment from `SignalLog.take_segment`, in pieces: at most `rows_per_piece` samples of
+    one signal's times or values each. Joined, they are exactly `msgspec.json.encode` of the segment's
+    layout (module docstring); each signal's rows are read (`SegmentRows.rows`) only for its pieces.
 
     A station's loop encodes one piece at a time, in its own thread, when its next tick or release is further
     away than the piece takes (`common.runtime`). On a writer thread the encoding held the GIL for 7-8 ms a
@@ -167,11 +188,15 @@ def segment_pieces(segment: dict, rows_per_piece: int = SEGMENT_PIECE_ROWS) -> I
     enc = msgspec.json.encode
     yield b'{"meta":' + enc(segment["meta"]) + b',"signals":{'
     sep = b""
-    for name, (t, v) in segment["signals"].items():
-        head = sep + enc(name) + b':{"t_ns":' + enc(t.tolist()) + b',"values":['
+    for name, rows in segment["signals"].items():
+        n = len(rows)
+        yield sep + enc(name) + b':{"t_ns":['
         sep = b","
-        for a in range(0, len(v), rows_per_piece):
-            yield (head if a == 0 else b",") + enc(v[a : a + rows_per_piece].tolist())[1:-1]
+        for a in range(0, n, rows_per_piece):
+            yield (b"," if a else b"") + enc(rows.rows(a, a + rows_per_piece)[0].tolist())[1:-1]
+        yield b'],"values":['
+        for a in range(0, n, rows_per_piece):
+            yield (b"," if a else b"") + enc(rows.rows(a, a + rows_per_piece)[1].tolist())[1:-1]
         yield b"]}"
     yield b'},"rejected":' + enc(segment["rejected"]) + b"}"
 

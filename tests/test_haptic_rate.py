@@ -525,3 +525,58 @@ def test_a_quiet_input_is_released_like_a_waking_one_before_t0_and_through_overr
     # as late as the waking input, up to scheduling noise
     assert np.median(quiet) <= np.median(waking) + 2.0
     assert np.percentile(quiet, 95) <= np.percentile(waking, 95) + 5.0
+
+
+class _SignalsStation(_BusyStation):
+    """A busy step that also records 14 signals a tick, as a 1 kHz slave does."""
+
+    def __init__(self, signals: SignalLog, step_ms: float) -> None:
+        super().__init__(step_ms)
+        self.signals = signals
+
+    def step(self, now_ns: int, publish) -> None:
+        for j in range(14):
+            self.signals.record(f"s{j}", now_ns, np.full(9 if j % 2 else 3, float(self.k)))
+        super().step(now_ns, publish)
+
+
+@pytest.mark.parametrize("step_ms", [0.3, 0.85])
+def test_segments_are_encoded_within_their_second_even_without_slack(tmp_path, step_ms) -> None:
+    """The loop encodes each 1 s signal segment itself, piece by piece: in its slack, and for a bounded
+    time after every step. With steps of 0.85 ms at 1 kHz there is no 0.3 ms slack, yet every segment is
+    on disk well within its second (a killed station loses ≤ 1 s), none is finished in one go on a
+    boundary tick, and the segments read back as everything recorded up to the last one."""
+    from common.signals import read_signals
+
+    rt = _bare_runtime(100.0)
+    rt.stop, rt._inboxes, rt._dropped, rt.run_dir = threading.Event(), [], [], tmp_path
+    rt.signals, rt.stats, rt.station_id = SignalLog("slave"), LoopStats(), "slave"
+    rt.station = _SignalsStation(rt.signals, step_ms)
+    rt.period_ns, rt._realtime, rt._segments = 1_000_000, False, queue.SimpleQueue()
+    writer = threading.Thread(target=rt._write_segments)
+    writer.start()
+    written_ns: dict[int, int] = {}
+    parts = tmp_path / "signals" / "slave.parts"
+
+    def watch() -> None:
+        while writer.is_alive():
+            for f in parts.glob("*.json") if parts.is_dir() else ():
+                written_ns.setdefault(int(f.stem), time.time_ns())
+            time.sleep(0.002)
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    t0 = time.time_ns()
+    rt._loop(t0, t0 + int(3.5e9), writer, t0 + 10**12, t0 + int(1e9))
+    watcher.join()
+    assert "segments_finished_at_once" not in rt.signals.meta
+    assert sorted(written_ns)[:3] == [0, 1, 2]
+    for index in (0, 1, 2):  # segment k is taken at t0 + (k + 1) s
+        late_s = (written_ns[index] - (t0 + (index + 1) * 10**9)) * 1e-9
+        assert late_s < 0.9, (index, late_s)  # finished at once on the next boundary, it was ~1.0 s
+    got = read_signals(tmp_path)["slave"]  # three whole segments (the last half second is in none)
+    for name, sig in rt.signals.signals.items():
+        t, v = got.get(name)
+        n = len(t)
+        assert abs(n - int((sig.t_ns < t0 + int(3e9)).sum())) <= 1  # cut at the step ending second 3
+        assert np.array_equal(t, sig.t_ns[:n]) and np.array_equal(v, sig.values[:n])

@@ -53,11 +53,10 @@ def test_segments_are_the_same_json_and_read_back_whole(tmp_path) -> None:
         log.reject("stale")
         seg = log.take_segment()
         path = write_segment(seg, tmp_path, i)
+        arrays = {k: rows.arrays() for k, rows in seg["signals"].items()}
         body = {
             "meta": seg["meta"],
-            "signals": {
-                k: {"t_ns": t.tolist(), "values": v.tolist()} for k, (t, v) in seg["signals"].items()
-            },
+            "signals": {k: {"t_ns": t.tolist(), "values": v.tolist()} for k, (t, v) in arrays.items()},
             "rejected": seg["rejected"],
         }
         assert path.read_bytes() == msgspec.json.encode(body)
