@@ -42,12 +42,11 @@ PRESENCE = -1
 
 SEGMENT_S = 1.0
 """Signals are written as an append-only segment this often, so a killed station loses at most this much."""
-SEGMENT_PIECE_SLACK_NS = 300_000
-"""In its slack, the loop encodes a piece of the pending signal segment (tens of µs) when its next tick or
-release is further away than this."""
 SEGMENT_PIECES_PER_TICK_NS = 30_000
-"""And after every step it encodes pieces for this long, so that a loop without slack still finishes each
-segment well within its second (a 1 kHz slave's segment is ~500 pieces, ~10 ms in all)."""
+"""After every step the loop encodes pieces of the pending signal segment for this long (`segment_pieces`:
+~5 µs each). A 1 kHz slave's segment is ~560 pieces, ~4 ms, so it is done ~150 ms into its second. Encoding
+in the slack instead, in bursts of up to the slack, was no better in 1 kHz runs: there the loop thread is
+real-time and holds a CPU the other stations' loops are waiting for."""
 
 SPIN_MIN_NS = 30_000
 SPIN_MARGIN_NS = 20_000
@@ -564,13 +563,6 @@ class StationRuntime:
                 r = inbox.next_release_ns()
                 if r is not None and r < wake:
                     wake = r
-            if self._pieces is not None and wake - now > SEGMENT_PIECE_SLACK_NS:
-                try:  # what woke-up arrivals queued first (the wait below is where they are taken)
-                    self._accept(self._arrivals.get_nowait())
-                except queue.Empty:
-                    pass
-                self._encode_piece()  # in the slack before the next tick or release, then look again
-                continue
             # A release only sleeps, unless the tick follows within the spin: then waking late would
             # make the tick late too.
             self._wait_until(wake, spin=next_tick - wake <= self.spin_ns)
@@ -614,7 +606,7 @@ class StationRuntime:
                         self._encode_piece()
                 self._pieces = segment_pieces(self.signals.take_segment())  # bounds only, no copy
                 next_segment += int(SEGMENT_S * 1e9)
-            if self._pieces is not None:  # progress without slack too: SEGMENT_PIECES_PER_TICK_NS a tick
+            if self._pieces is not None:  # SEGMENT_PIECES_PER_TICK_NS of encoding after each step
                 spent_until = time.perf_counter_ns() + SEGMENT_PIECES_PER_TICK_NS
                 while self._pieces is not None and time.perf_counter_ns() < spent_until:
                     self._encode_piece()

@@ -181,10 +181,10 @@ def segment_pieces(segment: dict, rows_per_piece: int = SEGMENT_PIECE_ROWS) -> I
     one signal's times or values each. Joined, they are exactly `msgspec.json.encode` of the segment's
     layout (module docstring); each signal's rows are read (`SegmentRows.rows`) only for its pieces.
 
-    A station's loop encodes one piece at a time, in its own thread, when its next tick or release is further
-    away than the piece takes (`common.runtime`). On a writer thread the encoding held the GIL for 7-8 ms a
-    second, and the loop thread waited: at 1 kHz that gave the slave about 30 gaps of more than 5 ms between
-    steps in a 20 s run, against about 2 without the segments."""
+    A station's loop encodes pieces in its own thread, for a bounded time after each step
+    (`common.runtime`). On a writer thread the encoding held the GIL for 7-8 ms a second, and the loop
+    thread waited: at 1 kHz that gave the slave about 30 gaps of more than 5 ms between steps in a 20 s
+    run, against about 2 without the segments."""
     enc = msgspec.json.encode
     yield b'{"meta":' + enc(segment["meta"]) + b',"signals":{'
     sep = b""
