@@ -625,7 +625,8 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
                 "the loop threads ran under SCHED_FIFO, so no normal thread preempts a step, and what the"
                 " wall figure adds to the CPU figure is time waiting for a CPU held by another station's"
                 f" loop ({len(roles)} real-time loops on {n_cpu} CPUs) or for the GIL held by one of the"
-                " station's own threads (Zenoh callbacks, the signal-segment writer)."
+                " station's own threads (Zenoh callbacks; the signal segments are encoded by the loop"
+                " thread itself, after each step, and their writer thread only writes bytes)."
                 if all(
                     (k1k.get(r) or {}).get("realtime_priority")
                     and (k1k.get(r) or {}).get("realtime_left_after_ticks") is None
