@@ -41,7 +41,8 @@ PRESENCE = -1
 """Arrival-queue index of a liveliness change (not an inbox)."""
 
 SEGMENT_S = 1.0
-"""Signals are written as an append-only segment this often, so a killed station loses at most this much."""
+"""Signals are written as an append-only segment this often, so a killed station loses about this much (and
+the time the loop takes to encode the last one)."""
 SEGMENT_PIECES_PER_TICK_NS = 30_000
 """After every step the loop encodes pieces of the pending signal segment for this long (`segment_pieces`:
 ~5 µs each). A 1 kHz slave's segment is ~560 pieces, ~4 ms, so it is done ~150 ms into its second. Encoding
@@ -255,7 +256,7 @@ class StationRuntime:
             realtime_priority = realtime_priority_for(rate_hz)
         self.realtime_priority = realtime_priority
         """SCHED_FIFO priority of the loop thread while it runs (0: normal scheduling); default: 500 Hz up."""
-        self._segments: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()  # encoded, for the writer
+        self._segments: queue.SimpleQueue[list[bytes] | None] = queue.SimpleQueue()  # encoded pieces
         self._pieces: Iterator[bytes] | None = None  # the segment being encoded, piece by piece
         self._encoded: list[bytes] = []
         self._arrivals: queue.SimpleQueue[tuple[int, bytes, int]] = queue.SimpleQueue()
@@ -513,8 +514,8 @@ class StationRuntime:
         gc.collect()
         gc.freeze()
         set_timer_slack_ns(1)
-        # A thread holding the GIL (the segment writer encoding a second of signals, a Zenoh callback) keeps
-        # it until the switch interval ends when the loop asks for it: 5 ms by default, 0.2 ms here.
+        # A thread holding the GIL (a Zenoh callback, the Rerun feeder) keeps it until the switch interval
+        # ends when the loop asks for it: 5 ms by default, 0.2 ms here.
         switch_interval_s = sys.getswitchinterval()
         gc_was_enabled = gc.isenabled()
         qos_fd = None
@@ -638,20 +639,28 @@ class StationRuntime:
         )
 
     def _encode_piece(self) -> None:
-        """Encode the next piece of the pending segment (loop thread); a finished one goes to the writer."""
+        """Encode the next piece of the pending segment (loop thread); a finished one goes to the writer as
+        its list of pieces (joining 1.6 MB here cost the next tick up to ~1 ms). A failure drops that
+        segment (logged, counted in meta `segments_failed`), never the station."""
         try:
             self._encoded.append(next(self._pieces))
         except StopIteration:
-            self._segments.put(b"".join(self._encoded))
+            self._segments.put(self._encoded)
+            self._pieces, self._encoded = None, []
+        except Exception:  # e.g. something in meta msgspec cannot encode
+            log.exception("could not encode a signal segment; it is dropped")
+            meta = self.signals.meta
+            meta["segments_failed"] = meta.get("segments_failed", 0) + 1
             self._pieces, self._encoded = None, []
 
     def _write_segments(self) -> None:
-        """Writer thread: one append-only signal segment per second, so a killed station loses ≤ 1 s. The loop
-        encodes them (`segment_pieces`); this thread only writes the bytes, which releases the GIL."""
+        """Writer thread: one append-only signal segment per second, so a killed station loses about its last
+        second (plus the ~0.2 s the loop takes to encode it). The loop encodes them (`segment_pieces`); this
+        thread only writes the pieces, which releases the GIL."""
         index = 0
-        while (body := self._segments.get()) is not None:
+        while (pieces := self._segments.get()) is not None:
             try:
-                write_segment_bytes(body, self.run_dir, self.signals.station, index)
+                write_segment_bytes(pieces, self.run_dir, self.signals.station, index)
                 index += 1
             except OSError as exc:
                 log.warning("could not write a signal segment: %s", exc)

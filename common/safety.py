@@ -117,8 +117,9 @@ class MotionGovernor:
 
     - running: the target, at most `max_ee_speed_m_s` away per second;
     - holding (hold or e-stop): decelerate at `hold_decel_m_s2` to zero velocity, then keep that position;
-    - after a hold: re-acquire the command at `reacquire_speed_m_s` faster than the command itself moves
-      (no jump, and a moving command is caught up too), then run normally;
+    - after a hold: re-acquire the command, starting at `reacquire_speed_m_s` and rising at the acceleration
+      bound to at most that much faster than the command itself moves (no jump, and a moving command is
+      caught up too), then run normally;
     - contact: while the measured normal force exceeds `max_force_n`, no further motion into the surface.
     """
 
@@ -127,11 +128,13 @@ class MotionGovernor:
         self.v_m_s = np.zeros(3)  # the governor's own commanded velocity
         self.x_m: np.ndarray | None = None  # last safe target
         self.reacquiring = False
+        self._held_last_tick = False
 
     def reset(self, x_m: np.ndarray) -> None:
         self.x_m = np.asarray(x_m, dtype=np.float64).copy()
         self.v_m_s = np.zeros(3)
         self.reacquiring = False
+        self._held_last_tick = False
 
     def step(
         self,
@@ -148,6 +151,13 @@ class MotionGovernor:
         below the command's speed the target would fall further behind and never catch up."""
         if self.x_m is None:
             raise RuntimeError("MotionGovernor.reset(x) first")
+        held_now = hold or x_wanted_m is None
+        try:
+            return self._step(x_wanted_m, held_now, dt_s, force_n, reacquire_after, command_speed_m_s)
+        finally:
+            self._held_last_tick = held_now
+
+    def _step(self, x_wanted_m, hold, dt_s, force_n, reacquire_after, command_speed_m_s) -> np.ndarray:
         lim = self.limits
         if hold or x_wanted_m is None:
             speed = vector_norm(self.v_m_s)
@@ -156,7 +166,9 @@ class MotionGovernor:
             self.reacquiring = self.reacquiring or reacquire_after
         else:
             cap = lim.max_ee_speed_m_s
-            if self.reacquiring:
+            if self.reacquiring and self._held_last_tick:  # a re-acquisition starts at the approach speed
+                cap = lim.reacquire_speed_m_s
+            elif self.reacquiring:  # and may then rise, at the acceleration bound, to catch up
                 cs = float(command_speed_m_s)
                 cs = min(max(cs, 0.0), cap) if math.isfinite(cs) else cap  # an untrusted field: bounded
                 cap = min(cap, cs + lim.reacquire_speed_m_s)

@@ -173,7 +173,7 @@ def write_signals(log: SignalLog, run_dir: str | Path) -> Path:
 
 
 SEGMENT_PIECE_ROWS = 64
-"""Samples of one signal per piece of `segment_pieces` (tens of µs to encode)."""
+"""Samples of one signal per piece of `segment_pieces` (~5 µs to encode, at most ~50 µs)."""
 
 
 def segment_pieces(segment: dict, rows_per_piece: int = SEGMENT_PIECE_ROWS) -> Iterator[bytes]:
@@ -201,21 +201,22 @@ def segment_pieces(segment: dict, rows_per_piece: int = SEGMENT_PIECE_ROWS) -> I
     yield b'},"rejected":' + enc(segment["rejected"]) + b"}"
 
 
-def write_segment_bytes(body: bytes, run_dir: str | Path, station: str, index: int) -> Path:
-    """Write one encoded segment as `signals/<station>.parts/<index>.json` (write then rename)."""
+def write_segment_bytes(pieces: list[bytes], run_dir: str | Path, station: str, index: int) -> Path:
+    """Write one encoded segment, its pieces in order, as `signals/<station>.parts/<index>.json` (write,
+    then rename)."""
     folder = Path(run_dir) / "signals" / f"{station}.parts"
     folder.mkdir(parents=True, exist_ok=True)
     out = folder / f"{index:06d}.json"
     tmp = out.with_suffix(".tmp")
-    tmp.write_bytes(body)
+    with open(tmp, "wb") as f:
+        f.writelines(pieces)
     tmp.replace(out)
     return out
 
 
 def write_segment(segment: dict, run_dir: str | Path, index: int) -> Path:
     """Encode and write one segment from `SignalLog.take_segment` at once."""
-    body = b"".join(segment_pieces(segment))
-    return write_segment_bytes(body, run_dir, segment["meta"]["station"], index)
+    return write_segment_bytes(list(segment_pieces(segment)), run_dir, segment["meta"]["station"], index)
 
 
 def remove_segments(run_dir: str | Path, station: str) -> None:

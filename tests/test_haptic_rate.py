@@ -542,9 +542,9 @@ class _SignalsStation(_BusyStation):
 
 @pytest.mark.parametrize("step_ms", [0.3, 0.85])
 def test_segments_are_encoded_within_their_second_even_without_slack(tmp_path, step_ms) -> None:
-    """The loop encodes each 1 s signal segment itself, piece by piece: in its slack, and for a bounded
-    time after every step. With steps of 0.85 ms at 1 kHz there is no 0.3 ms slack, yet every segment is
-    on disk well within its second (a killed station loses ≤ 1 s), none is finished in one go on a
+    """The loop encodes each 1 s signal segment itself, piece by piece, for a bounded time after every
+    step. With steps of 0.85 ms at 1 kHz there is no 0.3 ms slack, yet every segment is
+    on disk well within its second (a killed station loses about 1 s), none is finished in one go on a
     boundary tick, and the segments read back as everything recorded up to the last one."""
     from common.signals import read_signals
 
@@ -580,3 +580,18 @@ def test_segments_are_encoded_within_their_second_even_without_slack(tmp_path, s
         n = len(t)
         assert abs(n - int((sig.t_ns < t0 + int(3e9)).sum())) <= 1  # cut at the step ending second 3
         assert np.array_equal(t, sig.t_ns[:n]) and np.array_equal(v, sig.values[:n])
+
+
+def test_a_segment_that_cannot_be_encoded_is_dropped_and_counted_not_fatal() -> None:
+    """Something in a segment msgspec cannot encode: the loop logs it, counts it and goes on."""
+
+    def pieces():
+        yield b"{"
+        raise TypeError("Encoding objects of type set is unsupported")
+
+    rt = _bare_runtime(100.0)
+    rt.signals = SignalLog("t")
+    rt._pieces, rt._encoded = pieces(), []
+    rt._encode_piece()
+    rt._encode_piece()
+    assert rt._pieces is None and rt._encoded == [] and rt.signals.meta["segments_failed"] == 1

@@ -146,6 +146,22 @@ def test_reacquisition_onto_a_moving_command_nearby_ramps_from_rest(dt):
         assert x[0] <= 0.25 * 1.0 + 1e-9  # never beyond the normal speed limit
 
 
+def test_a_resumption_after_a_short_hold_starts_at_the_approach_speed():
+    """Held for one tick while moving at the task's 0.06 m/s (still decelerating), then a command moving at
+    0.2 m/s: the first resumed step is at most reacquire_speed_m_s, as after any hold."""
+    lim = SafetyLimits(reacquire_speed_m_s=0.05, max_ee_speed_m_s=0.25, max_ee_accel_m_s2=2.5)
+    g = MotionGovernor(lim)
+    g.reset(np.zeros(3))
+    dt, x = 0.01, np.zeros(3)
+    for _ in range(30):  # running at 0.06 m/s
+        x = x + np.array([0.06 * dt, 0.0, 0.0])
+        g.step(x, hold=False, dt_s=dt)
+    before = g.step(None, hold=True, dt_s=dt)  # one tick of hold: 0.06 → 0.04 m/s
+    x = x + np.array([0.4 * dt, 0.0, 0.0])
+    after = g.step(x + np.array([0.2 * dt, 0.0, 0.0]), hold=False, dt_s=dt, command_speed_m_s=0.2)
+    assert np.linalg.norm(after - before) <= 0.05 * dt + 1e-12
+
+
 def test_speed_limit_and_force_limit():
     # the acceleration bound is tested on its own below; here it is out of the way
     g = MotionGovernor(SafetyLimits(max_ee_speed_m_s=0.25, max_force_n=10.0, max_ee_accel_m_s2=1e6))
