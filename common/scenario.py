@@ -158,7 +158,7 @@ class SafetyConfig(_Base):
     max_force_n: PosFloat = 30.0  # above this contact force the tool presses no further
     hold_decel_m_s2: PosFloat = 2.0  # deceleration to standstill when holding
     max_ee_accel_m_s2: PosFloat = 2.5  # bound on the tool acceleration of speed-limited moves
-    reacquire_speed_m_s: PosFloat = 0.05  # approach speed after a hold, beyond the command's own speed
+    reacquire_speed_m_s: PosFloat = 0.05  # first approach speed after a hold (MotionGovernor)
 
 
 class Scenario(_Base):
