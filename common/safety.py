@@ -147,26 +147,22 @@ class MotionGovernor:
     ) -> np.ndarray:
         """The safe target this tick. `reacquire_after=False` for an idle hold (nothing commanded yet):
         the first approach runs at the normal speed limit. `command_speed_m_s`: how fast the command itself
-        moves (‖ẋ_sc‖); a re-acquisition's cap is that plus `reacquire_speed_m_s`, because at a fixed cap
-        below the command's speed the target would fall further behind and never catch up."""
+        moves (‖ẋ_sc‖). A re-acquisition's first tick is capped at `reacquire_speed_m_s`, later ticks at the
+        command's speed plus that, because at a fixed cap below the command's speed the target would fall
+        further behind and never catch up."""
         if self.x_m is None:
             raise RuntimeError("MotionGovernor.reset(x) first")
-        held_now = hold or x_wanted_m is None
-        try:
-            return self._step(x_wanted_m, held_now, dt_s, force_n, reacquire_after, command_speed_m_s)
-        finally:
-            self._held_last_tick = held_now
-
-    def _step(self, x_wanted_m, hold, dt_s, force_n, reacquire_after, command_speed_m_s) -> np.ndarray:
         lim = self.limits
-        if hold or x_wanted_m is None:
+        hold = hold or x_wanted_m is None
+        first_after_hold, self._held_last_tick = self._held_last_tick, hold
+        if hold:
             speed = vector_norm(self.v_m_s)
             new_speed = max(0.0, speed - lim.hold_decel_m_s2 * dt_s)
             self.v_m_s = self.v_m_s * (new_speed / speed) if speed > 0 else np.zeros(3)
             self.reacquiring = self.reacquiring or reacquire_after
         else:
             cap = lim.max_ee_speed_m_s
-            if self.reacquiring and self._held_last_tick:  # a re-acquisition starts at the approach speed
+            if self.reacquiring and first_after_hold:  # a re-acquisition starts at the approach speed
                 cap = lim.reacquire_speed_m_s
             elif self.reacquiring:  # and may then rise, at the acceleration bound, to catch up
                 cs = float(command_speed_m_s)
