@@ -66,43 +66,49 @@ class Signal:
 
     def rows(self, start: int = 0, stop: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Copies of samples [start, stop): times (n,) int64 and values (n, dim) float64."""
+        return self._gather(self._t, start, stop), self._gather(self._v, start, stop)
+
+    def _gather(self, blocks: list[np.ndarray], start: int, stop: int | None) -> np.ndarray:
+        """Rows [start, stop) of one of the two block lists, as one copy."""
         stop = self.n if stop is None else min(stop, self.n)
-        dim = self.dim or 0
         if stop <= start:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, dim))
+            return np.zeros(0, dtype=np.int64) if blocks is self._t else np.zeros((0, self.dim or 0))
         first, last = start // BLOCK_ROWS, (stop - 1) // BLOCK_ROWS
-        ts, vs = [], []
+        parts = []
         for b in range(first, last + 1):
             lo = start - b * BLOCK_ROWS if b == first else 0
             hi = stop - b * BLOCK_ROWS if b == last else BLOCK_ROWS
-            ts.append(self._t[b][lo:hi])
-            vs.append(self._v[b][lo:hi])
-        return np.concatenate(ts), np.concatenate(vs)
+            parts.append(blocks[b][lo:hi])
+        return np.concatenate(parts)
 
     @property
     def t_ns(self) -> np.ndarray:
         """All sample times (a copy)."""
-        return self.rows()[0]
+        return self._gather(self._t, 0, None)
 
     @property
     def values(self) -> np.ndarray:
         """All samples, one row each (a copy)."""
-        return self.rows()[1]
+        return self._gather(self._v, 0, None)
 
     def array(self) -> tuple[np.ndarray, np.ndarray]:
         return self.rows()
 
 
 class SegmentRows(NamedTuple):
-    """Samples [start, stop) of one signal, read when needed (`rows`, or `arrays` for all of them)."""
+    """Samples [start, stop) of one signal, read when needed (`times`/`values`, or `arrays` for all)."""
 
     signal: Signal
     start: int
     stop: int
 
-    def rows(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
-        """Copies of samples [start + a, start + b) of the segment."""
-        return self.signal.rows(self.start + a, min(self.start + b, self.stop))
+    def times(self, a: int, b: int) -> np.ndarray:
+        """Copy of the times of samples [start + a, start + b) of the segment."""
+        return self.signal._gather(self.signal._t, self.start + a, min(self.start + b, self.stop))
+
+    def values(self, a: int, b: int) -> np.ndarray:
+        """Copy of the values of samples [start + a, start + b) of the segment."""
+        return self.signal._gather(self.signal._v, self.start + a, min(self.start + b, self.stop))
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         return self.signal.rows(self.start, self.stop)
@@ -179,7 +185,8 @@ SEGMENT_PIECE_ROWS = 64
 def segment_pieces(segment: dict, rows_per_piece: int = SEGMENT_PIECE_ROWS) -> Iterator[bytes]:
     """The JSON of a segment from `SignalLog.take_segment`, in pieces: at most `rows_per_piece` samples of
     one signal's times or values each. Joined, they are exactly `msgspec.json.encode` of the segment's
-    layout (module docstring); each signal's rows are read (`SegmentRows.rows`) only for its pieces.
+    layout (module docstring); each signal's rows are read (`SegmentRows.times`, `.values`) piece by
+    piece.
 
     A station's loop encodes pieces in its own thread, for a bounded time after each step
     (`common.runtime`). On a writer thread the encoding held the GIL for 7-8 ms a second, and the loop
@@ -193,10 +200,10 @@ def segment_pieces(segment: dict, rows_per_piece: int = SEGMENT_PIECE_ROWS) -> I
         yield sep + enc(name) + b':{"t_ns":['
         sep = b","
         for a in range(0, n, rows_per_piece):
-            yield (b"," if a else b"") + enc(rows.rows(a, a + rows_per_piece)[0].tolist())[1:-1]
+            yield (b"," if a else b"") + enc(rows.times(a, a + rows_per_piece).tolist())[1:-1]
         yield b'],"values":['
         for a in range(0, n, rows_per_piece):
-            yield (b"," if a else b"") + enc(rows.rows(a, a + rows_per_piece)[1].tolist())[1:-1]
+            yield (b"," if a else b"") + enc(rows.values(a, a + rows_per_piece).tolist())[1:-1]
         yield b"]}"
     yield b'},"rejected":' + enc(segment["rejected"]) + b"}"
 

@@ -33,6 +33,14 @@ def write_metrics(run_dir: Path) -> dict:
     return metrics
 
 
+def _metrics_or_fail(run_dir: Path, code: int) -> dict | int:
+    """`write_metrics`, or the exit code after a one-line reason when the run cannot be measured."""
+    try:
+        return write_metrics(run_dir)
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        return _fail(f"cannot compute metrics for {run_dir}: {exc}", code)
+
+
 def finish_recording(run_dir: Path) -> Path | None:
     """Merge the stations' recordings into RUN_DIR/recording.rrd and verify it."""
     from common.rerun_log import merge_recordings, verify_recording
@@ -124,10 +132,9 @@ def cmd_up(args) -> int:
         return _fail("interrupted", 130)
     log.info("stations finished in %.1f s", time.monotonic() - t)
     rec = finish_recording(out)
-    try:
-        m = write_metrics(out)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
-        return _fail(f"cannot compute metrics for {out}: {exc}", 1)
+    m = _metrics_or_fail(out, 1)
+    if isinstance(m, int):
+        return m
     print(summary(m))
     if rec:
         viewer = Path(sys.executable).parent / "rerun"
@@ -158,10 +165,9 @@ def cmd_experiment(args) -> int:
     out = Path(args.out)
     facts = run_offline(s, out, rerun=not args.no_rerun)
     rec = finish_recording(out) if not args.no_rerun else None
-    try:
-        m = write_metrics(out)
-    except (ValueError, KeyError) as exc:
-        return _fail(f"cannot compute metrics for {out}: {exc}", 1)
+    m = _metrics_or_fail(out, 1)
+    if isinstance(m, int):
+        return m
     if not args.no_plots:
         from teleop.plots import plot_run
 
@@ -181,10 +187,9 @@ def cmd_metrics(args) -> int:
     run_dir = Path(args.run_dir)
     if not (run_dir / "signals").is_dir():
         return _fail(f"{run_dir} holds no signals/ folder; is it a run folder?")
-    try:
-        m = write_metrics(run_dir)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
-        return _fail(f"cannot compute metrics for {run_dir}: {exc}")
+    m = _metrics_or_fail(run_dir, 2)
+    if isinstance(m, int):
+        return m
     print(summary(m))
     return 0
 
