@@ -559,9 +559,12 @@ def test_segments_are_encoded_within_their_second_even_without_slack(tmp_path, s
     parts = tmp_path / "signals" / "slave.parts"
 
     def watch() -> None:
-        while writer.is_alive():
+        while True:
+            alive = writer.is_alive()
             for f in parts.glob("*.json") if parts.is_dir() else ():
                 written_ns.setdefault(int(f.stem), time.time_ns())
+            if not alive:  # one last look after the writer's last file
+                return
             time.sleep(0.002)
 
     watcher = threading.Thread(target=watch)
@@ -571,7 +574,9 @@ def test_segments_are_encoded_within_their_second_even_without_slack(tmp_path, s
     watcher.join()
     assert "segments_finished_at_once" not in rt.signals.meta
     assert sorted(written_ns)[:3] == [0, 1, 2]
-    for index in (0, 1, 2):  # segment k is taken at t0 + (k + 1) s
+    # Segment k is taken at t0 + (k + 1) s. Segment 2 has only the half second to the end of the loop (then
+    # the loop finishes it), so only 0 and 1 have their whole next second to be timed against.
+    for index in (0, 1):
         late_s = (written_ns[index] - (t0 + (index + 1) * 10**9)) * 1e-9
         assert late_s < 0.9, (index, late_s)  # finished at once on the next boundary, it was ~1.0 s
     got = read_signals(tmp_path)["slave"]  # three whole segments (the last half second is in none)
