@@ -522,9 +522,10 @@ def test_a_quiet_input_is_released_like_a_waking_one_before_t0_and_through_overr
     assert waking_dropped == quiet_dropped == [0]
     assert len(quiet) == len(waking) == 600
     assert min(quiet) >= 0.0  # never before arrival + delay
-    # as late as the waking input, up to scheduling noise
+    # As late as the waking input, up to scheduling noise: the median catches a quiet input fed late as a
+    # rule; the p95 bound is loose because on a loaded machine it differed by 7 ms between two runs.
     assert np.median(quiet) <= np.median(waking) + 2.0
-    assert np.percentile(quiet, 95) <= np.percentile(waking, 95) + 5.0
+    assert np.percentile(quiet, 95) <= np.percentile(waking, 95) + 20.0
 
 
 class _SignalsStation(_BusyStation):
