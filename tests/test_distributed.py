@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import msgspec
 import pytest
 
 from common.zenoh_net import free_tcp_endpoint
@@ -203,3 +204,25 @@ def test_experiment_bad_duration_and_unmeasurable_run_fail_with_one_line(tmp_pat
     )
     assert res.returncode == 1 and "Traceback" not in res.stderr
     assert "never executed a master command" in res.stderr and "stale=" in res.stderr
+
+
+def test_up_fails_with_one_line_when_the_run_cannot_be_measured(tmp_path, monkeypatch, capsys):
+    """`teleop up` whose stations ran but never executed a master command (every command stale: a 1.2 s
+    delay against stale_after_s = 1 s) ends in one line naming the rejections and exit code 1. The launch
+    is replaced by the offline runner writing the same run files (what a launch leaves, without processes)."""
+    import teleop.launcher
+    from common.scenario import load_scenario
+    from teleop.cli import main
+    from teleop.offline import run_offline
+
+    def launch_offline(scenario, out, *, duration_s, **_):
+        s = msgspec.structs.replace(load_scenario(scenario), duration_s=duration_s)
+        run_offline(s, out, rerun=False)
+
+    monkeypatch.setattr(teleop.launcher, "launch", launch_offline)
+    slow = tmp_path / "slow.toml"
+    slow.write_text(SCENARIO.read_text().replace("forward_delay_s = 0.5", "forward_delay_s = 1.2"))
+    assert main(["up", str(slow), "--duration", "3", "--out", str(tmp_path / "run")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("teleop: cannot compute metrics for")
+    assert "never executed a master command" in err[0] and "stale=" in err[0]
