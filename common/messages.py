@@ -87,6 +87,7 @@ class SlaveState(_Msg, tag="slave_state", kw_only=True):
     ee_vel_m_s: list[float]
     force_n: list[float]  # force the environment exerts on the tool, world frame, flange F/T sensor
     joint_pos_rad: list[float]
+    estop_engaged: bool = False  # the slave's latched emergency stop, so a stop button can confirm it
 
     SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {
         "ee_pos_m": (3,),

@@ -169,6 +169,7 @@ class SlaveStation:
                 ee_vel_m_s=np.asarray(st.ee_vel_m_s).tolist(),
                 force_n=np.asarray(st.force_n).tolist(),
                 joint_pos_rad=np.asarray(st.joint_pos_rad).tolist(),
+                estop_engaged=self.safety.estop.engaged,
             ),
         )
         self.seq += 1

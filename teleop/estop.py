@@ -2,20 +2,34 @@
 
 An operator's stop button: publishes a latched `EmergencyStop` on `teleop/<run>/estop` as one of the
 station roles (under the secure profile the ACL lets every role publish there). The slave holds until a
-reset (`--reset`) arrives; the reset is explicit, never a timeout.
+reset (`--reset`) arrives; the reset is explicit, never a timeout. The command succeeds (exit 0) only when a
+slave's own state reports the stop (or the reset) as latched; otherwise it says what it knows and exits 1.
 """
 
 from __future__ import annotations
 
+import enum
 import logging
+import threading
 import time
 
 from common import keys
 from common.inbox import stamp_and_encode
-from common.messages import EmergencyStop
+from common.messages import EmergencyStop, Rejected, SlaveState, decode
 from common.zenoh_net import DEFAULT_ROUTER, client_config, secure_client_config
 
 log = logging.getLogger(__name__)
+
+CONFIRM_TIMEOUT_S = 1.0
+"""How long `teleop estop` waits for a slave state reporting the latch, after sending."""
+
+
+class Outcome(enum.Enum):
+    """What `send_estop` knows after sending."""
+
+    CONFIRMED = "confirmed"  # a slave's state reports the stop (or the reset) as latched
+    UNCONFIRMED = "unconfirmed"  # some station subscribes, but no slave state confirmed it in time
+    UNHEARD = "unheard"  # no station of the run subscribes (wrong run id or router, or the system is down)
 
 
 def send_estop(
@@ -28,16 +42,34 @@ def send_estop(
     secure_dir: str | None = None,
     repeats: int = 3,
     match_timeout_s: float = 2.0,
-) -> bool:
-    """Publish the stop (or the reset) a few times, 50 ms apart (each is idempotent). Returns whether any
-    subscriber matched the key within `match_timeout_s` (Zenoh's matching status, through the router).
-    True means some station of the run subscribes (every role does), not that the slave heard it; False
-    means none does (wrong run id or router, or the system is down)."""
+    confirm_timeout_s: float = CONFIRM_TIMEOUT_S,
+) -> tuple[Outcome, str | None]:
+    """Publish the stop (or the reset) a few times, 50 ms apart (each is idempotent), then wait up to
+    `confirm_timeout_s` for a slave state (`SlaveState.estop_engaged`, read straight from Zenoh: the delay
+    is injected at the receiving station) received after the first message and reporting the latch as
+    asked. A state reports the slave's latch as it is, so one sent a little earlier is true too: no clocks
+    are compared. Returns the outcome and the confirming slave's station id. Zenoh's matching status
+    (through the router, within `match_timeout_s`) tells an unheard stop from an unconfirmed one."""
     import zenoh
 
     conf = secure_client_config(secure_dir, role, router) if secure_dir else client_config(router)
+    confirmed = threading.Event()
+    sending = threading.Event()
+    by: list[str] = []
+
+    def on_state(sample) -> None:
+        try:
+            st = decode(sample.payload.to_bytes(), SlaveState)
+        except Rejected:
+            return
+        if sending.is_set() and st.estop_engaged == engaged:
+            by.append(st.station)
+            confirmed.set()
+
     with zenoh.open(conf) as session:
         pub = session.declare_publisher(keys.estop(run_id), congestion_control=zenoh.CongestionControl.BLOCK)
+        # Under the secure profile only the master role may read slave states: others stay unconfirmed.
+        session.declare_subscriber(keys.slave_states(run_id), on_state)
         deadline = time.monotonic() + match_timeout_s
         while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -46,11 +78,15 @@ def send_estop(
         for seq in range(repeats):
             msg = EmergencyStop(station=role, epoch=epoch, seq=seq, send_ns=0, engaged=engaged, reason=reason)
             pub.put(stamp_and_encode(msg, time.time_ns()))
+            sending.set()
             time.sleep(0.05)
+        confirmed.wait(confirm_timeout_s if matched else 0.0)
     log.info(
         "emergency stop %s sent on %s as %s", "ENGAGED" if engaged else "reset", keys.estop(run_id), role
     )
-    return matched
+    if confirmed.is_set():
+        return Outcome.CONFIRMED, by[0]
+    return (Outcome.UNCONFIRMED if matched else Outcome.UNHEARD), None
 
 
 def register(subparsers) -> None:
@@ -67,7 +103,8 @@ def register(subparsers) -> None:
 def cmd_estop(args) -> int:
     import sys
 
-    heard = send_estop(
+    what = "emergency stop" if not args.reset else "emergency stop reset"
+    outcome, slave = send_estop(
         args.router,
         args.run_id,
         engaged=not args.reset,
@@ -75,11 +112,20 @@ def cmd_estop(args) -> int:
         reason=args.reason,
         secure_dir=args.secure,
     )
-    if not heard:
+    if outcome is Outcome.CONFIRMED:
+        log.info("%s confirmed by slave %s", what, slave)
+        return 0
+    if outcome is Outcome.UNCONFIRMED:
         print(
-            f"teleop: no station subscribes to {keys.estop(args.run_id)} through {args.router}: "
-            "check the run id and the router (sent anyway)",
+            f"teleop: {what} sent on {keys.estop(args.run_id)}, but no slave confirmed it within "
+            f"{CONFIRM_TIMEOUT_S:g} s "
+            "(is the slave running? under --secure only --as master may read the slave's state)",
             file=sys.stderr,
         )
         return 1
-    return 0
+    print(
+        f"teleop: no station subscribes to {keys.estop(args.run_id)} through {args.router}: "
+        "check the run id and the router (sent anyway)",
+        file=sys.stderr,
+    )
+    return 1

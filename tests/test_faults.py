@@ -320,8 +320,11 @@ def test_master_sigkill_holds_without_takeover_and_restarted_master_rejoins(make
 
 def test_estop_from_each_station_id_holds_until_reset(make_run):
     """Issue 5 test 5 (e-stop): an e-stop published from a client session under each station id → estop at
-    the first tick after consumption; the target stands still until the explicit reset, then resumes."""
-    run = make_run("faults-estop", duration_s=7.0)
+    the first tick after consumption; the target stands still until the explicit reset, then resumes. Then
+    `teleop estop`'s stop and reset are each confirmed by the slave's own state."""
+    from teleop.estop import Outcome, send_estop
+
+    run = make_run("faults-estop", duration_s=8.0)
     with zenoh.open(client_config(run.ep)) as s:
         pub = s.declare_publisher(keys.estop(run.run_id))
         run.check_started()
@@ -334,7 +337,10 @@ def test_estop_from_each_station_id_holds_until_reset(make_run):
                 sent_ns = time.time_ns()
                 pub.put(stamp_and_encode(msg, sent_ns))
                 events.append((station, engaged, sent_ns))
+        run.at(6.3)
+        confirmations = [send_estop(run.ep, run.run_id, engaged=e) for e in (True, False)]
         sig = run.finish()
+    assert confirmations == [(Outcome.CONFIRMED, "slave")] * 2
     slave = sig["slave"]
     t_a, auth = slave.get("authority")
     code = auth[:, 0]

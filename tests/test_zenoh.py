@@ -116,51 +116,64 @@ def test_payloads_above_the_zenoh_cap_are_not_delivered_and_oversized_ones_are_r
     assert inbox.pop_ready(time.time_ns()) == []
 
 
-def test_teleop_estop_command_publishes_a_latched_stop_and_its_reset():
+def test_teleop_estop_command_succeeds_only_when_a_slave_confirms_the_latch():
+    """`teleop estop` publishes a latched stop and its reset; it exits 0 only when a slave's state reports
+    the latch as asked (here a stand-in slave that mirrors the e-stop it hears into its state, and one that
+    ignores it), and 1 with the reason when the stop is unconfirmed or unheard."""
     import subprocess
     import sys
     from pathlib import Path
 
-    from common.messages import EmergencyStop
+    from common.inbox import stamp_and_encode
+    from common.messages import EmergencyStop, SlaveState
 
     ep = free_tcp_endpoint()
     root = Path(__file__).resolve().parent.parent
-    with zenoh.open(router_config(ep)), zenoh.open(client_config(ep)) as listener:
-        got = []
-        sub = listener.declare_subscriber(
-            keys.estop("estop-test"), lambda s: got.append(decode(s.payload.to_bytes(), EmergencyStop))
-        )
-        for extra in ([], ["--reset"]):
-            res = subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "teleop.cli",
-                    "estop",
-                    "--run-id",
-                    "estop-test",
-                    "--router",
-                    ep,
-                    "--as",
-                    "copilot",
-                    *extra,
-                ],
-                cwd=root,
-                capture_output=True,
-                text=True,
-                timeout=60,
-            )
-            assert res.returncode == 0, res.stderr
+
+    def estop(run_id: str, *extra: str) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, "-m", "teleop.cli", "estop", "--run-id", run_id, "--router", ep, *extra]
+        return subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=60)
+
+    with zenoh.open(router_config(ep)), zenoh.open(client_config(ep)) as slave:
+        got, latched, mirror = [], [False], [True]
+        state_pub = slave.declare_publisher(keys.slave_state("estop-test"))
+
+        def on_estop(sample) -> None:
+            msg = decode(sample.payload.to_bytes(), EmergencyStop)
+            got.append(msg)
+            if mirror[0]:
+                latched[0] = msg.engaged
+
+        def publish_states(stop: threading.Event) -> None:
+            seq = 0
+            while not stop.is_set():  # a slave publishes its state every tick
+                st = SlaveState(
+                    station="slave", epoch=1, seq=seq, send_ns=0, ee_pos_m=[0.0] * 3, ee_vel_m_s=[0.0] * 3,
+                    force_n=[0.0] * 3, joint_pos_rad=[0.0] * 7, estop_engaged=latched[0],
+                )  # fmt: skip
+                state_pub.put(stamp_and_encode(st, time.time_ns()))
+                seq += 1
+                time.sleep(0.01)
+
+        sub = slave.declare_subscriber(keys.estop("estop-test"), on_estop)
+        stop = threading.Event()
+        states = threading.Thread(target=publish_states, args=(stop,))
+        states.start()
+        try:
+            for extra in (["--as", "copilot"], ["--as", "copilot", "--reset"]):
+                res = estop("estop-test", *extra)
+                assert res.returncode == 0, res.stderr
+            assert "confirmed by slave slave" in estop("estop-test").stderr  # engaged again, as master
+            mirror[0] = False  # a slave that does not latch: the stop is heard but not confirmed
+            res = estop("estop-test", "--reset")
+            assert res.returncode == 1 and "no slave confirmed it within 1 s" in res.stderr, res.stderr
+        finally:
+            stop.set()
+            states.join()
         time.sleep(0.3)
         sub.undeclare()
         # No subscriber of that run: the stop is not known to be heard, and the command says so.
-        res = subprocess.run(
-            [sys.executable, "-m", "teleop.cli", "estop", "--run-id", "no-such-run", "--router", ep],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+        res = estop("no-such-run")
         assert res.returncode == 1 and "no station subscribes to teleop/no-such-run/estop" in res.stderr
-    assert [m.engaged for m in got] == [True] * 3 + [False] * 3
-    assert all(m.station == "copilot" for m in got)
+    assert [m.engaged for m in got] == [True] * 3 + [False] * 3 + [True] * 3 + [False] * 3
+    assert [m.station for m in got] == ["copilot"] * 6 + ["master"] * 6
