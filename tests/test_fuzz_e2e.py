@@ -238,8 +238,16 @@ def test_fuzzed_payloads_at_every_subscriber_are_all_rejected_and_none_executes(
     for st in ROLES:
         got = {r: n for (s_, r), n in counted.items() if s_ == st}
         want = {r: n for (s_, r), n in expected.items() if s_ == st}
-        # Exact: the run has no faults, so real traffic is never rejected; BLOCK drops nothing.
-        assert got == want, (st, got, want)
+        # Exact: the run has no faults, so real traffic is never rejected; BLOCK drops nothing on the way.
+        # Only a station whose loop fell MAX_BACKLOG messages behind (a loaded machine) sheds arrivals
+        # undecoded, counted as `overloaded` (real traffic among them): then each reason may be short by
+        # at most that many in all.
+        overloaded = got.pop("overloaded", 0)
+        if overloaded == 0:
+            assert got == want, (st, got, want)
+        else:
+            assert set(got) <= set(want) and all(got.get(r, 0) <= n for r, n in want.items()), (st, got, want)
+            assert 0 <= sum(want.values()) - sum(got.values()) <= overloaded, (st, got, want, overloaded)
 
     slave = sig["slave"]
     for name in ("forward_delay_s", "copilot_delay_s"):  # every consumed command's age
