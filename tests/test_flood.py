@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BASE_SCENARIO = ROOT / "scenarios" / "triple_pilot.toml"
 LEAD_S = 4.0
 DURATION_S = 5.5
+DT_S = 0.01  # the scenario's control period (100 Hz)
 FORWARD_DELAY_S = 0.5  # triple_pilot's [link] forward_delay_s
 LIMITS = SafetyLimits()  # triple_pilot sets no [safety]
 PACED_RATE_HZ = 5000.0
@@ -149,7 +150,10 @@ def test_flood_on_the_master_key_is_rejected_and_latency_reported(tmp_path):
     assert base["slave"].rejected.get("duplicate_or_replay", 0) == 0, base["slave"].rejected
     t_a, auth = slave.get("authority")
     task_s = (t_a - t0_ns) * 1e-9
-    assert (auth[task_s >= RECOVERED_FROM_S, 0] == 0.0).all(), "not blending again after the flood"
+    # Up to 0.1 s before the end: all stations stop at DURATION_S, and the slave's last tick may already
+    # see the master's liveliness gone (seen once under load: the very last sample was co-pilot only).
+    after = (task_s >= RECOVERED_FROM_S) & (task_s < DURATION_S - 0.1)
+    assert after.sum() > 0.3 / DT_S and (auth[after, 0] == 0.0).all(), "not blending again after the flood"
 
     rows = []
     for phase, (from_s, to_s) in PHASES_S.items():

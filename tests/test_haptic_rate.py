@@ -199,20 +199,81 @@ class _BusyStation:
             pass
 
 
-def _run_loop(station, seconds: float, *, real: bool, monkeypatch) -> StationRuntime:
-    """`_loop` at 1 kHz for `seconds` in a thread started as a FIFO loop: really (where permitted) or with
-    the scheduler calls replaced by stand-ins that always succeed (the logic alone, on any machine)."""
+class _SimulatedClock:
+    """A stand-in for the `time` module in `common.runtime`: time passes only when a step takes it or the
+    loop waits, so busy fractions are exact whatever else the machine runs."""
+
+    def __init__(self) -> None:
+        self.ns = 1_800_000_000_000_000_000
+
+    def time_ns(self) -> int:
+        return self.ns
+
+    perf_counter_ns = thread_time_ns = time_ns
+
+    def monotonic(self) -> float:
+        return self.ns * 1e-9
+
+    def sleep(self, s: float) -> None:
+        self.ns += int(s * 1e9)
+
+    def wait_until(self, wake_ns: int, spin: bool = True) -> None:  # StationRuntime._wait_until
+        self.ns = max(self.ns, wake_ns)
+
+
+class _SimulatedBusyStation(_BusyStation):
+    """`_BusyStation` on a `_SimulatedClock`: each step takes its duration of simulated time."""
+
+    def __init__(self, clock: _SimulatedClock, *step_ms: float) -> None:
+        super().__init__(*step_ms)
+        self.clock = clock
+
+    def step(self, now_ns: int, publish) -> None:
+        self.clock.ns += self.step_ns[self.k % len(self.step_ns)]
+        self.k += 1
+
+
+def _simulated_loop(
+    rt: StationRuntime, steps_ms: tuple[float, ...], seconds: float, monkeypatch
+) -> StationRuntime:
+    """`rt._loop` at 1 kHz for `seconds` of simulated time with busy steps of `steps_ms` in turn."""
     import common.runtime as runtime
 
+    clock = _SimulatedClock()
+    monkeypatch.setattr(runtime, "time", clock)
+    rt.stop, rt._inboxes, rt._dropped, rt.run_dir = threading.Event(), [], [], None
+    rt.signals, rt.stats, rt.station_id = SignalLog("t"), LoopStats(), "t"
+    rt.station = _SimulatedBusyStation(clock, *steps_ms)
+    rt.period_ns = 1_000_000
+    rt._wait_until = clock.wait_until
+    t0 = clock.ns
+    rt._loop(t0, t0 + int(seconds * 1e9), None, t0 + 10**12, t0 + 10**12)
+    return rt
+
+
+def _run_loop(steps_ms: tuple[float, ...], seconds: float, *, real: bool, monkeypatch) -> StationRuntime:
+    """`_loop` at 1 kHz for `seconds` with busy steps of `steps_ms` in turn: really, in a thread started as a
+    FIFO loop (where permitted), or the logic alone on any machine: simulated time, and scheduler calls
+    replaced by stand-ins that always succeed."""
+    import common.runtime as runtime
+
+    rt = _bare_runtime(100.0)
     if not real:
         monkeypatch.setattr(runtime, "clear_realtime_priority", lambda: True)
-    rt = _bare_runtime(100.0)
+        rt._realtime = rt.granted = True
+        _simulated_loop(rt, steps_ms, seconds, monkeypatch)
+        return rt
     rt.stop, rt._inboxes, rt._dropped, rt.run_dir = threading.Event(), [], [], None
-    rt.signals, rt.stats, rt.station, rt.station_id = SignalLog("t"), LoopStats(), station, "t"
+    rt.signals, rt.stats, rt.station, rt.station_id = (
+        SignalLog("t"),
+        LoopStats(),
+        _BusyStation(*steps_ms),
+        "t",
+    )
     rt.period_ns = 1_000_000
 
     def loop_thread() -> None:
-        rt._realtime = rt.granted = set_realtime_priority(REALTIME_PRIORITY) if real else True
+        rt._realtime = rt.granted = set_realtime_priority(REALTIME_PRIORITY)
         t0 = time.time_ns()
         rt._loop(t0, t0 + int(seconds * 1e9), None, t0 + 10**12, t0 + 10**12)
         rt.policy_after = _policy()
@@ -234,7 +295,7 @@ def test_a_loop_busy_over_a_window_leaves_realtime_scheduling(steps_ms, leaves, 
     """Steps taking > REALTIME_MAX_BUSY of a REALTIME_OVERLOAD_S window (every tick over, or every other
     one: 95 % busy) put the loop thread back in SCHED_OTHER, once, and the meta says after how many ticks;
     a light loop keeps FIFO. With real=True on a machine that refuses FIFO nothing is ever granted."""
-    rt = _run_loop(_BusyStation(*steps_ms), REALTIME_OVERLOAD_S * 2.5, real=real, monkeypatch=monkeypatch)
+    rt = _run_loop(steps_ms, REALTIME_OVERLOAD_S * 2.5, real=real, monkeypatch=monkeypatch)
     left = rt.signals.meta.get("realtime_left_after_ticks")
     if not rt.granted:  # FIFO refused on this machine: nothing to leave
         assert left is None and rt.policy_after == os.SCHED_OTHER
@@ -256,11 +317,8 @@ def test_a_refused_leave_is_recorded_and_not_retried(monkeypatch) -> None:
     rt_refuse = lambda: calls.append(1) or False  # noqa: E731
     monkeypatch.setattr(runtime, "clear_realtime_priority", rt_refuse)
     rt = _bare_runtime(100.0)
-    rt.stop, rt._inboxes, rt._dropped, rt.run_dir = threading.Event(), [], [], None
-    rt.signals, rt.stats, rt.station, rt.station_id = SignalLog("t"), LoopStats(), _BusyStation(1.5), "t"
-    rt.period_ns, rt._realtime = 1_000_000, True
-    t0 = time.time_ns()
-    rt._loop(t0, t0 + int(REALTIME_OVERLOAD_S * 3.5e9), None, t0 + 10**12, t0 + 10**12)
+    rt._realtime = True
+    _simulated_loop(rt, (1.5,), REALTIME_OVERLOAD_S * 3.5, monkeypatch)
     assert calls == [1] and rt._realtime
     assert "realtime_leave_refused_after_ticks" in rt.signals.meta
     assert "realtime_left_after_ticks" not in rt.signals.meta
@@ -502,10 +560,13 @@ def _late_releases_ms(quiet: bool, delay_s: float = 0.5, n: int = 600) -> tuple[
             arrivals.append(time.time_ns())
             callback(_Sample(stamp_and_encode(msg, arrivals[-1])))
             time.sleep(0.001)
+        time.sleep(delay_s + 0.1)  # the last release is due delay_s after the last arrival
+        rt.stop.set()
 
     feeder = threading.Thread(target=feed)
     feeder.start()
-    rt._loop(t0, t0 + 900_000_000, None, t0, t0 + 10**12)  # the last release is ~0.75 s after t0
+    # The loop ends once everything is due (the feeder takes ~0.75 s, longer on a loaded machine).
+    rt._loop(t0, t0 + 10**10, None, t0, t0 + 10**12)
     feeder.join()
     assert not rt.signals.rejected.get("decode") and [seq for _, seq, _ in station.got] == sorted(
         seq for _, seq, _ in station.got

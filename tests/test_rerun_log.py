@@ -529,6 +529,7 @@ def test_full_outbox_drops_and_counts_instead_of_blocking(
     viz = RunLog(
         RUN_ID, "slave", path, worker=True, flush_ticks=10, path_every=1, worker_outbox_bytes=300_000
     )
+    viz.flush()  # the worker has started (so the close below does not also pay for its start)
     _stop_worker(viz, signal.SIGSTOP)
     # A write that blocked on the stopped worker would hang for ever: resume it after 30 s, so that such a
     # write shows as a ~30 s tick below instead of a hung test.
@@ -614,14 +615,11 @@ print(worker_policy)
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="needs sched_setscheduler")
-@pytest.mark.parametrize(
-    ("inherited", "expected"), [("SCHED_FIFO", "SCHED_OTHER"), ("SCHED_IDLE", "SCHED_IDLE")]
-)
-def test_worker_leaves_a_real_time_policy_and_keeps_idle(
-    tmp_path: Path, inherited: str, expected: str
-) -> None:
+@pytest.mark.parametrize(("inherited", "expected"), [("SCHED_FIFO", "SCHED_OTHER")])
+def test_worker_leaves_a_real_time_policy(tmp_path: Path, inherited: str, expected: str) -> None:
     """A station that starts the worker under SCHED_FIFO: the worker drops it (never preempts the loop).
-    Under SCHED_IDLE (allowed unprivileged, and leaving it is not): the worker keeps it and records."""
+    (SCHED_IDLE is checked on the policy logic below: a real SCHED_IDLE worker gets no CPU at all while
+    both CPUs are busy, so it cannot start within any deadline on a loaded machine.)"""
     out = subprocess.run(
         [sys.executable, "-c", _POLICY_CODE, inherited, str(tmp_path / "p.rrd")],
         cwd=REPO,
@@ -633,6 +631,23 @@ def test_worker_leaves_a_real_time_policy_and_keeps_idle(
     if out.stdout.strip() == "refused":
         pytest.skip(f"{inherited} not permitted here")
     assert out.stdout.split()[-1] == str(getattr(os, expected)), out.stderr
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="needs sched_setscheduler")
+@pytest.mark.parametrize(
+    ("inherited", "left"),
+    [("SCHED_FIFO", True), ("SCHED_RR", True), ("SCHED_IDLE", False), ("SCHED_BATCH", False)],
+)
+def test_the_worker_leaves_only_real_time_policies(monkeypatch, inherited: str, left: bool) -> None:
+    """The worker's start drops FIFO and RR (it must never preempt a real-time loop) and keeps IDLE and BATCH
+    (they already yield; leaving IDLE needs CAP_SYS_NICE)."""
+    import common.rerun_log
+
+    calls = []
+    monkeypatch.setattr(common.rerun_log.os, "sched_getscheduler", lambda pid: getattr(os, inherited))
+    monkeypatch.setattr(common.rerun_log.os, "sched_setscheduler", lambda pid, pol, prm: calls.append(pol))
+    assert common.rerun_log._leave_realtime() is None
+    assert calls == ([os.SCHED_OTHER] if left else [])
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")

@@ -31,7 +31,10 @@ def test_two_sessions_through_a_router():
                 history=True,
             )
             token = a.liveliness().declare_token(keys.alive("ztest", "master", "master"))
-            pub = a.declare_publisher(keys.master_command("ztest"), express=True)
+            # BLOCK: the default (DROP) loses messages on a loaded machine, and this checks delivery
+            pub = a.declare_publisher(
+                keys.master_command("ztest"), express=True, congestion_control=zenoh.CongestionControl.BLOCK
+            )
             time.sleep(0.3)  # let the subscription propagate through the router
             for i in range(20):
                 pub.put(
