@@ -14,7 +14,7 @@ from typing import ClassVar
 
 import msgspec
 
-SCHEMA_VERSION = 2  # 2: MasterCommand.sample_ns
+SCHEMA_VERSION = 3  # 2: MasterCommand.sample_ns; 3: SlaveState.estop_engaged
 MAX_PAYLOAD_BYTES = 16 * 1024
 MAX_PUBLISH_LAG_NS = 1_000_000_000
 """`send_ns − sample_ns` above this is not a late publish but a wrong clock: rejected."""
@@ -87,7 +87,7 @@ class SlaveState(_Msg, tag="slave_state", kw_only=True):
     ee_vel_m_s: list[float]
     force_n: list[float]  # force the environment exerts on the tool, world frame, flange F/T sensor
     joint_pos_rad: list[float]
-    estop_engaged: bool = False  # the slave's latched emergency stop, so a stop button can confirm it
+    estop_engaged: bool | None = None  # the slave's latched e-stop, for a stop button (None: not reported)
 
     SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {
         "ee_pos_m": (3,),

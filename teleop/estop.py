@@ -45,31 +45,30 @@ def send_estop(
     confirm_timeout_s: float = CONFIRM_TIMEOUT_S,
 ) -> tuple[Outcome, str | None]:
     """Publish the stop (or the reset) a few times, 50 ms apart (each is idempotent), then wait up to
-    `confirm_timeout_s` for a slave state (`SlaveState.estop_engaged`, read straight from Zenoh: the delay
-    is injected at the receiving station) received after the first message and reporting the latch as
-    asked. A state reports the slave's latch as it is, so one sent a little earlier is true too: no clocks
-    are compared. Returns the outcome and the confirming slave's station id. Zenoh's matching status
+    `confirm_timeout_s` after the last for a slave state (`SlaveState.estop_engaged`, read straight from
+    Zenoh: the delay is injected at the receiving station) reporting the latch as asked. A state reports the
+    slave's latch as it is, so one sent before the stop arrived is true too (an engaged slave is stopped):
+    no clocks are compared. Returns the outcome and the confirming slave's station id. Zenoh's matching status
     (through the router, within `match_timeout_s`) tells an unheard stop from an unconfirmed one."""
     import zenoh
 
     conf = secure_client_config(secure_dir, role, router) if secure_dir else client_config(router)
     confirmed = threading.Event()
-    sending = threading.Event()
     by: list[str] = []
 
-    def on_state(sample) -> None:
+    def on_state(sample: zenoh.Sample) -> None:
         try:
             st = decode(sample.payload.to_bytes(), SlaveState)
         except Rejected:
             return
-        if sending.is_set() and st.estop_engaged == engaged:
+        if st.estop_engaged is engaged:  # None (a slave that does not report it) never confirms
             by.append(st.station)
             confirmed.set()
 
     with zenoh.open(conf) as session:
         pub = session.declare_publisher(keys.estop(run_id), congestion_control=zenoh.CongestionControl.BLOCK)
         # Under the secure profile only the master role may read slave states: others stay unconfirmed.
-        session.declare_subscriber(keys.slave_states(run_id), on_state)
+        states = session.declare_subscriber(keys.slave_states(run_id), on_state)
         deadline = time.monotonic() + match_timeout_s
         while not pub.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -78,9 +77,9 @@ def send_estop(
         for seq in range(repeats):
             msg = EmergencyStop(station=role, epoch=epoch, seq=seq, send_ns=0, engaged=engaged, reason=reason)
             pub.put(stamp_and_encode(msg, time.time_ns()))
-            sending.set()
             time.sleep(0.05)
         confirmed.wait(confirm_timeout_s if matched else 0.0)
+        states.undeclare()
     log.info(
         "emergency stop %s sent on %s as %s", "ENGAGED" if engaged else "reset", keys.estop(run_id), role
     )

@@ -63,7 +63,7 @@ def test_round_trip_every_type():
 
 def test_encoding_is_a_plain_msgpack_map_with_type_and_version():
     raw = msgspec.msgpack.decode(encode(master()))
-    assert raw["type"] == "master_command" and raw["v"] == SCHEMA_VERSION == 2
+    assert raw["type"] == "master_command" and raw["v"] == SCHEMA_VERSION == 3
     assert {"station", "epoch", "seq", "send_ns", "state_m", "n_operators", "sample_ns"} <= set(raw)
 
 

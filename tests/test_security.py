@@ -332,3 +332,20 @@ def test_station_with_a_broken_secure_profile_exits_with_the_reason(tmp_path):
     )
     assert res.returncode != 0
     assert "copilot/ca.pem is missing" in res.stderr, res.stderr
+
+
+def test_estop_is_confirmed_for_the_master_role_and_unconfirmed_for_others(profile, router):
+    """Under the ACL only the master role may read slave states: `teleop estop --as master --secure` is
+    confirmed by the slave's state, `--as copilot` is heard (it may publish the stop) but cannot confirm."""
+    from test_zenoh import stand_in_slave
+
+    from teleop.estop import Outcome, send_estop
+
+    good, _ = profile
+    ep, _log = router
+    with zenoh.open(station(good, "slave", ep)) as slave, stand_in_slave(slave, RUN) as (got, _):
+        master = send_estop(ep, RUN, engaged=True, role="master", secure_dir=str(good))
+        copilot = send_estop(ep, RUN, engaged=True, role="copilot", secure_dir=str(good))
+    assert master == (Outcome.CONFIRMED, "slave")
+    assert copilot == (Outcome.UNCONFIRMED, None)
+    assert [m.station for m in got] == ["master"] * 3 + ["copilot"] * 3

@@ -1,5 +1,6 @@
 """Two client sessions through a Python router on its own port, scouting off."""
 
+import contextlib
 import threading
 import time
 
@@ -119,6 +120,46 @@ def test_payloads_above_the_zenoh_cap_are_not_delivered_and_oversized_ones_are_r
     assert inbox.pop_ready(time.time_ns()) == []
 
 
+@contextlib.contextmanager
+def stand_in_slave(session: zenoh.Session, run_id: str):
+    """A slave's e-stop side on `session`: it records the e-stops it hears and, while `mirror[0]`, latches
+    them into the `estop_engaged` of the state it publishes every 10 ms. Yields (got, mirror)."""
+    from common.inbox import stamp_and_encode
+    from common.messages import EmergencyStop, SlaveState
+
+    got, latched, mirror = [], [False], [True]
+    state_pub = session.declare_publisher(keys.slave_state(run_id))
+
+    def on_estop(sample) -> None:
+        msg = decode(sample.payload.to_bytes(), EmergencyStop)
+        got.append(msg)
+        if mirror[0]:
+            latched[0] = msg.engaged
+
+    def publish_states() -> None:
+        seq = 0
+        while not stop.is_set():
+            st = SlaveState(
+                station="slave", epoch=1, seq=seq, send_ns=0, ee_pos_m=[0.0] * 3, ee_vel_m_s=[0.0] * 3,
+                force_n=[0.0] * 3, joint_pos_rad=[0.0] * 7, estop_engaged=latched[0],
+            )  # fmt: skip
+            state_pub.put(stamp_and_encode(st, time.time_ns()))
+            seq += 1
+            time.sleep(0.01)
+
+    sub = session.declare_subscriber(keys.estop(run_id), on_estop)
+    stop = threading.Event()
+    states = threading.Thread(target=publish_states)
+    states.start()
+    try:
+        yield got, mirror
+    finally:
+        stop.set()
+        states.join()
+        time.sleep(0.3)
+        sub.undeclare()
+
+
 def test_teleop_estop_command_succeeds_only_when_a_slave_confirms_the_latch():
     """`teleop estop` publishes a latched stop and its reset; it exits 0 only when a slave's state reports
     the latch as asked (here a stand-in slave that mirrors the e-stop it hears into its state, and one that
@@ -126,9 +167,6 @@ def test_teleop_estop_command_succeeds_only_when_a_slave_confirms_the_latch():
     import subprocess
     import sys
     from pathlib import Path
-
-    from common.inbox import stamp_and_encode
-    from common.messages import EmergencyStop, SlaveState
 
     ep = free_tcp_endpoint()
     root = Path(__file__).resolve().parent.parent
@@ -138,31 +176,7 @@ def test_teleop_estop_command_succeeds_only_when_a_slave_confirms_the_latch():
         return subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=60)
 
     with zenoh.open(router_config(ep)), zenoh.open(client_config(ep)) as slave:
-        got, latched, mirror = [], [False], [True]
-        state_pub = slave.declare_publisher(keys.slave_state("estop-test"))
-
-        def on_estop(sample) -> None:
-            msg = decode(sample.payload.to_bytes(), EmergencyStop)
-            got.append(msg)
-            if mirror[0]:
-                latched[0] = msg.engaged
-
-        def publish_states(stop: threading.Event) -> None:
-            seq = 0
-            while not stop.is_set():  # a slave publishes its state every tick
-                st = SlaveState(
-                    station="slave", epoch=1, seq=seq, send_ns=0, ee_pos_m=[0.0] * 3, ee_vel_m_s=[0.0] * 3,
-                    force_n=[0.0] * 3, joint_pos_rad=[0.0] * 7, estop_engaged=latched[0],
-                )  # fmt: skip
-                state_pub.put(stamp_and_encode(st, time.time_ns()))
-                seq += 1
-                time.sleep(0.01)
-
-        sub = slave.declare_subscriber(keys.estop("estop-test"), on_estop)
-        stop = threading.Event()
-        states = threading.Thread(target=publish_states, args=(stop,))
-        states.start()
-        try:
+        with stand_in_slave(slave, "estop-test") as (got, mirror):
             for extra in (["--as", "copilot"], ["--as", "copilot", "--reset"]):
                 res = estop("estop-test", *extra)
                 assert res.returncode == 0, res.stderr
@@ -170,11 +184,6 @@ def test_teleop_estop_command_succeeds_only_when_a_slave_confirms_the_latch():
             mirror[0] = False  # a slave that does not latch: the stop is heard but not confirmed
             res = estop("estop-test", "--reset")
             assert res.returncode == 1 and "no slave confirmed it within 1 s" in res.stderr, res.stderr
-        finally:
-            stop.set()
-            states.join()
-        time.sleep(0.3)
-        sub.undeclare()
         # No subscriber of that run: the stop is not known to be heard, and the command says so.
         res = estop("no-such-run")
         assert res.returncode == 1 and "no station subscribes to teleop/no-such-run/estop" in res.stderr
