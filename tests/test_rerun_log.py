@@ -93,8 +93,14 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def worker_run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The same run with each station's Rerun work in a worker process."""
-    return _record(tmp_path_factory.mktemp("worker_run"), worker=True)
+    """The same run with each station's Rerun work in a worker process. The close deadline is the
+    station's 8 s; the workers run at nice 10, so on two busy CPUs (seen with two CPU hogs) they need
+    longer: here the content is under test, not the deadline (which tests below check)."""
+    import common.rerun_log
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(common.rerun_log, "WORKER_CLOSE_TIMEOUT_S", 60.0)
+        return _record(tmp_path_factory.mktemp("worker_run"), worker=True)
 
 
 def _table(path: Path, entity: str):
