@@ -248,6 +248,7 @@ def test_fuzzed_payloads_at_every_subscriber_are_all_rejected_and_none_executes(
         else:
             assert set(got) <= set(want) and all(got.get(r, 0) <= n for r, n in want.items()), (st, got, want)
             assert 0 <= sum(want.values()) - sum(got.values()) <= overloaded, (st, got, want, overloaded)
+            assert overloaded <= 0.1 * sum(want.values()), (st, overloaded)  # shedding stays the exception
 
     slave = sig["slave"]
     for name in ("forward_delay_s", "copilot_delay_s"):  # every consumed command's age
