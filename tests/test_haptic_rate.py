@@ -233,6 +233,14 @@ class _SimulatedBusyStation(_BusyStation):
         self.k += 1
 
 
+def _ready_for_loop(rt: StationRuntime, station) -> StationRuntime:
+    """A bare runtime with what `_loop` reads: no inputs, no segments, `station` stepped at 1 kHz."""
+    rt.stop, rt._inboxes, rt._dropped, rt.run_dir = threading.Event(), [], [], None
+    rt.signals, rt.stats, rt.station, rt.station_id = SignalLog("t"), LoopStats(), station, "t"
+    rt.period_ns = 1_000_000
+    return rt
+
+
 def _simulated_loop(
     rt: StationRuntime, steps_ms: tuple[float, ...], seconds: float, monkeypatch
 ) -> StationRuntime:
@@ -241,10 +249,7 @@ def _simulated_loop(
 
     clock = _SimulatedClock()
     monkeypatch.setattr(runtime, "time", clock)
-    rt.stop, rt._inboxes, rt._dropped, rt.run_dir = threading.Event(), [], [], None
-    rt.signals, rt.stats, rt.station_id = SignalLog("t"), LoopStats(), "t"
-    rt.station = _SimulatedBusyStation(clock, *steps_ms)
-    rt.period_ns = 1_000_000
+    _ready_for_loop(rt, _SimulatedBusyStation(clock, *steps_ms))
     rt._wait_until = clock.wait_until
     t0 = clock.ns
     rt._loop(t0, t0 + int(seconds * 1e9), None, t0 + 10**12, t0 + 10**12)
@@ -263,14 +268,7 @@ def _run_loop(steps_ms: tuple[float, ...], seconds: float, *, real: bool, monkey
         rt._realtime = rt.granted = True
         _simulated_loop(rt, steps_ms, seconds, monkeypatch)
         return rt
-    rt.stop, rt._inboxes, rt._dropped, rt.run_dir = threading.Event(), [], [], None
-    rt.signals, rt.stats, rt.station, rt.station_id = (
-        SignalLog("t"),
-        LoopStats(),
-        _BusyStation(*steps_ms),
-        "t",
-    )
-    rt.period_ns = 1_000_000
+    _ready_for_loop(rt, _BusyStation(*steps_ms))
 
     def loop_thread() -> None:
         rt._realtime = rt.granted = set_realtime_priority(REALTIME_PRIORITY)
