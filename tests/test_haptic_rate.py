@@ -615,31 +615,20 @@ def test_segments_are_encoded_within_their_second_even_without_slack(tmp_path, s
     rt.period_ns, rt._realtime, rt._segments = 1_000_000, False, queue.SimpleQueue()
     writer = threading.Thread(target=rt._write_segments)
     writer.start()
-    written_ns: dict[int, int] = {}
-    parts = tmp_path / "signals" / "slave.parts"
-
-    def watch() -> None:
-        while True:
-            alive = writer.is_alive()
-            for f in parts.glob("*.json") if parts.is_dir() else ():
-                written_ns.setdefault(int(f.stem), time.time_ns())
-            if not alive:  # one last look after the writer's last file
-                return
-            time.sleep(0.002)
-
-    watcher = threading.Thread(target=watch)
-    watcher.start()
     t0 = time.time_ns()
-    rt._loop(t0, t0 + int(3.5e9), writer, t0 + 10**12, t0 + int(1e9))
-    watcher.join()
+    rt._loop(t0, t0 + int(3.5e9), writer, t0 + 10**12, t0 + int(1e9))  # joins the writer
+    # When each file was written: its mtime. A watcher thread polling for the files competed for the GIL
+    # with the busy loop, so it could see a file late (a fresh clone failed at 1.50 s against 1.5).
+    parts = tmp_path / "signals" / "slave.parts"
+    written_ns = {int(f.stem): f.stat().st_mtime_ns for f in parts.glob("*.json")}
     assert "segments_finished_at_once" not in rt.signals.meta
     assert sorted(written_ns)[:3] == [0, 1, 2]
     # Segment k is taken at t0 + (k + 1) s. Segment 2 has only the half second to the end of the loop (then
     # the loop finishes it), so only 0 and 1 have their whole next second to be timed against.
     # With slack the loop encodes a segment early in its second (before the pieces, it was finished at
     # once on the next boundary, ~1.0 s late). Without slack a slow machine encodes at most a piece a step
-    # and its steps may fall to every other tick: then a segment can take its whole second (1.04 s seen in
-    # a fresh clone); finishing at once on the boundary is what `segments_finished_at_once` catches.
+    # and its steps may fall to every other tick: then a segment can take its whole second (1.04 s seen by
+    # the watcher in a fresh clone); finishing at once is what `segments_finished_at_once` catches.
     for index in (0, 1):
         late_s = (written_ns[index] - (t0 + (index + 1) * 10**9)) * 1e-9
         assert late_s < (0.9 if step_ms < 0.5 else 1.5), (index, late_s)
