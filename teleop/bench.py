@@ -465,11 +465,24 @@ def bench_offline(duration_s: float, repeats: int = 3) -> dict:
     return runs[len(runs) // 2] | {"runs_wall_s": [r["wall_s"] for r in runs]}
 
 
-def trained_model_times() -> dict:
-    """Agent training wall times at the paper's budget, as recorded by `teleop train` in
-    models/ddpg_training.json (the shipped reward's run), and the force estimator's fit time measured here:
-    3 training trials per material generated in PyBullet, then one fit."""
-    out: dict = {"ddpg1": None, "ddpg2": None, "force": None, "source": {}}
+TRAIN_TARGET_S = 120.0
+"""Issue target: one agent trained at the paper's budget within this wall time."""
+
+
+def training_times(train_steps: int | None = None) -> tuple[dict, dict]:
+    """Both agents trained once each in this bench (`teleop.train.time_training`: the paper's budget unless
+    `train_steps` is given, the paper reward, seed 0, nothing saved) and the force estimator's fit measured
+    here (3 training trials per material generated in PyBullet, then one fit); beside them, the wall times
+    `teleop train` recorded when the shipped models were trained (models/*.json), for reference.
+
+    Returns (train_s, the two training runs in full)."""
+    from teleop.train import time_training
+
+    runs = {agent: time_training(agent, train_steps) for agent in ("ddpg1", "ddpg2")}
+    out: dict = {agent: r["wall_s"] for agent, r in runs.items()} | {"force": None}
+    out["source"] = {
+        "ddpg": f"measured in this bench: one training run per agent, {runs['ddpg1']['steps']} steps",
+    }
     meta = REPO_ROOT / "models" / "ddpg_training.json"
     if meta.exists():
         d = json.loads(meta.read_text())
@@ -479,13 +492,11 @@ def trained_model_times() -> dict:
             walls = [r.get("wall_s") for r in runs.values() if isinstance(r, dict) and r.get("wall_s")]
             return float(max(walls)) if walls else None
 
-        out["ddpg1"] = wall("ddpg")
-        out["ddpg1_age"] = wall("ddpg_age")
-        out["ddpg2"] = wall("arbitration")
-        out["source"]["ddpg"] = "models/ddpg_training.json (slowest reward variant per agent)"
+        out["recorded"] = {"ddpg1": wall("ddpg"), "ddpg1_age": wall("ddpg_age"), "ddpg2": wall("arbitration")}
+        out["source"]["recorded"] = "models/ddpg_training.json (slowest reward variant per agent)"
     hist = REPO_ROOT / "models" / "history_training.json"
     if hist.exists():
-        out["history"] = json.loads(hist.read_text())["history_lstsq"]["wall_s"]
+        out.setdefault("recorded", {})["history"] = json.loads(hist.read_text())["history_lstsq"]["wall_s"]
         out["source"]["history"] = "models/history_training.json (teleop train history)"
     from slave_station.trials import generate_trials
     from teleop.force_eval import dataset, fit_estimator, trial_settings
@@ -494,7 +505,7 @@ def trained_model_times() -> dict:
     _, fit_s = fit_estimator(d, np.ones(len(d["y"]), dtype=bool), 0)
     out["force"] = fit_s
     out["source"]["force"] = "measured in this bench: one fit on 3 trials per material"
-    return out
+    return out, runs
 
 
 # ---------------------------------------------------------------- the whole bench
@@ -507,6 +518,7 @@ def run_bench(
     transport_s: float = 10.0,
     scaling_s: float = 10.0,
     offline_s: float = 20.0,
+    train_steps: int | None = None,
     write_doc: bool = True,
 ) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -540,7 +552,8 @@ def run_bench(
             {"masters": n_m, "copilots": n_c}
             | {k: r.get(k) for k in ("loop", "cpu_percent", "cpu_percent_rerun_worker")}
         )
-    res["train_s"] = trained_model_times()
+    log.info("bench: training both agents")  # last: it imports torch into this process
+    res["train_s"], res["training"] = training_times(train_steps)
     res["bench_wall_s"] = time.monotonic() - t_start
     summary = contract_summary(res)
     res = summary | res
@@ -689,6 +702,14 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
             f" {1e4 / robot_us:.0f}×; the stations' Python work is the rest. Fewer physics steps or a"
             " slower IK would change the experiment itself."
         )
+    for agent, r in (res.get("training") or {}).items():
+        if r["wall_s"] > TRAIN_TARGET_S * r["steps"] / r["budget_steps"]:
+            out.append(
+                f"Training {agent}: {r['wall_s']:.0f} s for {r['steps']} steps, a step (the env step and one"
+                f" SB3 DDPG update of batch {r['settings']['batch_size']}) p50 / p99"
+                f" {r['step_ms']['p50']:.2f} / {r['step_ms']['p99']:.2f} ms; the update is torch's"
+                " per-call overhead on networks of a few dozen weights, not arithmetic."
+            )
     return out
 
 
@@ -757,6 +778,7 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
         return "met" if ok else "**missed**"
 
     steps = [s[f"{r}_step_us"]["p99"] for r in ("master", "copilot", "slave")]
+    budget = all(r["steps"] == r["budget_steps"] for r in res["training"].values())
     rows = [
         (
             "step p99 at 1 kHz (µs): master / copilot / slave",
@@ -813,6 +835,21 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
             verdict(s["offline_realtime_factor"] >= 50),
         ),
         (
+            "one agent's training at the paper's budget (s): DDPG1 / DDPG2",
+            " / ".join(f(res["training"][a]["wall_s"], 0) for a in ("ddpg1", "ddpg2"))
+            + ("" if budget else f" (for {res['training']['ddpg1']['steps']} steps: not the budget)"),
+            f"≤ {TRAIN_TARGET_S:.0f}",
+            verdict(all(res["training"][a]["wall_s"] <= TRAIN_TARGET_S for a in ("ddpg1", "ddpg2")))
+            if budget
+            else "not measured at the budget",
+        ),
+        (
+            "force estimator fit (s)",
+            f(s["train_s"]["force"], 2),
+            "≤ 2",
+            verdict(s["train_s"]["force"] is not None and s["train_s"]["force"] <= 2.0),
+        ),
+        (
             "peak RSS master / copilot / slave (MB), station + its Rerun worker",
             " / ".join(rss_text(r) for r in ("master", "copilot", "slave")),
             "≤ 300 / 300 / 500",
@@ -859,10 +896,14 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
     )
     cpu_total = sum(v for v in res["up_1khz"]["cpu_percent"].values() if v)
     bounds = "\n".join(f"- {b}" for b in miss_bounds(res, cpu_total)) or "Every target above is met."
-    train = ", ".join(
+    train = "; ".join(
+        f"{a.upper()} {f(r['wall_s'])} s for {r['steps']} steps (a step p50 / p99"
+        f" {f(r['step_ms']['p50'], 2)} / {f(r['step_ms']['p99'], 2)} ms)"
+        for a, r in res["training"].items()
+    )
+    recorded = ", ".join(
         f"{k} {f(v)} s" if v is not None else f"{k}: not recorded"
-        for k, v in s["train_s"].items()
-        if k != "source"
+        for k, v in (s["train_s"].get("recorded") or {}).items()
     )
     text = (
         f"""# Benchmarks
@@ -943,8 +984,10 @@ then the link's release after the delay; p50 / p99):
 - offline `teleop experiment` (triple pilot, no recording): {f(res["offline"]["simulated_s"], 0)} s
   simulated in {f(res["offline"]["wall_s"], 2)} s = {f(res["offline"]["realtime_factor"], 1)}× real time
   (median of {len(res["offline"].get("runs_wall_s", [0]))} runs of {offline_runs} s);
-- training wall time at the paper's budget (20 × 2000 steps, as recorded when the shipped models were
-  trained) and the estimator's fit time (measured in this bench): {train};
+- one training run per agent in this bench (`teleop.train.time_training`: the paper reward, seed 0,
+  the settings `teleop train` uses; the paper's budget is 20 × 2000 steps): {train}; the force
+  estimator's fit {f(s["train_s"]["force"], 2)} s; recorded by `teleop train` when the shipped models were
+  trained (models/*.json, for reference): {recorded};
 - peak RSS of `teleop up` as a whole (three stations and their Rerun workers):
   {f(s["rss_mb_total_up"], 0)} MB.
 
@@ -974,7 +1017,7 @@ def register(subparsers) -> None:
 
 def cmd_bench(args) -> int:
     if args.quick:
-        kw = {"loop_s": 4.0, "transport_s": 2.0, "scaling_s": 3.0, "offline_s": 3.0}
+        kw = {"loop_s": 4.0, "transport_s": 2.0, "scaling_s": 3.0, "offline_s": 3.0, "train_steps": 400}
     else:
         kw = {"loop_s": args.loop_s, "transport_s": args.transport_s, "scaling_s": args.scaling_s}
     res = run_bench(Path(args.out), write_doc=not args.no_doc, **kw)

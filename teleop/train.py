@@ -102,7 +102,7 @@ def evaluate(env, actor: ActorParams | None, episodes: int = EVAL_EPISODES, base
 class _Curve:
     """Stable-baselines3 callback: episode returns for the learning curve, a tqdm progress bar."""
 
-    def __new__(cls, total: int, label: str):
+    def __new__(cls, total: int, label: str, step_ns: list[int] | None = None):
         from stable_baselines3.common.callbacks import BaseCallback
 
         class Curve(BaseCallback):
@@ -121,6 +121,8 @@ class _Curve:
                     self._bar = None
 
             def _on_step(self) -> bool:
+                if step_ns is not None:  # the end of each step (env step + gradient step), for the bench
+                    step_ns.append(time.perf_counter_ns())
                 self._acc += float(self.locals["rewards"][0])
                 if self.locals["dones"][0]:
                     self.returns.append(self._acc)
@@ -137,8 +139,17 @@ class _Curve:
         return Curve()
 
 
-def train_one(make_env: Callable[[], object], settings: PaperDdpgSettings, steps: int, seed: int, label: str):
-    """Train SB3 DDPG on `make_env()` with the paper's settings; return (model, episode returns, wall s)."""
+def train_one(
+    make_env: Callable[[], object],
+    settings: PaperDdpgSettings,
+    steps: int,
+    seed: int,
+    label: str,
+    step_ns: list[int] | None = None,
+):
+    """Train SB3 DDPG on `make_env()` with the paper's settings; return (model, episode returns, wall s).
+
+    `step_ns`, if given, receives perf_counter_ns at the end of every training step."""
     import torch
     from stable_baselines3 import DDPG
 
@@ -162,7 +173,7 @@ def train_one(make_env: Callable[[], object], settings: PaperDdpgSettings, steps
         device="cpu",
         verbose=0,
     )
-    curve = _Curve(steps, label)
+    curve = _Curve(steps, label, step_ns)
     t = time.perf_counter()
     model.learn(total_timesteps=steps, callback=curve)
     return model, curve.returns, time.perf_counter() - t
@@ -187,6 +198,76 @@ def plot_curves(path: Path, curves: dict[str, list[float]], title: str) -> None:
     plt.close(fig)
 
 
+def training_settings(critic: str = "wide", overrides: dict | None = None) -> PaperDdpgSettings:
+    """The paper's DDPG settings with `critic` (common.ddpg) and an agent's `overrides` applied."""
+    return replace(PaperDdpgSettings().trained(critic), **(overrides or {}))
+
+
+def restoration_env_factory(mode: str, delay_s: float, preset: str) -> Callable[[str], object]:
+    """DDPG1's training environment by reward kind (`mode`: "ddpg" one delay, "ddpg_age" delays 0–1 s)."""
+    from teleop.envs import RestorationEnv
+
+    def factory(rw: str):
+        return RestorationEnv(mode=mode, reward_kind=rw, delay_s=delay_s, kalman_preset=preset)
+
+    return factory
+
+
+def arbitration_env_factory(preset: str) -> Callable[[str], object]:
+    """DDPG2's training environment by reward kind."""
+    from teleop.envs import ArbitrationEnv
+
+    def factory(rw: str):
+        return ArbitrationEnv(reward_kind=rw, kalman_preset=preset)
+
+    return factory
+
+
+def arbitration_overrides(
+    gamma: float | None = None, actor_hidden: tuple[int, ...] | None = None, noise: float | None = None
+) -> dict:
+    """DDPG2's departures from the paper's settings: ARB_OVERRIDES, then any given here; only the values
+    that differ from the paper's are kept (they are recorded as `paper_settings_changed`)."""
+    overrides = dict(ARB_OVERRIDES)
+    for key, value in (("gamma", gamma), ("actor_hidden", actor_hidden), ("noise_variance", noise)):
+        if value is not None:
+            overrides[key] = value
+    return {k: v for k, v in overrides.items() if getattr(PaperDdpgSettings(), k) != v}
+
+
+def time_training(agent: str, steps: int | None = None, seed: int = 0, reward: str = "paper") -> dict:
+    """One training run of `agent` ("ddpg1": restoration at one 0.5 s delay; "ddpg2": arbitration) with the
+    environment and settings `teleop train` uses (default critic, the default scenario's facts), at
+    `steps` (the paper's budget, 20 × 2000, by default). Nothing is saved: this is for `teleop bench`.
+
+    Returns the wall time of SB3's `learn` and each step's wall time (ms p50 / p99, env step and gradient
+    step together)."""
+    delay_s, preset = _scenario_facts(None)
+    if agent == "ddpg1":
+        factory, settings = restoration_env_factory("ddpg", delay_s, preset), training_settings()
+    elif agent == "ddpg2":
+        factory, settings = (
+            arbitration_env_factory(preset),
+            training_settings(overrides=arbitration_overrides()),
+        )
+    else:
+        raise ValueError(f"agent must be 'ddpg1' or 'ddpg2', got {agent!r}")
+    steps = steps or settings.total_steps
+    step_ns: list[int] = []
+    _, returns, wall_s = train_one(lambda: factory(reward), settings, steps, seed, f"bench/{agent}", step_ns)
+    dt_ms = np.diff(np.asarray(step_ns, dtype=np.int64)) * 1e-6
+    return {
+        "agent": agent,
+        "steps": steps,
+        "budget_steps": settings.total_steps,
+        "steps_timed": len(step_ns),
+        "wall_s": wall_s,
+        "step_ms": {"p50": float(np.median(dt_ms)), "p99": float(np.percentile(dt_ms, 99))},
+        "settings": settings_dict(settings),
+        "episodes": len(returns),
+    }
+
+
 def _train_variants(
     name: str,
     kind: str,
@@ -206,7 +287,7 @@ def _train_variants(
     """Train one agent per reward (and per seed: `seed` … `seed + n_seeds − 1`), evaluate each on the held-out
     episodes and the baselines, ship the best as `<name>.npz`. `overrides` replace paper settings
     (an extension; recorded in the JSON)."""
-    settings = replace(PaperDdpgSettings().trained(critic), **(overrides or {}))
+    settings = training_settings(critic, overrides)
     results: dict[str, dict] = {}
     curves: dict[str, list[float]] = {}
     eval_env = env_factory("dense")
@@ -271,8 +352,6 @@ def _scenario_facts(path: str | None) -> tuple[float, str]:
 
 def train_ddpg1(args: argparse.Namespace) -> int:
     """DDPG1: the paper's `ddpg` (one delay) and `ddpg_age` (delays 0–1 s), each with both rewards."""
-    from teleop.envs import RestorationEnv
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     delay_s, preset = _scenario_facts(args.scenario)
@@ -282,9 +361,7 @@ def train_ddpg1(args: argparse.Namespace) -> int:
     entries = {}
     for mode in modes:
         steps = paper_steps * (AGE_STEPS_FACTOR if mode == "ddpg_age" and not args.steps else 1)
-
-        def factory(rw: str, mode=mode):
-            return RestorationEnv(mode=mode, reward_kind=rw, delay_s=delay_s, kalman_preset=preset)
+        factory = restoration_env_factory(mode, delay_s, preset)
 
         def linear(env) -> np.ndarray:
             s, k = env.sig, env.k
@@ -320,15 +397,11 @@ def train_ddpg1(args: argparse.Namespace) -> int:
 
 def train_ddpg2(args: argparse.Namespace) -> int:
     """DDPG2: the co-pilot weight, trained with weight_bounds [0, 1] (other bounds map without retraining)."""
-    from teleop.envs import ArbitrationEnv
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     _, preset = _scenario_facts(args.scenario)
     steps = args.steps or PaperDdpgSettings().total_steps
-
-    def factory(rw: str):
-        return ArbitrationEnv(reward_kind=rw, kalman_preset=preset)
+    factory = arbitration_env_factory(preset)
 
     def fixed(w: float):
         return lambda env: np.array([2.0 * w - 1.0])
@@ -347,14 +420,8 @@ def train_ddpg2(args: argparse.Namespace) -> int:
     baselines["best_source"] = best_source  # the better source at each step (knows the target)
     baselines["least_squares"] = least_squares
     rewards = REWARDS if args.reward == "both" else (args.reward,)
-    overrides = dict(ARB_OVERRIDES)
-    if args.gamma is not None:
-        overrides["gamma"] = args.gamma
-    if args.actor_hidden is not None:
-        overrides["actor_hidden"] = tuple(args.actor_hidden)
-    if args.noise is not None:
-        overrides["noise_variance"] = args.noise
-    overrides = {k: v for k, v in overrides.items() if getattr(PaperDdpgSettings(), k) != v}
+    hidden = tuple(args.actor_hidden) if args.actor_hidden is not None else None
+    overrides = arbitration_overrides(args.gamma, hidden, args.noise)
     entries = {
         "arbitration": _train_variants(
             "arbitration_ddpg",

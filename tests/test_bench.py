@@ -35,3 +35,17 @@ def test_delayed_transport_splits_into_transport_and_release_lateness():
     assert tr["n"] == late["n"] == ours["n"] > 50  # every message released, paired with its arrival
     assert 0 < tr["p50"] < 50_000 and late["p50"] < 50_000
     assert late["min"] >= 0.0  # the link never hands a message over before arrival + delay
+
+
+def test_training_is_timed_per_step_with_the_settings_teleop_train_uses():
+    from common.ddpg import PaperDdpgSettings
+    from teleop.train import ARB_OVERRIDES, time_training
+
+    paper = PaperDdpgSettings()
+    for agent in ("ddpg1", "ddpg2"):
+        r = time_training(agent, steps=250)
+        assert r["steps"] == r["steps_timed"] == 250 and r["budget_steps"] == paper.total_steps
+        assert 0.0 < r["step_ms"]["p50"] <= r["step_ms"]["p99"] and r["wall_s"] > 0.0
+        assert r["settings"]["batch_size"] == paper.batch_size
+        expected_gamma = ARB_OVERRIDES["gamma"] if agent == "ddpg2" else paper.gamma
+        assert r["settings"]["gamma"] == expected_gamma
