@@ -28,7 +28,7 @@ beyond the bound are dropped and counted (`dropped_batches`), and a worker that 
 stops the recording, not the station. `close` has one deadline for all of it (WORKER_CLOSE_TIMEOUT_S, within
 the ~10 s a launcher or `docker stop` gives a station) and kills a worker that would not finish. The
 station process then never imports rerun or pyarrow (in `teleop.rerun_flush_bench` 34 against 128 MB RSS;
-in `teleop bench` stations of 113-124 MB beside workers of 107-117 MB), and a batch costs the loop
+`teleop bench` measures each station beside its worker, docs/benchmarks.md), and a batch costs the loop
 thread ~1.0-1.1 ms (p50, the sending tick's ~0.55-0.6 ms plus the following ticks that feed the 64 kB pipe)
 instead of 6-7 ms (slave-like load on this 2-vCPU machine, measured by `teleop.rerun_flush_bench`). A worker
 thread instead would share the GIL with the loop (tried: +44 µs on the loop's median step). The worker mode

@@ -1009,7 +1009,9 @@ def register(subparsers) -> None:
     b.add_argument("--transport-s", type=float, default=10.0)
     b.add_argument("--scaling-s", type=float, default=10.0)
     b.add_argument(
-        "--quick", action="store_true", help="short runs (smoke test; figures are not for reporting)"
+        "--quick",
+        action="store_true",
+        help="short runs (smoke test; figures are not for reporting, so docs/benchmarks.md is left alone)",
     )
     b.add_argument("--no-doc", action="store_true", help="do not rewrite docs/benchmarks.md")
     b.set_defaults(func=cmd_bench)
@@ -1020,7 +1022,7 @@ def cmd_bench(args) -> int:
         kw = {"loop_s": 4.0, "transport_s": 2.0, "scaling_s": 3.0, "offline_s": 3.0, "train_steps": 400}
     else:
         kw = {"loop_s": args.loop_s, "transport_s": args.transport_s, "scaling_s": args.scaling_s}
-    res = run_bench(Path(args.out), write_doc=not args.no_doc, **kw)
+    res = run_bench(Path(args.out), write_doc=not (args.no_doc or args.quick), **kw)
     keys = (
         "slave_step_us",
         "master_step_us",
