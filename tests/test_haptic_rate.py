@@ -144,12 +144,37 @@ def test_adaptive_spin_follows_the_measured_oversleep() -> None:
     assert rt.spin_ns == rt.spin_max_ns and rt._oversleep_ns == []
 
 
+class _NoSession:
+    """Just enough of a Zenoh session for `StationRuntime.__init__` with no inputs and no outputs."""
+
+    def liveliness(self):
+        return self
+
+    def declare_token(self, key):
+        return key
+
+
+class _NoStation:
+    role = "slave"
+
+
 def test_spin_is_at_most_a_tenth_of_the_period() -> None:
-    rt = StationRuntime.__new__(StationRuntime)
+    """The constructor caps the spin (default 150 us) at a tenth of the control period."""
     for rate_hz, expect_us in ((100.0, 150.0), (1000.0, 100.0), (2000.0, 50.0)):
-        rt.period_ns = int(1e9 / rate_hz)
-        rt.spin_max_ns = min(150_000, rt.period_ns // 10)  # what __init__ does for spin_us = 150
-        assert rt.spin_max_ns == int(expect_us * 1e3)
+        rt = StationRuntime(
+            _NoSession(),
+            _NoStation(),
+            run_id="r",
+            station_id="s",
+            inputs=[],
+            outputs={},
+            signals=SignalLog("s"),
+            control_dt_s=1.0 / rate_hz,
+            duration_s=1.0,
+            t0_ns=None,
+        )
+        assert rt.spin_max_ns == int(expect_us * 1e3), f"{rate_hz} Hz: spin_max_ns {rt.spin_max_ns}"
+        assert rt.spin_ns == rt.spin_max_ns  # the spin starts at its maximum
 
 
 def _policy() -> int:
