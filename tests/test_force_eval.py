@@ -132,21 +132,15 @@ def test_cli_rejects_bad_split(tmp_path, capsys) -> None:
     assert "--train" in capsys.readouterr().err
 
 
-def test_master_feels_contact_before_the_delayed_force_arrives(tmp_path, monkeypatch) -> None:
+def test_master_feels_contact_before_the_delayed_force_arrives(tmp_path) -> None:
     """Offline triple-pilot run on the lifting task: the estimator at the master beats direct reflection."""
     import msgspec
 
-    import common.assembly as assembly
-    import slave_station.build as build
     from common.metrics import compute_metrics
     from common.scenario import load_scenario
     from common.signals import read_signals
-    from common.task import TaskPath
     from teleop.offline import run_offline
 
-    # Until common.assembly builds the path with TaskPath.from_config (lift keys), do it here.
-    monkeypatch.setattr(assembly, "task_path", lambda s: TaskPath.from_config(s.task))
-    monkeypatch.setattr(build, "task_path", lambda s: TaskPath.from_config(s.task))
     s = msgspec.structs.replace(load_scenario("scenarios/triple_pilot.toml"), duration_s=12.0)
     run_offline(s, tmp_path, rerun=False)
     m = compute_metrics(read_signals(tmp_path))
