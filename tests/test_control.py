@@ -8,6 +8,7 @@ from common.control import (
     FixedArbitration,
     LinearExtrapolation,
     NoRestoration,
+    PidGains,
     RateLimiter,
     blend,
     clip_to_box,
@@ -64,6 +65,42 @@ def test_pid_converges_on_a_perfect_plant():
         ref, vref = np.array([0.1 * t, 0.05, 0.0]), np.array([0.1, 0.0, 0.0])
         x = x + pid.step(ref, vref, x, dt) * dt
     assert np.allclose(x, [0.1 * 3.0, 0.05, 0.0], atol=2e-3)
+
+
+def _hold_against_a_drift(gains: PidGains, drift_m_s: float = -0.02, n: int = 1500) -> float:
+    """Hold x = 0.05 m for n ticks of 10 ms on a plant that drifts at a constant speed: ẋ = v_cmd + drift.
+    Returns the final error x_sc − x_ee."""
+    pid, x, dt = CartesianPid(gains), np.full(3, 0.05), 0.01
+    ref, vref = np.full(3, 0.05), np.zeros(3)
+    for _ in range(n):
+        x = x + (pid.step(ref, vref, x, dt) + drift_m_s) * dt
+    return float(ref[0] - x[0])
+
+
+def test_pid_integral_removes_a_steady_drift():
+    """P alone leaves e = −drift / Kp (0.5 mm here); the integral takes it to zero."""
+    p_only = _hold_against_a_drift(PidGains(ki_per_s2=0.0))
+    assert p_only == pytest.approx(0.02 / 40.0, rel=1e-6), p_only  # the P-only steady state
+    pid = _hold_against_a_drift(PidGains())
+    assert abs(pid) < 1e-6, f"the integral left a {pid:.2e} m error (P only: {p_only:.2e} m)"
+
+
+def test_pid_terms_by_hand():
+    """One P, I and D term per axis, by hand: Kp = 2 /s, Ki = 10 /s², Kd = 0.5, the integral clipped at
+    ±0.05 m/s (axis z), no D on the first tick."""
+    pid, dt = CartesianPid(PidGains(kp_per_s=2.0, ki_per_s2=10.0, kd=0.5, integral_limit_m_s=0.05)), 0.01
+    v_sc = np.array([0.1, 0.0, 0.0])
+    # tick 1: e = (0.01, −0.02, −1); ∫ = Ki·e·dt = (0.001, −0.002, −0.1 → −0.05); no previous error
+    out = pid.step(np.array([0.01, 0.0, -1.0]), v_sc, np.array([0.0, 0.02, 0.0]), dt)
+    np.testing.assert_allclose(out, [0.1 + 0.02 + 0.001, -0.04 - 0.002, -2.0 - 0.05], rtol=1e-12)
+    # tick 2: e = (0.015, −0.01, −1), ė = (0.5, 1.0, 0) m/s; ∫ = (0.0025, −0.003, −0.05)
+    out = pid.step(np.array([0.025, 0.0, -1.0]), v_sc, np.array([0.01, 0.01, 0.0]), dt)
+    np.testing.assert_allclose(
+        out, [0.1 + 0.03 + 0.0025 + 0.25, -0.02 - 0.003 + 0.5, -2.0 - 0.05 + 0.0], rtol=1e-12
+    )
+    pid.reset()  # no D kick from the error before a reset
+    out = pid.step(np.array([0.025, 0.0, -1.0]), v_sc, np.array([0.01, 0.01, 0.0]), dt)
+    np.testing.assert_allclose(out, [0.1 + 0.03 + 0.0015, -0.02 - 0.001, -2.0 - 0.05], rtol=1e-12)
 
 
 def test_limits():
