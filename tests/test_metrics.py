@@ -6,7 +6,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from common.metrics import force_errors, oracle_blend, rmse_3d, rmse_x, zoh
+from common.metrics import force_errors, oracle_blend, oracle_weights, rmse_3d, rmse_x, zoh
 
 
 def test_zoh_holds_the_last_sample():
@@ -35,6 +35,28 @@ def test_oracle_blend_finds_the_best_weight():
     assert np.allclose(clipped, 0.1 * c + 0.9 * m)
     per_step = oracle_blend(t, m, c, r, 0.0, 1.0, None)
     assert np.allclose(per_step, r)
+
+
+def test_oracle_weight_is_per_window():
+    """Best weight 0.25 in the first 0.5 s, 0.5 in the second: the windowed oracle is exact, one weight
+    for the whole second is not. By hand, with d = c − m = −0.4 throughout: the global weight is
+    Σ d (r − m) / Σ d² = (50·0.04 + 50·0.08) / (100·0.16) = 0.375, leaving errors 0.1 − 0.15 = −0.05 in the
+    first window and 0.2 − 0.15 = +0.05 in the second (RMSE 0.05)."""
+    t = np.arange(100) * 10_000_000  # 1 s at 100 Hz: samples 0-49, then 50-99 from t = 0.5 s
+    r = np.sin(np.linspace(0, 3, 100))
+    first = np.arange(100) < 50
+    m = r + np.where(first, 0.1, 0.2)
+    c = r - np.where(first, 0.3, 0.2)  # best weight: 0.1 / 0.4 = 0.25, then 0.2 / 0.4 = 0.5
+    out = oracle_blend(t, m, c, r, 0.0, 1.0, 0.5)
+    worst = float(np.abs(out - r).max())
+    assert worst < 1e-12, f"the windowed oracle is off by up to {worst:.3f} (one global weight: 0.05)"
+    w = oracle_weights(m, c, r, 0.0, 1.0)
+    assert w == pytest.approx(0.375)
+    global_err = w * c + (1 - w) * m - r
+    assert np.allclose(global_err, np.where(first, -0.05, 0.05))
+    assert np.sqrt(np.mean(global_err**2)) == pytest.approx(0.05)
+    one_window = oracle_blend(t, m, c, r, 0.0, 1.0, 1.0)  # a window as long as the run: the global weight
+    np.testing.assert_allclose(one_window - r, global_err, atol=1e-12)
 
 
 def test_force_errors():
