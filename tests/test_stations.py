@@ -412,3 +412,53 @@ def test_slave_shows_the_restoration_accepted_master_commands_only():
     st.receive(command(5, 0.6, station="copilot", cls=CopilotCommand, send_ns=now), now)
     st.receive(command(6, 0.5, send_ns=now - 450_000_000), now)
     assert rest.seen == [3, 6]
+
+
+def _reference_kf(s, n_obs):
+    from common.kalman import FusionKalman, make_preset
+
+    return FusionKalman(make_preset(s.kalman.preset, s.control_dt_s), n_obs, s.control_dt_s)
+
+
+def test_master_fuses_every_operator_not_one():
+    """Masters with opposite 3 cm / 2 cm errors: the command is the KF over both operators' positions (equal
+    noise: near their mean), far from either operator alone."""
+    err = {"start_s": 0.2, "duration_s": 2.0, "axis": "x"}
+    s = scenario_from_dict(
+        {
+            "kalman": {"preset": "consistent"},
+            "masters": [{"errors": [err | {"amplitude_m": a}]} for a in (0.03, -0.02)],
+        }
+    )
+    ops = master_operators(s)
+    st = MasterStation(MasterConfig.from_scenario(s), ops, t0_ns=T0, epoch=1, signals=SignalLog("m"))
+    ref = _reference_kf(s, 2)
+    out, pub = collect()
+    for k in range(130):
+        st.step(T0 + k * DT_NS, pub)
+        want = ref.step(np.array([op.position_m(k * 0.01) for op in ops]))
+        np.testing.assert_allclose(np.asarray(out[-1][1].state_m), want, rtol=0, atol=1e-12)
+    z = np.array([op.position_m(1.29) for op in ops])[:, 0]  # near the errors' peak
+    fused = np.asarray(out[-1][1].state_m)[0, 0]
+    assert abs(fused - z.mean()) < 1e-3
+    assert min(abs(fused - z)) > 0.02
+
+
+def test_copilot_fuses_every_operator_not_one():
+    """Three co-pilots whose 3 cm drifts differ by seed: the command is the KF over all three (near their
+    mean), far from any one of them."""
+    s = scenario_from_dict(
+        {"copilot": {"n_operators": 3, "drift_m": 0.03}, "kalman": {"preset": "consistent"}}
+    )
+    ops = copilot_operators(s)
+    st = CopilotStation(CopilotConfig.from_scenario(s), ops, t0_ns=T0, epoch=1, signals=SignalLog("c"))
+    ref = _reference_kf(s, 3)
+    out, pub = collect()
+    for k in range(200):
+        st.step(T0 + k * DT_NS, pub)
+        want = ref.step(np.array([op.position_m(k * 0.01) for op in ops]))
+        np.testing.assert_allclose(np.asarray(out[-1][1].state_m), want, rtol=0, atol=1e-12)
+    z = np.array([op.position_m(1.99) for op in ops])
+    fused = np.asarray(out[-1][1].state_m)[:, 0]
+    assert np.linalg.norm(fused - z.mean(axis=0)) < 1e-3
+    assert min(np.linalg.norm(fused - z, axis=1)) > 5e-3
