@@ -29,6 +29,16 @@ def test_staleness_is_judged_by_timestamp_not_arrival():
     assert not m.fresh(T0 + int(0.25 * S))
 
 
+def test_the_latest_command_goes_stale_by_its_own_timestamp_before_the_watchdog():
+    """Consumed 0.75 s old (stale_after 0.8 s): fresh for 50 ms more, then stale by its send time while
+    the 200 ms watchdog has not fired."""
+    m = SourceMonitor(SafetyLimits(stale_after_s=0.8, watchdog_timeout_ms=200))
+    assert m.consumed(send_ns=T0 - int(0.75 * S), now_ns=T0)
+    assert m.fresh(T0 + int(0.04 * S))
+    assert not m.fresh(T0 + int(0.06 * S))
+    assert not m.fresh(T0 + int(0.15 * S))  # the watchdog alone would still say fresh here
+
+
 def test_a_servo_style_threshold_would_hold_forever_on_our_link():
     m = SourceMonitor(SafetyLimits(stale_after_s=0.1))
     assert not m.consumed(send_ns=T0 - int(0.5 * S), now_ns=T0)

@@ -354,6 +354,24 @@ def test_slave_catches_up_with_a_moving_command_after_a_hold():
     assert st.robot.x[0] == pytest.approx(final, abs=1e-3)
 
 
+def test_slave_holds_once_the_last_command_is_stale_before_the_watchdog():
+    """Commands arrive 0.95 s old (stale_after 1 s), then stop: the slave holds once the last one is over
+    1 s old, ~50 ms later, well before the 200 ms watchdog."""
+    st = slave(arbitration=FixedArbitration(0.0))
+    out, pub = collect()
+    for k in range(50):
+        now = T0 + k * DT_NS
+        st.receive(command(k, 0.5, send_ns=now - 950_000_000), now)
+        st.step(now, pub)
+    for k in range(50, 70):
+        st.step(T0 + k * DT_NS, pub)
+    code = np.asarray(st.signals.signals["authority"].values)[:, 0]
+    assert (code[:50] == 1.0).all()  # MASTER_ONLY while commands come
+    hold = 50 + int(np.flatnonzero(code[50:] == 3.0)[0])  # HOLD
+    assert (code[hold:] == 3.0).all()
+    assert 3 <= hold - 49 <= 10  # ~5 ticks after the last command; the watchdog alone takes 20
+
+
 def test_stale_commands_are_rejected_and_counted():
     st = slave()
     out, pub = collect()
