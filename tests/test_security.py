@@ -101,6 +101,16 @@ def _wait(pred, timeout_s: float) -> bool:
 # ---------------------------------------------------------------- certs and config (no network)
 
 
+def check_secret_modes(root: Path) -> None:
+    """Every file `teleop certs` wrote is a known one, and each key and credential is mode 0600."""
+    ids = [SecureFiles(root, n) for n in ("master", "copilot", "slave", "router")]
+    public = {p for f in ids for p in (f.ca, f.cert)}
+    secret = {f.key for f in ids} | {f.credentials for f in ids[:3]} | {ids[3].dictionary}
+    assert {p for p in root.rglob("*") if p.is_file()} == public | secret
+    loose = {str(p.relative_to(root)): oct(stat.S_IMODE(p.stat().st_mode)) for p in secret}
+    assert {k: v for k, v in loose.items() if v != "0o600"} == {}
+
+
 def test_certs_layout_identities_and_permissions(profile, tmp_path):
     good, rogue = profile
     assert is_complete(good)
@@ -111,7 +121,6 @@ def test_certs_layout_identities_and_permissions(profile, tmp_path):
         assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
         cert.verify_directly_issued_by(ca)
         assert f.ca.read_bytes() == SecureFiles(good, "router").ca.read_bytes()
-        assert stat.S_IMODE(f.key.stat().st_mode) == 0o600
         if name == "router":
             san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
             assert {"router", "localhost"} <= set(san.get_values_for_type(x509.DNSName))
@@ -130,10 +139,16 @@ def test_certs_layout_identities_and_permissions(profile, tmp_path):
 
     out = tmp_path / "c"
     assert main(["certs", "--out", str(out)]) == 0 and is_complete(out)
+    check_secret_modes(good)
+    check_secret_modes(out)
     before = SecureFiles(out, "master").cert.read_bytes()
     assert main(["certs", "--out", str(out)]) == 2
     assert main(["certs", "--out", str(out), "--if-missing"]) == 0
     assert SecureFiles(out, "master").cert.read_bytes() == before
+    SecureFiles(out, "slave").credentials.chmod(0o644)  # --force rewrites every file, private again
+    assert main(["certs", "--out", str(out), "--force"]) == 0
+    assert SecureFiles(out, "master").cert.read_bytes() != before
+    check_secret_modes(out)
 
 
 def test_acl_is_deny_by_default_and_each_role_publishes_only_its_keys():
