@@ -453,6 +453,8 @@ def test_slave_sigkill_stops_the_commanders_and_a_restarted_slave_resumes(make_r
     gap = (t_f > gone_ns) & (t_f < back_ns)
     assert gap.any() and (force[gap] == 0.0).all(), "the master rendered force from a dead slave"
     before = (t_f > run.t0_ns + int(1e9)) & (t_f < kill_ns)
+    rendering = np.abs(force[before]).sum(axis=1) > 0
+    assert rendering.any(), "no force rendered before the kill: a zero while the slave is gone shows nothing"
     slave2 = read_signals(tmp_path / "slave2")["slave"]
     t_a, auth = slave2.get("authority")
     blend_ns = first_at(t_a, auth[:, 0] == BLEND, restart_ns)
@@ -466,7 +468,7 @@ def test_slave_sigkill_stops_the_commanders_and_a_restarted_slave_resumes(make_r
         commands_resumed_after_alive_s=resumed_s,
         restarted_slave_blend_after_alive_s=(blend_ns - back_ns) * 1e-9,
         commands_while_gone=int(quiet.sum()),
-        nonzero_force_fraction_before_kill=float((np.abs(force[before]).sum(axis=1) > 0).mean()),
+        nonzero_force_fraction_before_kill=float(rendering.mean()),
     )
 
 
