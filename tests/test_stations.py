@@ -372,6 +372,37 @@ def test_slave_holds_once_the_last_command_is_stale_before_the_watchdog():
     assert 3 <= hold - 49 <= 10  # ~5 ticks after the last command; the watchdog alone takes 20
 
 
+class SurfaceRobot(FakeRobot):
+    """FakeRobot over a surface at z = 0.23 m that pushes back at 1000 N/m of penetration."""
+
+    def step(self):
+        return FakeState(self.x.copy(), force_n=np.array([0.0, 0.0, 1000.0 * max(0.0, 0.23 - self.x[2])]))
+
+
+def test_slave_presses_no_further_once_the_robot_force_exceeds_max_force_n():
+    """A master command 3 cm into the surface with [safety] max_force_n = 10: the tool stops descending
+    about 1 cm in (10 N), at most a tick's travel further, and still slides to the commanded x."""
+    s = scenario_from_dict({"safety": {"max_force_n": 10.0}})
+    st = SlaveStation(
+        SlaveConfig.from_scenario(s),
+        SurfaceRobot(),
+        LinearExtrapolation(),
+        FixedArbitration(0.0),
+        task=None,
+        t0_ns=T0,
+        epoch=1,
+        signals=SignalLog("slave"),
+    )
+    out, pub = collect()
+    for k in range(150):
+        st.step(fresh_master(st, k, x=0.5), pub)  # command z = 0.20 m
+    force = np.asarray(st.signals.signals["force_measured"].values)[:, 2]
+    assert force.max() > 10.0  # the limit was reached
+    assert force.max() <= 10.0 + 1000.0 * 0.25 * 0.01 + 1e-9  # and passed by at most one tick's travel
+    assert st.robot.x[2] >= 0.22 - 0.25 * 0.01 - 1e-9  # not the commanded 0.20
+    assert st.robot.x[0] == pytest.approx(0.5, abs=1e-3)
+
+
 def test_stale_commands_are_rejected_and_counted():
     st = slave()
     out, pub = collect()
