@@ -2,9 +2,15 @@
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from common.assembly import copilot_deadmen, copilot_operators, master_deadmen, master_operators
+from common.operators import ReplayOperator, SyntheticOperator, write_csv
 from common.scenario import ScenarioError, load_scenario, scenario_from_dict, scenario_warnings
+from common.signals import SignalLog
+from master_station.config import MasterConfig
+from master_station.station import MasterStation
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -102,3 +108,55 @@ def test_self_defeating_safety_settings_are_warned_about():
     assert [w for w in scenario_warnings(lossy) if "watchdog_timeout_ms" in w]
     fine = scenario_from_dict({"link": {"loss": 0.01}, "safety": {"watchdog_timeout_ms": 300.0}})
     assert scenario_warnings(fine) == []
+
+
+def test_replay_csv_and_disengaged_build_the_operators_and_deadmen(tmp_path):
+    """`replay_csv` replaces the synthetic operator by the recording; `disengaged` windows release its
+    deadman for [start_s, start_s + duration_s); the co-pilots share both."""
+    rec = tmp_path / "rec.csv"
+    t = np.arange(0.0, 4.01, 0.1)
+    write_csv(rec, t, np.stack([0.5 + 0.01 * t, -0.02 * t, np.full_like(t, 0.2)], axis=1))
+    f = tmp_path / "s.toml"
+    f.write_text(
+        f"""
+[[masters]]
+replay_csv = "{rec}"
+disengaged = [{{ start_s = 1.0, duration_s = 0.5 }}]
+
+[[masters]]
+disengaged = [{{ start_s = 0.5, duration_s = 0.25 }}, {{ start_s = 2.0, duration_s = 1.0 }}]
+
+[copilot]
+n_operators = 2
+replay_csv = "{rec}"
+disengaged = [{{ start_s = 3.0, duration_s = 0.5 }}]
+"""
+    )
+    s = load_scenario(f)
+    m = master_operators(s)
+    assert isinstance(m[0], ReplayOperator) and isinstance(m[1], SyntheticOperator)
+    np.testing.assert_allclose(m[0].position_m(1.25), [0.5125, -0.025, 0.2], atol=1e-12)  # interpolated
+    np.testing.assert_allclose(m[0].position_m(9.0), [0.54, -0.08, 0.2], atol=1e-12)  # held at the end
+    c = copilot_operators(s)
+    assert len(c) == 2 and all(isinstance(op, ReplayOperator) for op in c)
+    np.testing.assert_allclose(c[1].position_m(2.05), [0.5205, -0.041, 0.2], atol=1e-12)
+
+    def engaged(deadmen, times):
+        return [[d.engaged(x) for x in times] for d in deadmen]
+
+    times = [0.0, 0.49, 0.5, 0.74, 0.75, 0.99, 1.0, 1.49, 1.5, 1.99, 2.0, 2.99, 3.0, 3.49, 3.5]
+    assert engaged(master_deadmen(s), times) == [
+        [True, True, True, True, True, True, False, False, True, True, True, True, True, True, True],
+        [True, True, False, False, True, True, True, True, True, True, False, False, True, True, True],
+    ]
+    assert engaged(copilot_deadmen(s), times) == 2 * [12 * [True] + [False, False, True]]
+    cfg = MasterConfig.from_scenario(s)
+    st = MasterStation(cfg, m, t0_ns=0, epoch=1, signals=SignalLog("m"), deadmen=master_deadmen(s))
+    sent = []
+    for k in range(350):  # the station drops each released master from the fusion
+        st.step(k * 10_000_000, lambda _c, msg: sent.append(msg.n_operators))
+    one = [50 <= k < 75 or 100 <= k < 150 or 200 <= k < 300 for k in range(350)]
+    assert sent == [1 if o else 2 for o in one]
+    plain = scenario_from_dict({})
+    assert all(isinstance(op, SyntheticOperator) for op in master_operators(plain) + copilot_operators(plain))
+    assert engaged(master_deadmen(plain) + copilot_deadmen(plain), times) == 3 * [15 * [True]]
