@@ -1,11 +1,13 @@
 """Scenario loading: defaults, shipped files, and one-line errors naming the key."""
 
+import re
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from common.assembly import copilot_deadmen, copilot_operators, master_deadmen, master_operators
+from common.assembly import copilot_deadmen, copilot_operators, master_deadmen, master_operators, task_path
 from common.operators import ReplayOperator, SyntheticOperator, write_csv
 from common.scenario import ScenarioError, load_scenario, scenario_from_dict, scenario_warnings
 from common.signals import SignalLog
@@ -15,19 +17,131 @@ from master_station.station import MasterStation
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def test_defaults_match_design_table():
-    s = scenario_from_dict({}, name="x")
-    assert s.name == "x"
-    assert s.duration_s == 20.0 and s.control_rate_hz == 100 and s.seed == 0 and s.warmup_s == 1.0
-    assert s.task.shape == "circle" and s.task.radius_m == 0.10 and s.task.period_s == 10.0
-    assert s.task.surface == "soft_silicon"
-    assert (s.link.forward_delay_s, s.link.backward_delay_s) == (0.5, 0.5)
-    assert (s.link.jitter_s, s.link.loss, s.link.retransmit_timeout_s, s.link.mode) == (0.0, 0.0, 0.2, "tcp")
-    assert len(s.masters) == 2 and all(m.tremor_m == 1e-4 and not m.errors for m in s.masters)
-    assert s.copilot.enabled and not s.copilot.attentive
-    assert s.kalman.preset == "paper"
-    assert s.arbitration.weight_bounds == (0.0, 1.0)
-    assert s.arbitration.initial_copilot_weight == 0.5 and s.arbitration.fixed_copilot_weight == 0.5
+def doc_table(path: Path, heading: str) -> list[tuple[str, str, str]]:
+    """(key, default, meaning) cells of the first table after `heading` in a markdown file."""
+    lines = path.read_text().splitlines()
+    k = next(i for i, line in enumerate(lines) if line.startswith(heading))
+    while not lines[k].startswith("|"):
+        k += 1
+    rows = []
+    for line in lines[k + 2 :]:
+        if not line.startswith("|"):
+            break
+        rows.append(tuple(c.strip() for c in line.strip("|").split("|")))
+    return rows
+
+
+def split_top(text: str) -> list[str]:
+    """Comma-separated parts, keeping bracketed lists whole."""
+    parts, depth, cur = [], 0, ""
+    for ch in text:
+        depth += {"[": 1, "]": -1}.get(ch, 0)
+        if ch == "," and depth == 0:
+            parts.append(cur.strip())
+            cur = ""
+        else:
+            cur += ch
+    return [*parts, cur.strip()]
+
+
+PROSE = object()
+
+
+def literal(text: str):
+    """A documented value as TOML reads it ("—": unset); PROSE when it is words."""
+    text = text.strip().strip("`")
+    if text == "—":
+        return None
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return PROSE
+
+
+def same(doc, code) -> bool:
+    if isinstance(doc, bool | str) or doc is None:
+        return doc == code
+    return np.shape(doc) == np.shape(code) and np.allclose(code, doc, rtol=0, atol=1e-12)
+
+
+def documented_defaults(rows) -> list[tuple[str, str, object]]:
+    """(section, key, documented text) for every default in a table, "" for the section's own row
+    (`[[masters]]`); the per-operator defaults given in the meaning column as `key` (value)."""
+    out = []
+    for key_cell, default_cell, meaning in rows:
+        tokens = re.findall(r"`([^`]+)`", key_cell)
+        head = re.match(r"\[+([\w.]+)\]+\s*(.*)", tokens[0])
+        section, names = (head[1], [head[2], *tokens[1:]]) if head else ("", tokens)
+        values = split_top(default_cell)
+        if "box around the task" in values and len(values) == len(names) - 1:  # one text, min and max
+            values.insert(values.index("box around the task"), "box around the task")
+        if len(values) != len(names):
+            values = [default_cell] * len(names)  # prose with commas in it
+        out += [(section, n, v) for n, v in zip(names, values, strict=True)]
+        if section in ("masters", "copilot"):  # each: `tremor_m` (1e-4), `attentive` (false: ...)
+            for name, text in re.findall(r"`(\w+)` \(([^):]+)", meaning):
+                if literal(text) is not PROSE:
+                    out.append((section, name, text))
+            if section == "copilot" and "as a master" in meaning:
+                out += [("copilot", n, v) for sec, n, v in out if sec == "masters" and n]
+    return out
+
+
+def check_defaults(rows, tmp_path: Path, strict: bool) -> int:
+    """Each documented default against the code's; prose the test does not know fails when `strict`,
+    else is skipped. Returns how many were compared."""
+    s = scenario_from_dict({})
+    d = s.to_dict()
+    d["masters"] = d["masters"][0]  # the default masters are alike
+    assert s.masters[0] == s.masters[1]
+    (tmp_path / "stem_here.toml").write_text("")
+    path = task_path(s).position_m(np.linspace(0.0, 10.0, 1001))
+    lo, hi = np.asarray(d["safety"]["workspace_min_m"]), np.asarray(d["safety"]["workspace_max_m"])
+    in_box = (path >= lo).all() and (path <= hi).all()
+    words = {  # (section, key) → {documented text: holds}
+        ("", "name"): {"file stem": load_scenario(tmp_path / "stem_here.toml").name == "stem_here"},
+        ("link.events", ""): {"none": s.link.events == ()},
+        ("masters", ""): {
+            "two masters": len(s.masters) == 2,
+            "two masters, no errors": len(s.masters) == 2 and not any(m.errors for m in s.masters),
+        },
+        ("copilot", ""): {
+            "enabled": s.copilot.enabled,
+            "enabled, no errors": s.copilot.enabled and not s.copilot.errors,
+        },
+        ("restoration", "model"): {"shipped": s.restoration.model is None},
+        ("arbitration", "model"): {"shipped": s.arbitration.model is None},
+        ("safety", "workspace_min_m"): {"box around the task": in_box},
+        ("safety", "workspace_max_m"): {"box around the task": in_box},
+    }
+    compared, bad = 0, []
+    for section, name, text in documented_defaults(rows):
+        value = literal(text)
+        if value is PROSE:
+            known = words.get((section, name), {})
+            if text not in known and not strict:
+                continue
+            ok = known.get(text, False)
+        else:
+            ok = same(value, d[section][name] if section else d[name])
+        compared += 1
+        if not ok:
+            bad.append(f"[{section}] {name}: documented {text}")
+    assert bad == []
+    return compared
+
+
+def test_defaults_match_the_readme_table(tmp_path):
+    """Every default in README's "Scenario files" table, read from the table's text, is the code's."""
+    rows = doc_table(ROOT / "README.md", "## Scenario files")
+    assert len(rows) >= 22
+    assert check_defaults(rows, tmp_path, strict=True) == len(documented_defaults(rows)) >= 50
+
+
+def test_values_in_the_design_table_match_the_code(tmp_path):
+    """docs/DESIGN.md's table where it gives values (not prose such as "once it exists")."""
+    rows = doc_table(ROOT / "docs" / "DESIGN.md", "Scenario file (TOML)")
+    assert check_defaults(rows, tmp_path, strict=False) >= 25
 
 
 @pytest.mark.parametrize("name", ["triple_pilot", "dual_pilot"])
