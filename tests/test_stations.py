@@ -354,6 +354,55 @@ def test_slave_catches_up_with_a_moving_command_after_a_hold():
     assert st.robot.x[0] == pytest.approx(final, abs=1e-3)
 
 
+def test_slave_holds_once_the_last_command_is_stale_before_the_watchdog():
+    """Commands arrive 0.95 s old (stale_after 1 s), then stop: the slave holds once the last one is over
+    1 s old, ~50 ms later, well before the 200 ms watchdog."""
+    st = slave(arbitration=FixedArbitration(0.0))
+    out, pub = collect()
+    for k in range(50):
+        now = T0 + k * DT_NS
+        st.receive(command(k, 0.5, send_ns=now - 950_000_000), now)
+        st.step(now, pub)
+    for k in range(50, 70):
+        st.step(T0 + k * DT_NS, pub)
+    code = np.asarray(st.signals.signals["authority"].values)[:, 0]
+    assert (code[:50] == 1.0).all()  # MASTER_ONLY while commands come
+    hold = 50 + int(np.flatnonzero(code[50:] == 3.0)[0])  # HOLD
+    assert (code[hold:] == 3.0).all()
+    assert 3 <= hold - 49 <= 10  # ~5 ticks after the last command; the watchdog alone takes 20
+
+
+class SurfaceRobot(FakeRobot):
+    """FakeRobot over a surface at z = 0.23 m that pushes back at 1000 N/m of penetration."""
+
+    def step(self):
+        return FakeState(self.x.copy(), force_n=np.array([0.0, 0.0, 1000.0 * max(0.0, 0.23 - self.x[2])]))
+
+
+def test_slave_presses_no_further_once_the_robot_force_exceeds_max_force_n():
+    """A master command 3 cm into the surface with [safety] max_force_n = 10: the tool stops descending
+    about 1 cm in (10 N), at most a tick's travel further, and still slides to the commanded x."""
+    s = scenario_from_dict({"safety": {"max_force_n": 10.0}})
+    st = SlaveStation(
+        SlaveConfig.from_scenario(s),
+        SurfaceRobot(),
+        LinearExtrapolation(),
+        FixedArbitration(0.0),
+        task=None,
+        t0_ns=T0,
+        epoch=1,
+        signals=SignalLog("slave"),
+    )
+    out, pub = collect()
+    for k in range(150):
+        st.step(fresh_master(st, k, x=0.5), pub)  # command z = 0.20 m
+    force = np.asarray(st.signals.signals["force_measured"].values)[:, 2]
+    assert force.max() > 10.0  # the limit was reached
+    assert force.max() <= 10.0 + 1000.0 * 0.25 * 0.01 + 1e-9  # and passed by at most one tick's travel
+    assert st.robot.x[2] >= 0.22 - 0.25 * 0.01 - 1e-9  # not the commanded 0.20
+    assert st.robot.x[0] == pytest.approx(0.5, abs=1e-3)
+
+
 def test_stale_commands_are_rejected_and_counted():
     st = slave()
     out, pub = collect()
@@ -412,3 +461,53 @@ def test_slave_shows_the_restoration_accepted_master_commands_only():
     st.receive(command(5, 0.6, station="copilot", cls=CopilotCommand, send_ns=now), now)
     st.receive(command(6, 0.5, send_ns=now - 450_000_000), now)
     assert rest.seen == [3, 6]
+
+
+def _reference_kf(s, n_obs):
+    from common.kalman import FusionKalman, make_preset
+
+    return FusionKalman(make_preset(s.kalman.preset, s.control_dt_s), n_obs, s.control_dt_s)
+
+
+def test_master_fuses_every_operator_not_one():
+    """Masters with opposite 3 cm / 2 cm errors: the command is the KF over both operators' positions (equal
+    noise: near their mean), far from either operator alone."""
+    err = {"start_s": 0.2, "duration_s": 2.0, "axis": "x"}
+    s = scenario_from_dict(
+        {
+            "kalman": {"preset": "consistent"},
+            "masters": [{"errors": [err | {"amplitude_m": a}]} for a in (0.03, -0.02)],
+        }
+    )
+    ops = master_operators(s)
+    st = MasterStation(MasterConfig.from_scenario(s), ops, t0_ns=T0, epoch=1, signals=SignalLog("m"))
+    ref = _reference_kf(s, 2)
+    out, pub = collect()
+    for k in range(130):
+        st.step(T0 + k * DT_NS, pub)
+        want = ref.step(np.array([op.position_m(k * 0.01) for op in ops]))
+        np.testing.assert_allclose(np.asarray(out[-1][1].state_m), want, rtol=0, atol=1e-12)
+    z = np.array([op.position_m(1.29) for op in ops])[:, 0]  # near the errors' peak
+    fused = np.asarray(out[-1][1].state_m)[0, 0]
+    assert abs(fused - z.mean()) < 1e-3
+    assert min(abs(fused - z)) > 0.02
+
+
+def test_copilot_fuses_every_operator_not_one():
+    """Three co-pilots whose 3 cm drifts differ by seed: the command is the KF over all three (near their
+    mean), far from any one of them."""
+    s = scenario_from_dict(
+        {"copilot": {"n_operators": 3, "drift_m": 0.03}, "kalman": {"preset": "consistent"}}
+    )
+    ops = copilot_operators(s)
+    st = CopilotStation(CopilotConfig.from_scenario(s), ops, t0_ns=T0, epoch=1, signals=SignalLog("c"))
+    ref = _reference_kf(s, 3)
+    out, pub = collect()
+    for k in range(200):
+        st.step(T0 + k * DT_NS, pub)
+        want = ref.step(np.array([op.position_m(k * 0.01) for op in ops]))
+        np.testing.assert_allclose(np.asarray(out[-1][1].state_m), want, rtol=0, atol=1e-12)
+    z = np.array([op.position_m(1.99) for op in ops])
+    fused = np.asarray(out[-1][1].state_m)[:, 0]
+    assert np.linalg.norm(fused - z.mean(axis=0)) < 1e-3
+    assert min(np.linalg.norm(fused - z, axis=1)) > 5e-3
