@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from common.link import LinkConfig, LinkEvent
 from common.operators import (
     Deadman,
@@ -11,6 +13,7 @@ from common.operators import (
     SubjectiveError,
     SyntheticOperator,
 )
+from common.provenance import REPO_ROOT
 from common.scenario import OperatorConfig, Scenario
 from common.task import TaskPath
 
@@ -31,8 +34,9 @@ def make_operator(
     cfg: OperatorConfig, task: TaskPath, seed: int, attentive_to: tuple[SubjectiveError, ...] = ()
 ) -> Operator:
     """A synthetic operator, or a replayed recording when `replay_csv` is set."""
-    if cfg.replay_csv:
-        return ReplayOperator.from_csv(cfg.replay_csv)
+    if cfg.replay_csv:  # relative to the repo root, as the models are: the same file wherever it runs
+        path = Path(cfg.replay_csv)
+        return ReplayOperator.from_csv(path if path.is_absolute() else REPO_ROOT / path)
     spec = OperatorSpec(
         seed=seed, tremor_m=cfg.tremor_m, lag_s=cfg.lag_s, drift_m=cfg.drift_m, errors=_errors(cfg)
     )

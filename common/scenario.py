@@ -63,7 +63,7 @@ class OperatorConfig(_Base):
     lag_s: NonNegFloat = 0.0  # reaction lag
     drift_m: NonNegFloat = 0.0  # slow drift amplitude
     errors: tuple[SubjectiveErrorConfig, ...] = ()
-    replay_csv: str | None = None  # a recorded trajectory (t_s,x_m,y_m,z_m) instead of the synthetic model
+    replay_csv: str | None = None  # a recorded trajectory (t_s,x_m,y_m,z_m; relative to the repo root)
     disengaged: tuple[WindowConfig, ...] = ()  # windows with the enable (deadman) switch released
 
 

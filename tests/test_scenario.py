@@ -274,3 +274,17 @@ disengaged = [{{ start_s = 3.0, duration_s = 0.5 }}]
     plain = scenario_from_dict({})
     assert all(isinstance(op, SyntheticOperator) for op in master_operators(plain) + copilot_operators(plain))
     assert engaged(master_deadmen(plain) + copilot_deadmen(plain), times) == 3 * [15 * [True]]
+
+
+def test_a_relative_replay_csv_is_read_from_the_repo_root(tmp_path, monkeypatch):
+    """As a `model` path: the same file whatever the station's working directory."""
+    from common import assembly
+
+    t = np.linspace(0.0, 1.0, 11)
+    write_csv(tmp_path / "rec.csv", t, np.column_stack([t, 2 * t, 3 * t]))
+    monkeypatch.setattr(assembly, "REPO_ROOT", tmp_path)
+    monkeypatch.chdir(tmp_path.parent)  # not where the file is
+    s = scenario_from_dict({"masters": [{"replay_csv": "rec.csv"}, {}]})
+    op = assembly.make_operator(s.masters[0], assembly.task_path(s), seed=0)
+    assert isinstance(op, ReplayOperator)
+    np.testing.assert_allclose(op.position_m(0.5), [0.5, 1.0, 1.5])
