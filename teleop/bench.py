@@ -451,6 +451,32 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
     return res
 
 
+def bench_steps_alone(scenario: Path, duration_s: float) -> dict:
+    """Each station's step compute with nothing else to wait for: `scenario` (the 1 kHz full run's) in the
+    offline runner (one process, simulated time, the stations stepped one after another, no recording),
+    with the collector frozen and off as in the real loop (common.runtime). The floor under the step
+    figures inside `teleop up`, where three loops, the router and the Zenoh threads share the CPUs."""
+    import gc
+
+    from common.metrics import loop_stats
+    from common.signals import read_signals
+    from teleop.offline import run_offline
+
+    s = msgspec.structs.replace(load_scenario(scenario), duration_s=duration_s)
+    with tempfile.TemporaryDirectory() as tmp:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        try:
+            run_offline(s, Path(tmp), rerun=False)
+        finally:
+            gc.enable()
+            gc.unfreeze()
+        stations = read_signals(tmp)
+    keep = ("step_us_p50", "step_us_p99", "step_cpu_us_p50", "step_cpu_us_p99")
+    return {role: {k: loop_stats(st)[k] for k in keep} for role, st in stations.items()}
+
+
 def bench_offline(duration_s: float, repeats: int = 3) -> dict:
     """The offline triple-pilot run without recording, `repeats` times: the median run's facts, and
     every run's wall time (one run on this VM varies by up to ±25 %)."""
@@ -542,6 +568,7 @@ def run_bench(
     log.info("bench: full runs at 100 Hz and 1 kHz")
     res["up_100hz"] = run_up(_scenario_file(tmp, 100.0), tmp / "up_100hz", max(10.0, loop_s / 3), 100.0)
     res["up_1khz"] = run_up(_scenario_file(tmp, 1000.0), tmp / "up_1khz", loop_s, 1000.0)
+    res["alone_1khz"] = bench_steps_alone(_scenario_file(tmp, 1000.0), max(2.0, loop_s / 6))
     log.info("bench: offline")
     res["offline"] = bench_offline(offline_s)
     log.info("bench: scaling")
@@ -626,6 +653,18 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
     workers = f" and their Rerun workers (nice 10) {sum(worker_cpu.values()):.0f} %" if worker_cpu else ""
     wall = {r: (k1k.get(r) or {}).get("step_us_p99") for r in roles}
     cpu = {r: (k1k.get(r) or {}).get("step_cpu_us_p99") for r in roles}
+    alone = res.get("alone_1khz") or {}
+    alone_text = (
+        " Alone (the offline runner in this bench, no other loop or thread beside it) the steps take"
+        + " / ".join(
+            f" {r} {alone[r]['step_cpu_us_p50']:.0f} / {alone[r]['step_cpu_us_p99']:.0f}"
+            for r in roles
+            if (alone.get(r) or {}).get("step_cpu_us_p99") is not None
+        )
+        + " µs of CPU (p50 / p99)."
+        if alone
+        else ""
+    )
     if any(v is None or v > 300 for v in wall.values()):
         out.append(
             "Step p99 at 1 kHz: wall "
@@ -647,6 +686,7 @@ def miss_bounds(res: dict, cpu_total: float) -> list[str]:
                 )
                 else "what the wall figure adds to the CPU figure is time spent preempted."
             )
+            + alone_text
             + " Where the CPU figure itself is above 300 µs it is the"
             " step's own work: a full IK solve takes"
             f" {parts['ik_full_solve']['p50']:.0f} µs at once (spread over two ticks here), the"
@@ -867,6 +907,11 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
     parts = "\n".join(f"| {k} | {f(v['p50'])} | {f(v['p99'])} |" for k, v in res["parts_us"].items())
     k100 = res["up_100hz"]["loop"]
     k1k = res["up_1khz"]["loop"]
+    alone = res.get("alone_1khz") or {}
+
+    def alone_cell(role: str) -> str:
+        a = alone.get(role) or {}
+        return f"{f(a.get('step_cpu_us_p50'), 0)} / {f(a.get('step_cpu_us_p99'), 0)}"
 
     def cpu_text(run: dict, role: str) -> str:
         """A station's CPU %, with its Rerun worker's after a plus where it was measured."""
@@ -877,6 +922,7 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
         f"| {role} | {f(k100[role]['step_us_p50'], 0)} / {f(k100[role]['step_us_p99'], 0)} | "
         f"{f(k1k[role]['step_us_p50'], 0)} / {f(k1k[role]['step_us_p99'], 0)} | "
         f"{f(k1k[role].get('step_cpu_us_p50'), 0)} / {f(k1k[role].get('step_cpu_us_p99'), 0)} | "
+        f"{alone_cell(role)} | "
         f"{f(k1k[role]['rate_hz'], 0)} | "
         f"{f(k1k[role]['overrun_ratio'], 4)} | {k1k[role]['max_consecutive_overruns']} | "
         f"{cpu_text(res['up_1khz'], role)} |"
@@ -923,13 +969,17 @@ The bench took {res["bench_wall_s"]:.0f} s.
 
 ## Station loops inside a full `teleop up` (step compute µs p50 / p99)
 
-| station | 100 Hz | 1 kHz | 1 kHz, CPU time | rate at 1 kHz (Hz) | overrun ratio | longest run | CPU % |
-|---|---|---|---|---|---|---|---|
+| station | 100 Hz | 1 kHz | 1 kHz, CPU time | 1 kHz alone, CPU time | rate at 1 kHz (Hz) | overrun ratio \
+| longest run | CPU % |
+|---|---|---|---|---|---|---|---|---|
 {loops}
 
 Step compute is wall time from the tick's start to the end of the station's step; "CPU time" is the
 loop thread's own CPU time over the same step (`time.thread_time_ns`), so the difference is time the step
-spent preempted or waiting for the GIL. "Longest run" is the longest run of consecutive overruns, "CPU %"
+spent preempted or waiting for the GIL. "Alone" is the same scenario's steps in the offline runner in this
+bench (one process, the stations one after another, no recording, the collector off as in the loop): each
+step's own compute with no other loop, router or Zenoh thread beside it. "Longest run" is the longest run
+of consecutive overruns, "CPU %"
 the station process's own CPU use at 1 kHz, its Rerun worker's in brackets (here and in the scaling
 table).
 

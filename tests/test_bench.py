@@ -49,3 +49,13 @@ def test_training_is_timed_per_step_with_the_settings_teleop_train_uses():
         assert r["settings"]["batch_size"] == paper.batch_size
         expected_gamma = ARB_OVERRIDES["gamma"] if agent == "ddpg2" else paper.gamma
         assert r["settings"]["gamma"] == expected_gamma
+
+
+def test_steps_alone_are_timed_per_station(tmp_path):
+    from teleop.bench import bench_steps_alone
+
+    r = bench_steps_alone(_scenario_file(tmp_path, 1000.0), 0.5)
+    assert set(r) == {"master", "copilot", "slave"}
+    for role, v in r.items():
+        assert 0 < v["step_cpu_us_p50"] <= v["step_cpu_us_p99"], role
+        assert 0 < v["step_us_p50"] <= v["step_us_p99"], role
