@@ -1,8 +1,13 @@
 """metrics.json from the stations' recorded signals (DESIGN.md §7). Pure computation.
 
 Every signal is sampled at the slave's control ticks on the shared clock by zero-order hold, from
-`warmup_s` after the slave first received a master command. Baselines come from the same run's signals,
-so every run shows where its strategy stands.
+`warmup_s` after the slave first received a master command. A station stamps a tick's records with the
+time that tick actually started, a little after its slot t0 + k·period on the shared grid (offline:
+exactly on it), and each station's lateness differs; so the records are first put back on their slots
+(`on_grid`), and a tick's sample of another station's signal is that station's sample of the same slot,
+as offline. Without it, about half the slave's ticks sampled the master's previous tick in a
+distributed run. Baselines come from the same run's signals, over the ticks where their inputs exist, so
+every run shows where its strategy stands. Figures that cannot be computed are null, never NaN.
 """
 
 from __future__ import annotations
@@ -23,6 +28,23 @@ def zoh(t_ns: np.ndarray, values: np.ndarray, at_ns: np.ndarray) -> np.ndarray:
     out = values[np.clip(idx, 0, None)].astype(np.float64)
     out[idx < 0] = np.nan
     return out
+
+
+def on_grid(t_ns: np.ndarray, t0_ns: int, period_ns: int) -> np.ndarray:
+    """Each time moved down to its control slot t0 + k·period (times before t0 to earlier slots)."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    return t0_ns + (t - t0_ns) // period_ns * period_ns
+
+
+def finite_or_none(obj):
+    """`obj` with every non-finite float replaced by None, in nested dicts and lists (JSON has no NaN)."""
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite_or_none(v) for v in obj]
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
 
 
 def rmse_x(a: np.ndarray, b: np.ndarray) -> float:
@@ -73,6 +95,12 @@ def oracle_blend(
         w = oracle_weights(m[sel], c[sel], r[sel], lo, hi)
         out[sel] = w * c[sel] + (1 - w) * m[sel]
     return out
+
+
+def _rms(e: np.ndarray) -> float | None:
+    """Root mean square over the finite entries; None if there are none."""
+    e = e[np.isfinite(e)]
+    return float(np.sqrt(np.mean(e**2))) if len(e) else None
 
 
 def _pct(x: np.ndarray, q: float) -> float | None:
@@ -143,14 +171,18 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
     slave, master = stations["slave"], stations["master"]
     s: Scenario = scenario_from_dict(slave.meta["scenario"])
     t0 = int(slave.meta["t0_ns"])
-    ticks, final_flat = slave.get("final")
+    period_ns = int(round(s.control_dt_s * 1e9))
+    ticks = on_grid(slave.get("final")[0], t0, period_ns)
     if "delayed" not in slave.signals:
         rejected = ", ".join(f"{k}={v}" for k, v in sorted(slave.rejected.items())) or "none"
         raise ValueError(
             "the slave never executed a master command; nothing to measure "
             f"(messages it rejected: {rejected}; `stale` means older than safety.stale_after_s)"
         )
-    first_cmd_ns = int(slave.get("delayed")[0][0])
+    # the first master command received (consumed from the link, accepted or not; DESIGN.md §7)
+    first_cmd_ns = int(
+        slave.get("forward_delay_s" if "forward_delay_s" in slave.signals else "delayed")[0][0]
+    )
     at = ticks[ticks >= first_cmd_ns + int(s.warmup_s * 1e9)]
     if len(at) == 0:
         raise ValueError("no slave ticks after the warm-up; the run is too short")
@@ -162,7 +194,7 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
         if st is None or name not in st.signals:
             return None
         t, v = st.get(name)
-        return zoh(t, v, at)
+        return zoh(on_grid(t, t0, period_ns), v, at)
 
     delayed_state = sampled(slave, "delayed")
     age_s = sampled(slave, "delayed_age_s")[:, 0]
@@ -196,22 +228,22 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
     arb: dict[str, float | None] = dict.fromkeys(
         ("fixed_half", "master_only", "copilot_only", "oracle", "oracle_per_step")
     )
-    arb["master_only"] = float(np.sqrt(np.mean((m_x - r_x) ** 2)))
+    arb["master_only"] = _rms(m_x - r_x)
     if sig["copilot"] is not None:
+        # over the ticks where both commands exist (a co-pilot that starts late has none before)
         c_x = sig["copilot"][:, 0]
-
-        def err(b: np.ndarray) -> float:
-            return float(np.sqrt(np.mean((b - r_x) ** 2)))
-
-        arb["fixed_half"] = err(0.5 * c_x + 0.5 * m_x)
-        arb["copilot_only"] = err(c_x)
-        arb["oracle"] = err(oracle_blend(at, m_x, c_x, r_x, lo, hi, ORACLE_WINDOW_S))
-        arb["oracle_per_step"] = err(oracle_blend(at, m_x, c_x, r_x, lo, hi, None))
+        ok = np.isfinite(m_x) & np.isfinite(c_x)
+        m_o, c_o, r_o = m_x[ok], c_x[ok], r_x[ok]
+        if ok.any():
+            arb["fixed_half"] = _rms(0.5 * c_o + 0.5 * m_o - r_o)
+            arb["copilot_only"] = _rms(c_o - r_o)
+            arb["oracle"] = _rms(oracle_blend(at[ok], m_o, c_o, r_o, lo, hi, ORACLE_WINDOW_S) - r_o)
+            arb["oracle_per_step"] = _rms(oracle_blend(at[ok], m_o, c_o, r_o, lo, hi, None) - r_o)
     X_d = delayed_state.reshape(-1, 3, 3)
     fused_x = sig["master_fused"][:, 0]
 
-    def restore_err(X: np.ndarray) -> float:
-        return float(np.sqrt(np.mean((X[:, 0, 0] - fused_x) ** 2)))
+    def restore_err(X: np.ndarray) -> float | None:
+        return _rms(X[:, 0, 0] - fused_x)
 
     restoration = {
         "none": restore_err(X_d),
@@ -220,13 +252,18 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
     }
 
     measured = sampled(slave, "force_measured")
-    received = sampled(master, "force_received")
-    rendered = sampled(master, "force_rendered")
-    ok = ~np.isnan(measured[:, 2]) & ~np.isnan(received[:, 2])
-    direct = force_errors(received[ok], measured[ok]) if ok.any() else {"rmse_n": None, "nrmse": None}
-    ok_r = ~np.isnan(measured[:, 2]) & ~np.isnan(rendered[:, 2])
+
+    def force_vs_measured(master_force: np.ndarray | None) -> dict:
+        """A force at the master against the slave's measured one, at the ticks where both exist (none:
+        e.g. no slave state ever reached the master)."""
+        if master_force is None or measured is None:
+            return {"rmse_n": None, "nrmse": None}
+        ok = ~np.isnan(measured[:, 2]) & ~np.isnan(master_force[:, 2])
+        return force_errors(master_force[ok], measured[ok]) if ok.any() else {"rmse_n": None, "nrmse": None}
+
+    direct = force_vs_measured(sampled(master, "force_received"))
     force = {"source": master.meta.get("force_source", "direct_reflection")}
-    force |= force_errors(rendered[ok_r], measured[ok_r]) if ok_r.any() else {"rmse_n": None, "nrmse": None}
+    force |= force_vs_measured(sampled(master, "force_rendered"))
 
     w_x = sampled(slave, "weight")[:, 0]
 
@@ -243,39 +280,45 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
         for reason, n in st.rejected.items():
             rejected[reason] = rejected.get(reason, 0) + int(n)
 
-    return {
-        "scenario": s.name,
-        "mode": slave.meta.get("mode", "unknown"),
-        "duration_s": s.duration_s,
-        "steps": int(len(ticks)),
-        "provenance": {
-            "git_sha": slave.meta.get("git_sha", "unknown"),
-            "packages": slave.meta.get("packages", {}),
-            "scenario": slave.meta["scenario"],
-            "kalman_preset": s.kalman.preset,
-            "restoration": s.restoration.mode,
-            "arbitration": s.arbitration.mode,
-            "models": {**master.meta.get("models", {}), **slave.meta.get("models", {})},
-            "run_id": slave.meta.get("run_id"),
-            "evaluated_ticks": int(len(at)),
-        },
-        "delay": {
-            "configured_forward_s": s.link.forward_delay_s,
-            "measured_forward_s_p50": fwd50,
-            "measured_forward_s_p99": fwd99,
-            "configured_backward_s": s.link.backward_delay_s,
-            "measured_backward_s_p50": bwd50,
-            "measured_backward_s_p99": bwd99,
-        },
-        "rmse_x": rx,
-        "rmse_3d": r3,
-        "baselines": {
-            "final_vs_ref_x": arb,
-            "restored_vs_master_fused_x": restoration,
-            "force_direct_reflection": direct,
-        },
-        "force": force,
-        "weights": {"mean": float(np.mean(w_x)), "min": float(np.min(w_x)), "max": float(np.max(w_x))},
-        "loop": {name: loop_stats(st) for name, st in stations.items()},
-        "rejected": rejected,
-    }
+    return finite_or_none(
+        {
+            "scenario": s.name,
+            "mode": slave.meta.get("mode", "unknown"),
+            "duration_s": s.duration_s,
+            "steps": int(len(ticks)),
+            "provenance": {
+                "git_sha": slave.meta.get("git_sha", "unknown"),
+                "packages": slave.meta.get("packages", {}),
+                "scenario": slave.meta["scenario"],
+                "kalman_preset": s.kalman.preset,
+                "restoration": s.restoration.mode,
+                "arbitration": s.arbitration.mode,
+                "models": {**master.meta.get("models", {}), **slave.meta.get("models", {})},
+                "run_id": slave.meta.get("run_id"),
+                "evaluated_ticks": int(len(at)),
+            },
+            "delay": {
+                "configured_forward_s": s.link.forward_delay_s,
+                "measured_forward_s_p50": fwd50,
+                "measured_forward_s_p99": fwd99,
+                "configured_backward_s": s.link.backward_delay_s,
+                "measured_backward_s_p50": bwd50,
+                "measured_backward_s_p99": bwd99,
+            },
+            "rmse_x": rx,
+            "rmse_3d": r3,
+            "baselines": {
+                "final_vs_ref_x": arb,
+                "restored_vs_master_fused_x": restoration,
+                "force_direct_reflection": direct,
+            },
+            "force": force,
+            "weights": {
+                "mean": float(np.nanmean(w_x)),
+                "min": float(np.nanmin(w_x)),
+                "max": float(np.nanmax(w_x)),
+            },
+            "loop": {name: loop_stats(st) for name, st in stations.items()},
+            "rejected": rejected,
+        }
+    )

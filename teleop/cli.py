@@ -29,7 +29,9 @@ def write_metrics(run_dir: Path) -> dict:
     from common.signals import read_signals
 
     metrics = compute_metrics(read_signals(run_dir))
-    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=False) + "\n")
+    (run_dir / "metrics.json").write_text(
+        json.dumps(metrics, indent=2, sort_keys=False, allow_nan=False) + "\n"
+    )
     return metrics
 
 

@@ -6,7 +6,9 @@ import msgspec
 import numpy as np
 import pytest
 
-from common.metrics import force_errors, oracle_blend, oracle_weights, rmse_3d, rmse_x, zoh
+from common.metrics import force_errors, on_grid, oracle_blend, oracle_weights, rmse_3d, rmse_x, zoh
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
 
 def test_zoh_holds_the_last_sample():
@@ -80,3 +82,87 @@ def test_offline_loop_figures_are_marked_simulated(tmp_path):
     for lp in write_metrics(tmp_path)["loop"].values():
         assert lp["simulated"] is True and lp["overrun_ratio"] is None and lp["missed_ticks"] is None
         assert lp["rate_hz"] == pytest.approx(1.0 / s.control_dt_s) and lp["step_us_p50"] > 0
+
+
+def test_on_grid_puts_each_stamp_back_on_its_slot():
+    t0, P = 1_000, 10
+    late = np.array([1_000, 1_003, 1_019, 1_020, 1_029, 995])  # on, 3 and 9 late, on, 9 late, before t0
+    np.testing.assert_array_equal(on_grid(late, t0, P), [1_000, 1_000, 1_010, 1_020, 1_020, 990])
+
+
+def _offline_run(tmp_path: Path, name: str, duration_s: float, **changes) -> Path:
+    from common.scenario import load_scenario, scenario_from_dict
+    from teleop.offline import run_offline
+
+    s = msgspec.structs.replace(load_scenario(SCENARIOS / f"{name}.toml"), duration_s=duration_s)
+    if changes:
+        s = scenario_from_dict(msgspec.to_builtins(s) | changes)
+    run_offline(s, tmp_path, rerun=False)
+    return tmp_path
+
+
+RECEIVE_STAMPED = {"forward_delay_s", "backward_delay_s", "copilot_delay_s"}
+
+
+def test_tick_stamps_late_by_different_amounts_per_station_give_the_offline_metrics(tmp_path):
+    """A distributed run stamps each tick's records with the time that tick started, a little after its
+    slot, by a different lateness per station and tick (here up to 0.9 period). Put back on their slots,
+    the metrics are the offline ones; sampled as stamped, about half the slave's ticks would see the
+    master's previous tick."""
+    from common.metrics import compute_metrics
+    from common.signals import read_signals
+
+    run = _offline_run(tmp_path, "triple_pilot", 4.0)
+    exact = compute_metrics(read_signals(run))
+    stations = read_signals(run)
+    rng = np.random.default_rng(0)
+    t0 = int(stations["slave"].meta["t0_ns"])
+    P = int(round(stations["slave"].meta["control_dt_s"] * 1e9))
+    for st in stations.values():
+        lateness = rng.uniform(0.0, 0.9 * P, size=10_000).astype(np.int64)  # per tick of this station
+        for name, (t, v) in list(st.signals.items()):
+            if name not in RECEIVE_STAMPED and name != "loop":
+                st.signals[name] = (t + lateness[(t - t0) // P + 100], v)
+    late = compute_metrics(stations)
+    for key in ("restored_vs_master_fused", "final_vs_ref", "slave_ee_vs_final", "delayed_vs_master_fused"):
+        assert late["rmse_x"][key] == pytest.approx(exact["rmse_x"][key], rel=1e-12), key
+    for group in ("final_vs_ref_x", "restored_vs_master_fused_x", "force_direct_reflection"):
+        assert late["baselines"][group] == pytest.approx(exact["baselines"][group], rel=1e-12), group
+    assert late["force"]["rmse_n"] == pytest.approx(exact["force"]["rmse_n"], rel=1e-12)
+
+
+def test_a_late_co_pilot_gives_finite_baselines_over_the_same_ticks(tmp_path):
+    """The co-pilot's enable switch is released for the first 3 s: before its first command the co-pilot
+    baselines have no input; they are taken over the ticks where it has one, as copilot_vs_ref is, and
+    metrics.json holds no NaN."""
+    import json
+
+    from common.scenario import load_scenario
+    from teleop.cli import write_metrics
+
+    base = msgspec.to_builtins(load_scenario(SCENARIOS / "triple_pilot.toml"))
+    copilot = base["copilot"] | {"disengaged": [{"start_s": 0.0, "duration_s": 3.0}]}
+    run = _offline_run(tmp_path, "triple_pilot", 6.0, copilot=copilot)
+    m = write_metrics(run)
+
+    def no_nan(text: str):
+        raise AssertionError(f"metrics.json holds {text}")
+
+    json.loads((run / "metrics.json").read_text(), parse_constant=no_nan)
+    arb = m["baselines"]["final_vs_ref_x"]
+    assert all(isinstance(arb[k], float) for k in arb), arb
+    assert arb["copilot_only"] == pytest.approx(m["rmse_x"]["copilot_vs_ref"], rel=1e-12)
+
+
+def test_a_master_that_never_hears_the_slave_has_no_force_figures(tmp_path):
+    """A backward outage over the whole run: no slave state reaches the master, so the force figures are
+    null, and the metrics are still written."""
+    from teleop.cli import write_metrics
+
+    outage = [{"at_s": 0.0, "kind": "outage", "duration_s": 10.0, "direction": "backward"}]
+    from common.scenario import load_scenario
+
+    link = msgspec.to_builtins(load_scenario(SCENARIOS / "triple_pilot.toml").link) | {"events": outage}
+    m = write_metrics(_offline_run(tmp_path, "triple_pilot", 3.0, link=link))
+    assert m["baselines"]["force_direct_reflection"] == {"rmse_n": None, "nrmse": None}
+    assert m["rmse_x"]["final_vs_ref"] is not None
