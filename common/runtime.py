@@ -487,9 +487,9 @@ class StationRuntime:
         for inbox in self._inboxes:
             if inbox.next_release_ns() is None:
                 continue
-            now = time.time_ns()
-            for msg in inbox.pop_ready(now):
-                self.station.receive(msg, now)
+            # At the link's release time, as offline: a step in progress delays the handover, not the message.
+            for release_ns, msg in inbox.pop_ready_timed(time.time_ns()):
+                self.station.receive(msg, release_ns)
 
     def run(self) -> LoopStats:
         t0 = self._wait_for_t0()

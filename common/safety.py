@@ -84,7 +84,9 @@ class SourceMonitor:
         age_s = (now_ns - send_ns) * 1e-9
         if age_s > self.limits.stale_after_s:
             return False
-        self.last_fresh_ns = now_ns
+        # Keep the latest release: on a short udp link, an arrival fed late can be released earlier.
+        last = self.last_fresh_ns
+        self.last_fresh_ns = now_ns if last is None else max(last, now_ns)
         self.last_send_ns = send_ns
         return True
 

@@ -105,7 +105,9 @@ class MasterStation:
             self.latest_slave = msg
             self._received_force_n = np.asarray(msg.force_n, dtype=np.float64)  # once, not every tick
             self._new_slave = True
-            self._last_slave_ns = now_ns
+            # Keep the latest release: on a short udp link, an arrival fed late can be released earlier.
+            last = self._last_slave_ns
+            self._last_slave_ns = now_ns if last is None else max(last, now_ns)
             self.signals.record("backward_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
             x_cmd = self._command_at(msg.send_ns)
             if x_cmd is not None:

@@ -537,11 +537,11 @@ class _RecordingStation:
 
     def __init__(self) -> None:
         self.t0_ns = 0
-        self.got: list[tuple[str, int, int]] = []
+        self.got: list[tuple[str, int, int, int]] = []  # (station, seq, time passed, handover time)
         self.k = 0
 
     def receive(self, msg, now_ns: int) -> None:
-        self.got.append((msg.station, msg.seq, now_ns))
+        self.got.append((msg.station, msg.seq, now_ns, time.time_ns()))
 
     def step(self, now_ns: int, publish) -> None:
         self.k += 1
@@ -555,7 +555,8 @@ def _late_releases_ms(quiet: bool, delay_s: float = 0.5, n: int = 600) -> tuple[
     """Run the real `_loop` of a bare runtime at 1 kHz with one input (quiet or waking) receiving n
     messages 1 ms apart from 0.4 s before t0 on (the first release comes after t0, so before t0 only the
     input's own arrivals could wake the loop); every fifth step overruns. Returns each release's lateness
-    after arrival + delay (ms) and the input's drop count."""
+    after arrival + delay (ms), measured at its handover to the station, and the input's drop count. The
+    time passed to `receive` is the release time itself: the callback's arrival stamp plus the delay."""
     from common.inbox import Inbox, stamp_and_encode
     from common.link import LinkConfig
     from common.messages import MasterCommand
@@ -567,7 +568,16 @@ def _late_releases_ms(quiet: bool, delay_s: float = 0.5, n: int = 600) -> tuple[
     rt.station_id = "s"
     rt.signals = SignalLog("slave")
     rt.station = station = _RecordingStation()
-    rt._inboxes = [Inbox("in", MasterCommand, LinkConfig(delay_s=delay_s), rt.signals, {"m"})]
+    stamped: dict[int, int] = {}  # seq -> the arrival time the callback stamped (the link's input)
+
+    class StampedInbox(Inbox):
+        def push_payload(self, payload: bytes, arrival_ns: int):
+            msg = super().push_payload(payload, arrival_ns)
+            if msg is not None:
+                stamped[msg.seq] = arrival_ns
+            return msg
+
+    rt._inboxes = [StampedInbox("in", MasterCommand, LinkConfig(delay_s=delay_s), rt.signals, {"m"})]
     rt._queued, rt._taken, rt._dropped = [0], [0], [0]
     callback = rt._make_callback(0, quiet=quiet)
     t0 = time.time_ns() + 400_000_000  # ~0.4 s of arrivals before t0: more than MAX_BACKLOG
@@ -591,10 +601,13 @@ def _late_releases_ms(quiet: bool, delay_s: float = 0.5, n: int = 600) -> tuple[
     # The loop ends once everything is due (the feeder takes ~0.75 s, longer on a loaded machine).
     rt._loop(t0, t0 + 10**10, None, t0, t0 + 10**12)
     feeder.join()
-    assert not rt.signals.rejected.get("decode") and [seq for _, seq, _ in station.got] == sorted(
-        seq for _, seq, _ in station.got
+    assert not rt.signals.rejected.get("decode") and [seq for _, seq, _, _ in station.got] == sorted(
+        seq for _, seq, _, _ in station.got
     )
-    return [(t - arrivals[seq]) * 1e-6 - delay_s * 1e3 for _, seq, t in station.got], rt._dropped
+    delay_ns = int(round(delay_s * 1e9))
+    off = [(seq, t - stamped[seq] - delay_ns) for _, seq, t, _ in station.got if t != stamped[seq] + delay_ns]
+    assert not off, f"{len(off)} not received at their release time (seq, ns after it): {off[:3]}"
+    return [(h - arrivals[seq]) * 1e-6 - delay_s * 1e3 for _, seq, _, h in station.got], rt._dropped
 
 
 def test_a_quiet_input_is_released_like_a_waking_one_before_t0_and_through_overruns() -> None:
@@ -610,6 +623,56 @@ def test_a_quiet_input_is_released_like_a_waking_one_before_t0_and_through_overr
     # rule; the p95 bound is loose because on a loaded machine it differed by 7 ms between two runs.
     assert np.median(quiet) <= np.median(waking) + 2.0
     assert np.percentile(quiet, 95) <= np.percentile(waking, 95) + 20.0
+
+
+class _LongStepStation:
+    """On a simulated clock: a master command arrives (via the runtime's callback) as the first step starts;
+    the steps take 1 ms, but the third one takes 15 ms, so the command's release falls inside it."""
+
+    role, epoch, viz = "slave", 1, None
+
+    def __init__(self, clock: _SimulatedClock, callback, payload: bytes) -> None:
+        self.clock, self.callback, self.payload = clock, callback, payload
+        self.got: list[tuple[int, int, int]] = []  # (seq, time passed, handover time)
+        self.k = 0
+
+    def receive(self, msg, now_ns: int) -> None:
+        self.got.append((msg.seq, now_ns, self.clock.time_ns()))
+
+    def step(self, now_ns: int, publish) -> None:
+        if self.k == 0:
+            self.callback(_Sample(self.payload))  # stamped with the simulated clock's now
+        self.clock.ns += 15_000_000 if self.k == 2 else 1_000_000
+        self.k += 1
+
+
+def test_a_message_released_during_a_step_is_received_at_its_release_time(monkeypatch) -> None:
+    """100 Hz, a 25 ms link: a command arriving at t0 is released at t0 + 25 ms, inside the step that runs
+    from t0 + 20 ms to t0 + 35 ms. The loop hands it over after that step, at t0 + 35 ms, but the station
+    receives it with its release time, as the offline runner delivers it: the wait for the step in progress
+    is not link delay (DESIGN.md §1), so the measured forward delay is the link's 25 ms, not 35 ms."""
+    import common.runtime as runtime
+    from common.inbox import Inbox, stamp_and_encode
+    from common.link import LinkConfig
+    from common.messages import MasterCommand
+
+    clock = _SimulatedClock()
+    monkeypatch.setattr(runtime, "time", clock)
+    t0 = clock.ns
+    rt = _bare_runtime(60.0)
+    rt.stop, rt.run_dir, rt._realtime = threading.Event(), None, False
+    rt.signals, rt.stats, rt.station_id = SignalLog("slave"), LoopStats(), "s"
+    rt.period_ns = 10_000_000
+    rt._inboxes = [Inbox("in", MasterCommand, LinkConfig(delay_s=0.025), rt.signals, {"m"})]
+    rt._inboxes[0].set_t0_ns(t0)
+    rt._queued, rt._taken, rt._dropped = [0], [0], [0]
+    rt._wait_until = clock.wait_until
+    state = [[0.5, 0.0, 0.0], [0.0, 0.0, 0.0], [0.2, 0.0, 0.0]]
+    msg = MasterCommand(station="m", epoch=1, seq=0, send_ns=0, state_m=state, n_operators=1, sample_ns=t0)
+    callback = rt._make_callback(0, quiet=True)  # 2.5 periods: a quiet input, fed at the next wake
+    rt.station = station = _LongStepStation(clock, callback, stamp_and_encode(msg, t0))
+    rt._loop(t0, t0 + 60_000_000, None, t0 + 10**12, t0 + 10**12)
+    assert station.got == [(0, t0 + 25_000_000, t0 + 35_000_000)]
 
 
 class _SignalsStation(_BusyStation):

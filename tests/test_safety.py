@@ -39,6 +39,16 @@ def test_the_latest_command_goes_stale_by_its_own_timestamp_before_the_watchdog(
     assert not m.fresh(T0 + int(0.15 * S))  # the watchdog alone would still say fresh here
 
 
+def test_a_command_released_before_the_last_one_does_not_move_the_watchdog_back():
+    """Commands are consumed at their link release time, which a short udp link need not deliver in order:
+    the watchdog counts from the latest release, not from the one handed over last."""
+    m = SourceMonitor(SafetyLimits(stale_after_s=0.8, watchdog_timeout_ms=200))
+    assert m.consumed(send_ns=T0, now_ns=T0 + int(0.1 * S))
+    assert m.consumed(send_ns=T0, now_ns=T0 + int(0.02 * S))  # handed over later, released earlier
+    assert m.last_fresh_ns == T0 + int(0.1 * S)
+    assert m.fresh(T0 + int(0.25 * S))  # 150 ms after the latest release; 230 ms after the earlier one
+
+
 def test_a_servo_style_threshold_would_hold_forever_on_our_link():
     m = SourceMonitor(SafetyLimits(stale_after_s=0.1))
     assert not m.consumed(send_ns=T0 - int(0.5 * S), now_ns=T0)

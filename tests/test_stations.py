@@ -306,6 +306,24 @@ def fresh_master(st, k, x=0.5, v=0.0):
     return now
 
 
+def test_master_force_stream_age_counts_from_the_latest_release():
+    """Slave states are received at their release time; one handed over after a later-released one (a short
+    udp link) does not make the force stream look older than it is."""
+    from dataclasses import replace
+
+    s = scenario_from_dict({"kalman": {"preset": "consistent"}})
+    mc = replace(MasterConfig.from_scenario(s), force_source="direct_reflection")
+    sig = SignalLog("m")
+    st = MasterStation(mc, master_operators(s), t0_ns=T0, epoch=1, signals=sig)
+    _, pub = collect()
+    st.step(T0, pub)
+    latest_ns = T0 + int(mc.force_stream_timeout_ms * 1e6) + 5 * DT_NS
+    st.receive(slave_state_msg(1, T0), latest_ns)
+    st.receive(slave_state_msg(0, T0), T0 + DT_NS)  # released earlier, handed over after
+    st.step(latest_ns + DT_NS, pub)  # a period after the latest release, beyond the timeout after the other
+    assert sig.signals["force_rendered"].values[-1].tolist() == [0.0, 0.0, 3.0]
+
+
 def test_slave_holds_when_commands_stop_and_reacquires_without_a_jump():
     st = slave(arbitration=FixedArbitration(0.0))
     out, pub = collect()
