@@ -176,9 +176,18 @@ def target_steps_m(slave) -> tuple[np.ndarray, np.ndarray]:
     return t[1:], np.linalg.norm(np.diff(x, axis=0), axis=1)
 
 
-def check_rate_limits(slave) -> tuple[float, float]:
+REACQUIRING_FAR_M = 0.01
+"""A safe target at least this far from the final command has not caught up with it: the governor is still
+re-acquiring (ordinary tracking keeps the target within ~4 mm of the command, and the PID asks for more than
+the re-acquisition allowance at this distance)."""
+
+
+def check_rate_limits(slave, min_reacquire_ticks: int = 0) -> tuple[float, float]:
     """No jump beyond the speed limit anywhere; every resumption after a hold starts at the re-acquisition
-    rate. Returns (peak target speed, peak measured tool speed) in m/s."""
+    rate, and while the target has not caught up with the command (≥ REACQUIRING_FAR_M from it, under the
+    authority it resumed with) it keeps to the documented re-acquisition cap, min(max_ee_speed, ‖ẋ_sc‖ +
+    reacquire_speed) (common.safety.MotionGovernor). `min_reacquire_ticks`: at least this many such ticks
+    must have been checked. Returns (peak target speed, peak measured tool speed) in m/s."""
     t_a, auth = slave.get("authority")
     t_s, step_m = target_steps_m(slave)
     assert np.array_equal(t_a[1:], t_s), "authority and target ticks differ"
@@ -186,8 +195,42 @@ def check_rate_limits(slave) -> tuple[float, float]:
     code = auth[:, 0]
     started = np.flatnonzero(code < HOLD)[0]  # before the first command, holding is idle
     resumed = [k for k in range(started + 1, len(code)) if code[k] < HOLD and code[k - 1] >= HOLD]
+    _, target = slave.get("ee_target")
+    t_f, final = slave.get("final")
+    assert np.array_equal(t_f, t_a), "final command and authority ticks differ"
+    final = final.reshape(-1, 3, 3)  # per axis [x, ẋ, ẍ]
+    far = np.linalg.norm(target - final[:, :, 0], axis=1) >= REACQUIRING_FAR_M
+    cap_m = (
+        np.minimum(
+            LIMITS.max_ee_speed_m_s, np.linalg.norm(final[:, :, 1], axis=1) + LIMITS.reacquire_speed_m_s
+        )
+        * DT_S
+    )
+    reacquire_ticks = 0
     for k in resumed:
         assert step_m[k - 1] <= LIMITS.reacquire_speed_m_s * DT_S + 1e-9, (k, step_m[k - 1] / DT_S)
+        j = k
+        # The re-acquisition phase of this resumption: under the authority it resumed with (a later switch,
+        # e.g. co-pilot-only → blend, moves the command but is no resumption) until it is near the command.
+        while j < len(code) and code[j] == code[k] and far[j]:
+            j += 1
+        phase = np.arange(k, j)
+        reacquire_ticks += phase.size
+        if phase.size:
+            # The cap follows the command's speed; the governor's bounded acceleration may keep a tick above a
+            # falling cap, never above the phase's highest cap, and never rising while above it.
+            speed, cap = step_m[phase - 1] / DT_S, cap_m[phase] / DT_S
+            assert speed.max() <= cap.max() + 1e-7, (
+                f"re-acquisition from tick {k}: peak {speed.max():.3f} m/s over {phase.size} ticks > the "
+                f"highest cap {cap.max():.3f} m/s (min(v_max, command speed + reacquire_speed))"
+            )
+            rising = speed[1:] > np.maximum(cap[1:], speed[:-1]) + 1e-7
+            assert not rising.any(), (
+                f"re-acquisition from tick {k}: rose above the cap at tick {k + 1 + np.argmax(rising)}",
+                speed.round(3),
+                cap.round(3),
+            )
+    assert reacquire_ticks >= min_reacquire_ticks, (reacquire_ticks, min_reacquire_ticks)
     _, ee = slave.get("ee")  # per simulated tick: the physics advances dt per tick, whatever the wall clock
     ee_speed = np.linalg.norm(np.diff(ee, axis=0), axis=1) / DT_S
     return float(step_m.max() / DT_S), float(ee_speed.max())
@@ -301,7 +344,7 @@ def test_master_sigkill_holds_without_takeover_and_restarted_master_rejoins(make
     assert displacement_m(slave, "ee_target", stop_after_ns, resume_ns - 1) < 1e-9
     ee_disp = displacement_m(slave, "ee", hold_ns, resume_ns - 1)
     ee_disp_since_kill = displacement_m(slave, "ee", kill_ns, resume_ns - 1)
-    peak_target, peak_ee = check_rate_limits(slave)
+    peak_target, peak_ee = check_rate_limits(slave, min_reacquire_ticks=50)
     record_figure(
         "master SIGKILL, no take-over",
         "SIGKILL master, restart 1.5 s later",
