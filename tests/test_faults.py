@@ -24,9 +24,11 @@ import pytest
 import zenoh
 
 from common import keys
+from common.assembly import task_path
 from common.inbox import stamp_and_encode
 from common.messages import EmergencyStop
 from common.safety import SafetyLimits
+from common.scenario import load_scenario
 from common.signals import read_signals
 from common.zenoh_net import client_config, free_tcp_endpoint, router_config, wait_for_port
 
@@ -35,6 +37,8 @@ BASE_SCENARIO = ROOT / "scenarios" / "triple_pilot.toml"
 LEAD_S = 4.0  # t0 this far after launch: every station must be up and waiting by then
 DT_S = 0.01  # the scenario's control period (100 Hz)
 SLACK_S = 0.05  # timing bounds: the ideal figure plus this, for a noisy 2-core machine
+LIVELINESS_SLACK_S = 0.1  # a station seen gone by liveliness → fail-over within one tick plus this
+TRACKING_SLACK_M = 0.005  # the tool's lag behind its target, on top of a motion bound
 BLEND, MASTER_ONLY, COPILOT_ONLY, HOLD, ESTOP = 0.0, 1.0, 2.0, 3.0, 4.0
 LIMITS = SafetyLimits()  # the scenario defaults the tests rely on (triple_pilot sets no [safety])
 FIGURES = Path(
@@ -250,7 +254,7 @@ def displacement_m(slave, name: str, t_from_ns: int, t_to_ns: int) -> float:
 
 def test_master_sigstop_fails_over_to_copilot_and_rejoins_then_copilot_sigkill(make_run):
     """Issue 5 test 2: a frozen master → co-pilot-only within watchdog + one tick; SIGCONT → blend again;
-    a killed co-pilot → master-only."""
+    a killed co-pilot → master-only within a tick of its liveliness loss."""
     run = make_run("faults-stop", duration_s=8.0)
     run.check_started()
     stop_ns = run.at(2.0)
@@ -285,6 +289,9 @@ def test_master_sigstop_fails_over_to_copilot_and_rejoins_then_copilot_sigkill(m
     assert (code[t_a >= master_only_ns] == MASTER_ONLY).all(), "the dead co-pilot came back"
     t_p, present = slave.get("copilot_present")
     gone_ns = first_at(t_p, present[:, 0] == 0.0, kill_ns)
+    # Liveliness drives the fail-over, not the watchdog: master-only follows the loss within about a tick.
+    master_only_after_gone_s = (master_only_ns - gone_ns) * 1e-9
+    assert master_only_after_gone_s <= DT_S + LIVELINESS_SLACK_S, master_only_after_gone_s
 
     peak_target, peak_ee = check_rate_limits(slave)
     jump_m = displacement_m(slave, "ee", failover_ns - int(DT_S * 1e9), failover_ns + int(DT_S * 1e9))
@@ -306,11 +313,13 @@ def test_master_sigstop_fails_over_to_copilot_and_rejoins_then_copilot_sigkill(m
         master_only_after_last_command_s=master_only_s,
         master_only_after_kill_s=(master_only_ns - kill_ns) * 1e-9,
         liveliness_gone_after_kill_s=(gone_ns - kill_ns) * 1e-9,
+        master_only_after_liveliness_gone_s=master_only_after_gone_s,
     )
 
 
 def test_master_sigkill_holds_without_takeover_and_restarted_master_rejoins(make_run, tmp_path):
-    """Issue 5 test 2 with `copilot_takeover = false`: a killed master → hold (decelerate, keep position);
+    """Issue 5 test 2 with `copilot_takeover = false`: a killed master → hold (decelerate, keep position)
+    within a tick of its liveliness loss, the tool moving on at most at the path's speed until then;
     a restarted master (new boot epoch) → motion resumes at the re-acquisition rate, no jump."""
     run = make_run("faults-kill", duration_s=9.0, extra_toml="[safety]\ncopilot_takeover = false\n")
     run.check_started()
@@ -331,6 +340,10 @@ def test_master_sigkill_holds_without_takeover_and_restarted_master_rejoins(make
 
     t_p, present = slave.get("master_present")
     gone_ns = first_at(t_p, present[:, 0] == 0.0, kill_ns)
+    # Liveliness, not the watchdog, holds: the delayed link still delivers the dead master's last 0.5 s of
+    # commands, so without it the hold would come only a watchdog timeout after the last of them.
+    hold_after_gone_s = (hold_ns - gone_ns) * 1e-9
+    assert hold_after_gone_s <= DT_S + LIVELINESS_SLACK_S, hold_after_gone_s
     back_ns = first_at(t_p, present[:, 0] == 1.0, restart_ns)
     resume_ns = first_at(t_a, code < HOLD, back_ns)
     assert (code[(t_a >= hold_ns) & (t_a < resume_ns)] == HOLD).all()
@@ -344,6 +357,12 @@ def test_master_sigkill_holds_without_takeover_and_restarted_master_rejoins(make
     assert displacement_m(slave, "ee_target", stop_after_ns, resume_ns - 1) < 1e-9
     ee_disp = displacement_m(slave, "ee", hold_ns, resume_ns - 1)
     ee_disp_since_kill = displacement_m(slave, "ee", kill_ns, resume_ns - 1)
+    # The tool moves on at most at the path's speed until the hold, then stops within the deceleration.
+    task = task_path(load_scenario(run.scenario))
+    path_speed = np.linalg.norm(task.velocity_m_s(np.linspace(0.0, run.duration_s, 2001)), axis=1).max()
+    until_hold_s = (gone_ns - kill_ns) * 1e-9 + DT_S + LIVELINESS_SLACK_S
+    kill_bound_m = path_speed * until_hold_s + path_speed**2 / (2 * LIMITS.hold_decel_m_s2) + TRACKING_SLACK_M
+    assert ee_disp_since_kill <= kill_bound_m, (ee_disp_since_kill, kill_bound_m)
     peak_target, peak_ee = check_rate_limits(slave, min_reacquire_ticks=50)
     record_figure(
         "master SIGKILL, no take-over",
@@ -352,6 +371,7 @@ def test_master_sigkill_holds_without_takeover_and_restarted_master_rejoins(make
         hold_after_last_command_s=hold_s,
         hold_after_kill_s=(hold_ns - kill_ns) * 1e-9,
         liveliness_gone_after_kill_s=(gone_ns - kill_ns) * 1e-9,
+        hold_after_liveliness_gone_s=hold_after_gone_s,
         tool_displacement_after_hold_m=ee_disp,
         tool_displacement_after_kill_m=ee_disp_since_kill,
         restart_to_alive_s=(back_ns - restart_ns) * 1e-9,
