@@ -28,7 +28,7 @@ from common.assembly import task_path
 from common.inbox import stamp_and_encode
 from common.messages import EmergencyStop
 from common.safety import SafetyLimits
-from common.scenario import load_scenario
+from common.scenario import SURFACE_TOP_Z_M, load_scenario
 from common.signals import read_signals
 from common.zenoh_net import client_config, free_tcp_endpoint, router_config, wait_for_port
 
@@ -482,10 +482,17 @@ def test_lossy_jittery_link_executes_in_order_and_holds_while_stale(make_run):
 
 
 def test_slave_sigkill_stops_the_commanders_and_a_restarted_slave_resumes(make_run, tmp_path):
-    """Issue 5 test 2 (slave): a killed slave → master and co-pilot see it gone by liveliness and stop
-    streaming commands, the master renders zero force; a restarted slave is seen again, the commands
-    resume, and the new slave reaches blend within the rate limits."""
-    run = make_run("faults-slave", duration_s=8.0)
+    """Issue 5 test 2 (slave): a slave killed while the pen presses on the surface → master and co-pilot
+    see it gone by liveliness and stop streaming commands, and the master, rendering contact force up to
+    the kill, renders zero force; a restarted slave is seen again, the commands resume, and the new slave
+    reaches blend within the rate limits."""
+    run = make_run("faults-slave", duration_s=10.0)
+    # Kill in contact: 0.5 s before the task's deepest press after t = 2 s (the lift's lowest point), so the
+    # estimator renders force at the kill and would go on rendering it through the gap.
+    task = task_path(load_scenario(run.scenario))
+    grid_s = np.linspace(2.0, 2.0 + task.lift_period_s, 1001)
+    kill_s = float(grid_s[np.argmin(task.position_m(grid_s)[:, 2])]) - 0.5
+    assert task.position_m(kill_s)[2] < SURFACE_TOP_Z_M, "the path is not in the surface at the kill"
     arrivals: list[tuple[int, str]] = []
     with zenoh.open(client_config(run.ep)) as s:
         subs = [
@@ -493,9 +500,9 @@ def test_slave_sigkill_stops_the_commanders_and_a_restarted_slave_resumes(make_r
             for k in (keys.master_commands(run.run_id), keys.copilot_commands(run.run_id))
         ]
         run.check_started()
-        kill_ns = run.at(2.0)
+        kill_ns = run.at(kill_s)
         run.procs["slave"].send_signal(signal.SIGKILL)
-        restart_ns = run.at(2.5)
+        restart_ns = run.at(kill_s + 0.5)
         run.spawn("slave", name="slave2", out=tmp_path / "slave2")
         sig = run.finish(expect_ok=("master", "copilot", "slave2"))
         for sub in subs:
@@ -513,11 +520,16 @@ def test_slave_sigkill_stops_the_commanders_and_a_restarted_slave_resumes(make_r
         assert after.size and after[0] - back_ns <= 0.2e9, f"{name} did not resume after the restart"
     resumed_s = max((t_arr[m & (t_arr >= back_ns)][0] - back_ns) * 1e-9 for m in (is_master, ~is_master))
     t_f, force = master.get("force_rendered")
+    before = (t_f > kill_ns - int(0.1e9)) & (t_f < kill_ns)  # the last 100 ms before the kill
+    force_before_n = np.linalg.norm(force[before], axis=1)
+    assert before.sum() >= 5 and (force_before_n > 1.0).all(), (
+        f"force not rendered throughout the 100 ms before the kill ({force_before_n.round(3)} N): "
+        "a zero while the slave is gone would show nothing"
+    )
     gap = (t_f > gone_ns) & (t_f < back_ns)
-    assert gap.any() and (force[gap] == 0.0).all(), "the master rendered force from a dead slave"
-    before = (t_f > run.t0_ns + int(1e9)) & (t_f < kill_ns)
-    rendering = np.abs(force[before]).sum(axis=1) > 0
-    assert rendering.any(), "no force rendered before the kill: a zero while the slave is gone shows nothing"
+    assert gap.sum() >= 10 and (force[gap] == 0.0).all(), (
+        f"the master rendered up to {np.linalg.norm(force[gap], axis=1).max():.2f} N from a dead slave"
+    )
     slave2 = read_signals(tmp_path / "slave2")["slave"]
     t_a, auth = slave2.get("authority")
     blend_ns = first_at(t_a, auth[:, 0] == BLEND, restart_ns)
@@ -531,7 +543,8 @@ def test_slave_sigkill_stops_the_commanders_and_a_restarted_slave_resumes(make_r
         commands_resumed_after_alive_s=resumed_s,
         restarted_slave_blend_after_alive_s=(blend_ns - back_ns) * 1e-9,
         commands_while_gone=int(quiet.sum()),
-        nonzero_force_fraction_before_kill=float(rendering.mean()),
+        kill_at_s=kill_s,
+        min_force_last_100ms_before_kill_n=float(force_before_n.min()),
     )
 
 
