@@ -590,7 +590,10 @@ class RouterProcessRun(Run):
 def test_router_sigkill_and_restart_stations_reconnect_and_nothing_stale_executes(tmp_path):
     """Issue 5 test 3: SIGKILL the router mid-run, restart it on the same endpoint 0.5 s later → the
     stations keep running, the slave holds while no command arrives, every station is connected again
-    within 2 s of the restart, the slave is back in blend, and no command older than stale_after_s drives."""
+    within 2 s of the restart, and the slave is back in blend driven by fresh commands (every executed one at
+    most stale_after_s old). Not a staleness test: the router drops, does not delay, what is published while
+    it is down, so no stale command reaches the slave here (max executed age ≈ the 0.5 s link delay); stale
+    rejection is tested with stale input by the link outage / delay step and lossy link tests."""
     run = RouterProcessRun(tmp_path, "faults-router", duration_s=6.0)
     try:
         run.check_started()
@@ -632,7 +635,8 @@ def test_router_sigkill_and_restart_stations_reconnect_and_nothing_stale_execute
     first_cmd_ns = first_at(t_m, t_m > 0, respawn_ns)
     assert (code[t_a >= blend_ns + int(0.5e9)] == BLEND).all(), "did not stay in blend after the restart"
 
-    # (3) nothing stale executes: the age of the master command driving each blend/master-only tick.
+    # (3) what drives is fresh: the age of the master command at each blend/master-only tick. (No stale input
+    # exists in this fault, see the docstring; `stale_rejected` in the figures shows it.)
     t_d, used_age = slave.get("delayed_age_s")
     assert np.isin(t_d, t_a[(code == BLEND) | (code == MASTER_ONLY)]).all()
     assert used_age.max() <= LIMITS.stale_after_s, used_age.max()
@@ -651,6 +655,7 @@ def test_router_sigkill_and_restart_stations_reconnect_and_nothing_stale_execute
         blend_after_restart_s=blend_s,
         max_executed_age_s=float(used_age.max()),
         max_executed_age_after_restart_s=float(used_age[after].max()),
+        stale_rejected=slave.rejected.get("stale", 0),
         peak_target_speed_m_s=peak_target,
     )
 
