@@ -6,11 +6,13 @@ payloads generated from a seed on every key a station subscribes to (common.asse
 master commands and co-pilot commands (→ slave), slave states (→ master), the emergency stop (→ all three).
 Each payload is a mutation of a valid encoded message (truncation, bit flips, random bytes, wrong `v`,
 NaN/Inf/huge values, wrong shapes or field types, missing/extra fields, another message type, negative seq,
-an unknown station id, oversized payloads between MAX_PAYLOAD_BYTES and the Zenoh cap) and is kept only
-when the receiver must reject it: `decode` rejects it, or it comes from a station id its stream does not
-allow. So the reason each receiving station must count is known before sending, and the test asserts the
-stations' `rejected` counts match it reason by reason, that nothing fuzzed executed, that every station
-exits 0 and that the slave keeps blending on the real commands throughout.
+an unknown station id, oversized payloads between MAX_PAYLOAD_BYTES and the Zenoh cap). The reason the
+receiver must reject each payload with follows from the mutation applied (MUTATION_REASONS), not from
+`decode`: so a loosened validation shows as a payload the stations accept or count otherwise, not as a
+smaller fuzz set. Only bit flips have no such oracle: their reason is `decode`'s, the few that stay valid
+are left out, and that number is pinned for the seed. The test asserts the stations' `rejected` counts
+match reason by reason, that nothing fuzzed executed, that every station exits 0 and that the slave keeps
+blending on the real commands throughout.
 """
 
 from __future__ import annotations
@@ -49,6 +51,27 @@ BATCH = 50  # payloads per pacing slot
 FUZZ_FROM_S, RUN_S = 0.5, 13.5  # task time the fuzzing starts; run duration (fuzzing ends ≈ 10.5 s)
 FUZZ_SEND_NS = 1  # fuzzed messages claim 1970: had one executed, its recorded age would be ≈ 56 years
 OUTSIDE_M = 9.9  # positions inside MAX_ABS_POSITION_M but far outside the workspace
+EXCLUDED_BIT_FLIPS = {3000: 19, N_PAYLOADS: 692}  # bit flips valid by chance, for SEED and that count
+
+# mutation → the reason every receiver must reject it with (docs/messages.md), independent of `decode`
+MUTATION_REASONS = {
+    "truncation": "malformed",  # a proper prefix of a MessagePack map is never complete
+    "random_bytes": "malformed",
+    "bad_version": "bad_version",
+    "non_finite": "non_finite",
+    "huge": "out_of_range",  # only in range-checked fields (RANGE_CHECKED)
+    "bad_shape": "bad_shape",
+    "missing_field": "malformed",  # only required fields (not OPTIONAL_FIELDS)
+    "extra_field": "malformed",
+    "other_type": "wrong_type",
+    "negative_seq": "out_of_range",
+    "unknown_station": "unknown_station",
+    "oversized": "oversized",
+    "wrong_field_type": "malformed",  # only values of a type the field does not accept
+    "bit_flips": None,  # no oracle: `decode` decides, the valid ones are excluded (pinned count)
+}
+RANGE_CHECKED = {"state_m", "ee_pos_m"}  # state magnitude and positions; velocities, forces, joints are not
+OPTIONAL_FIELDS = {"v", "sample_ns", "estop_engaged", "reason"}  # have defaults: dropping one stays valid
 
 
 def _base_messages() -> dict[str, object]:
@@ -88,68 +111,73 @@ def _pack(d: dict) -> bytes:
     return msgspec.msgpack.encode(d)
 
 
-def _mutate(rng: np.random.Generator, stream: str, base, others: list) -> bytes:
-    """One mutation of a valid encoded message of `stream` (it may be valid by chance; the caller checks)."""
+def _mutate(rng: np.random.Generator, stream: str, base, others: list) -> tuple[bytes, str]:
+    """One mutation of a valid encoded message of `stream`: the payload and the mutation's name."""
     raw = encode(base)
     d = _fields(base)
     floats = [k for k, v in d.items() if isinstance(v, list)]
+    ranged = [k for k in floats if k in RANGE_CHECKED]
     kind = int(rng.integers(14))
-    if kind == 0:  # truncation
-        return raw[: int(rng.integers(len(raw)))]
-    if kind == 1:  # bit flips
+    if kind == 0:
+        return raw[: int(rng.integers(len(raw)))], "truncation"
+    if kind == 1:
         b = bytearray(raw)
         for _ in range(int(rng.integers(1, 9))):
             i = int(rng.integers(len(b)))
             b[i] ^= 1 << int(rng.integers(8))
-        return bytes(b)
-    if kind == 2:  # random bytes
-        return rng.bytes(int(rng.integers(0, 300)))
-    if kind == 3:  # wrong schema version
+        return bytes(b), "bit_flips"
+    if kind == 2:
+        return rng.bytes(int(rng.integers(0, 300))), "random_bytes"
+    if kind == 3:
         d["v"] = int(rng.choice([0, SCHEMA_VERSION - 1, SCHEMA_VERSION + 1, -1, 2**31, 255]))
-        return _pack(d)
-    if kind in (4, 5) and floats:  # NaN/±Inf or huge in a vector field
-        name = floats[int(rng.integers(len(floats)))]
+        return _pack(d), "bad_version"
+    if (kind == 4 and floats) or (kind == 5 and ranged):  # NaN/±Inf in a vector field, huge in a ranged one
+        fields = floats if kind == 4 else ranged
+        name = fields[int(rng.integers(len(fields)))]
         value = (
             float(rng.choice([np.nan, np.inf, -np.inf])) if kind == 4 else float(10 ** rng.uniform(4, 300))
         )
         flat = np.asarray(d[name], dtype=np.float64)
         flat.reshape(-1)[int(rng.integers(flat.size))] = value * (1 if kind == 4 else rng.choice([-1, 1]))
         d[name] = flat.tolist()
-        return _pack(d)
-    if kind == 6 and floats:  # wrong shape
+        return _pack(d), "non_finite" if kind == 4 else "huge"
+    if kind == 6 and floats:
         name = floats[int(rng.integers(len(floats)))]
         v = d[name]
         d[name] = v[:-1] if rng.random() < 0.5 else [*v, v[0]]
-        return _pack(d)
-    if kind == 7:  # missing field
-        k = [k for k in d if k not in ("type", "v")]  # `v` has a default, dropping it stays valid
+        return _pack(d), "bad_shape"
+    if kind == 7:
+        k = [k for k in d if k != "type" and k not in OPTIONAL_FIELDS]
         del d[k[int(rng.integers(len(k)))]]
-        return _pack(d)
-    if kind == 8:  # extra field
+        return _pack(d), "missing_field"
+    if kind == 8:
         d[f"extra_{int(rng.integers(1000))}"] = float(rng.normal())
-        return _pack(d)
-    if kind == 9:  # another (valid) message type on this key
-        return encode(others[int(rng.integers(len(others)))])
-    if kind == 10:  # negative seq
+        return _pack(d), "extra_field"
+    if kind == 9:
+        return encode(others[int(rng.integers(len(others)))]), "other_type"
+    if kind == 10:
         d["seq"] = -int(rng.integers(1, 2**40))
-        return _pack(d)
-    if kind == 11:  # unknown station id (decodes; the stream guard must refuse it)
+        return _pack(d), "negative_seq"
+    if kind == 11:  # decodes; the stream guard must refuse it
         d["station"] = f"intruder-{int(rng.integers(10**6))}"
-        return _pack(d)
-    if kind == 12:  # oversized, under the Zenoh cap
+        return _pack(d), "unknown_station"
+    if kind == 12:  # under the Zenoh cap
         d["reason" if stream == "estop" else "pad"] = "x" * int(
             rng.integers(MAX_PAYLOAD_BYTES + 1, MAX_MESSAGE_BYTES - 4096)
         )
-        return _pack(d)
-    # wrong field types
+        return _pack(d), "oversized"
+    # a value of a type the field does not accept (to msgspec a bool is no int; estop_engaged: bool | None)
     k = [k for k in d if k != "type"]
-    d[k[int(rng.integers(len(k)))]] = ["abc", None, True, {"a": 1}][int(rng.integers(4))]
-    return _pack(d)
+    name = k[int(rng.integers(len(k)))]
+    accepted = {type(d[name])} | ({bool, type(None)} if name == "estop_engaged" else set())
+    wrong = [v for v in ("abc", None, True, {"a": 1}) if type(v) not in accepted]
+    d[name] = wrong[int(rng.integers(len(wrong)))]
+    return _pack(d), "wrong_field_type"
 
 
-def expected_reason(payload: bytes, stream: str) -> str | None:
+def decoded_reason(payload: bytes, stream: str) -> str | None:
     """The reason the receiving inbox rejects `payload` with (decode, then the stream guard's sender check);
-    None when it would be accepted."""
+    None when it would be accepted. The oracle for bit flips only."""
     expected, allowed, _ = STREAMS[stream]
     try:
         msg = decode(payload, expected)
@@ -158,55 +186,63 @@ def expected_reason(payload: bytes, stream: str) -> str | None:
     return "unknown_station" if msg.station not in allowed else None
 
 
-def generate(seed: int, n: int) -> tuple[list[tuple[str, bytes]], Counter, int]:
-    """`n` invalid payloads (stream, bytes) in a seeded order, the reason counts per receiving station, and
-    how many generated mutations were valid by chance (excluded)."""
+def generate(seed: int, n: int) -> tuple[list[tuple[str, bytes, str]], Counter, Counter]:
+    """`n` invalid payloads (stream, bytes, expected reason) in a seeded order, the reason counts per
+    receiving station, and the mutations per name (`excluded_bit_flips`: bit flips valid by chance, left
+    out)."""
     rng = np.random.default_rng(seed)
     bases = _base_messages()
     names = list(SHARES)
     p = np.array([SHARES[s] for s in names])
-    out: list[tuple[str, bytes]] = []
+    out: list[tuple[str, bytes, str]] = []
     expected: Counter = Counter()
-    excluded = 0
+    mutations: Counter = Counter()
     while len(out) < n:
         stream = names[int(rng.choice(len(names), p=p))]
         others = [m for s, m in bases.items() if s != stream]
-        payload = _mutate(rng, stream, bases[stream], others)
-        reason = expected_reason(payload, stream)
+        payload, mutation = _mutate(rng, stream, bases[stream], others)
+        reason = MUTATION_REASONS[mutation] or decoded_reason(payload, stream)
         if reason is None:
-            excluded += 1
+            mutations["excluded_bit_flips"] += 1
             continue
-        out.append((stream, payload))
+        mutations[mutation] += 1
+        out.append((stream, payload, reason))
         for station in STREAMS[stream][2]:
             expected[(station, reason)] += 1
-    return out, expected, excluded
+    return out, expected, mutations
 
 
 def test_generator_makes_only_invalid_payloads_of_every_reason():
-    """The generator covers the reasons the issue lists; every kept payload is one the receiver rejects."""
-    payloads, expected, excluded = generate(SEED, 3000)
+    """The generator covers the reasons the issue lists; every payload is rejected by the receiver for the
+    reason its mutation implies."""
+    payloads, expected, mutations = generate(SEED, 3000)
     reasons = {r for _, r in expected}
     assert {"oversized", "malformed", "bad_version", "bad_shape", "non_finite", "out_of_range"} <= reasons
     assert {"unknown_station", "wrong_type"} <= reasons
     # Each kept payload through the receiving stations' own Inbox (decode and validation on arrival, the
     # stream guard on release): nothing comes out, and it is counted for the reason the generator expects.
-    for stream, payload in payloads:
+    wrong = Counter()
+    for stream, payload, reason in payloads:
         msg_type, allowed, _ = STREAMS[stream]
         signals = SignalLog("receiver")
         inbox = Inbox(stream, msg_type, LinkConfig(), signals, allowed)
         inbox.push_payload(payload, 0)
-        assert inbox.pop_ready(10**18) == []
-        assert dict(signals.rejected) == {expected_reason(payload, stream): 1}, (stream, signals.rejected)
-    assert any(len(b) > MAX_PAYLOAD_BYTES for _, b in payloads)
-    assert max(len(b) for _, b in payloads) < MAX_MESSAGE_BYTES
+        if inbox.pop_ready(10**18) != [] or dict(signals.rejected) != {reason: 1}:
+            wrong[(stream, reason, tuple(signals.rejected) or "accepted")] += 1
+    assert not wrong, f"payloads not rejected for the reason their mutation implies: {dict(wrong)}"
+    assert set(mutations) == set(MUTATION_REASONS) | {"excluded_bit_flips"}, mutations
+    assert any(len(b) > MAX_PAYLOAD_BYTES for _, b, _ in payloads)
+    assert max(len(b) for _, b, _ in payloads) < MAX_MESSAGE_BYTES
     assert generate(SEED, 3000)[0] == payloads, "not deterministic"
-    assert excluded > 0, "no mutation was valid by chance: the exclusion check is untested"
+    # Only bit flips are ever left out, and for this seed exactly this many (a looser decode accepts more).
+    assert mutations["excluded_bit_flips"] == EXCLUDED_BIT_FLIPS[3000], mutations
 
 
 def test_fuzzed_payloads_at_every_subscriber_are_all_rejected_and_none_executes(make_run):  # noqa: F811
     t_gen = time.perf_counter()
-    payloads, expected, excluded = generate(SEED, N_PAYLOADS)
+    payloads, expected, mutations = generate(SEED, N_PAYLOADS)
     gen_s = time.perf_counter() - t_gen
+    assert mutations["excluded_bit_flips"] == EXCLUDED_BIT_FLIPS[N_PAYLOADS], mutations
     run = make_run("fuzz-e2e", duration_s=RUN_S)
     key_of = {
         "master": keys.master_command(run.run_id),
@@ -227,7 +263,7 @@ def test_fuzzed_payloads_at_every_subscriber_are_all_rejected_and_none_executes(
             wait_s = (slot_ns - time.time_ns()) * 1e-9
             if wait_s > 0:
                 time.sleep(wait_s)
-            for stream, payload in payloads[i : i + BATCH]:
+            for stream, payload, _ in payloads[i : i + BATCH]:
                 pubs[stream].put(payload)
                 sent[stream] += 1
         end_ns = time.time_ns()
@@ -279,7 +315,7 @@ def test_fuzzed_payloads_at_every_subscriber_are_all_rejected_and_none_executes(
         receptions_expected=receptions,
         rejected_counted=sum(counted.values()),
         uncounted=receptions - sum(counted.values()),
-        excluded_valid_by_chance=excluded,
+        excluded_valid_by_chance=mutations["excluded_bit_flips"],
         publish_s=(end_ns - start_ns) * 1e-9,
         publish_rate_hz=len(payloads) / ((end_ns - start_ns) * 1e-9),
         generate_s=gen_s,
