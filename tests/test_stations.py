@@ -487,6 +487,17 @@ def _reference_kf(s, n_obs):
     return FusionKalman(make_preset(s.kalman.preset, s.control_dt_s), n_obs, s.control_dt_s)
 
 
+def _steps_match_reference(station, ops, ref, n_ticks: int) -> list:
+    """Step `station` n_ticks at 100 Hz; each published state must equal `ref` fed every operator's
+    position at that tick. Returns what was published."""
+    out, pub = collect()
+    for k in range(n_ticks):
+        station.step(T0 + k * DT_NS, pub)
+        want = ref.step(np.array([op.position_m(k * 0.01) for op in ops]))
+        np.testing.assert_allclose(np.asarray(out[-1][1].state_m), want, rtol=0, atol=1e-12)
+    return out
+
+
 def test_master_fuses_every_operator_not_one():
     """Masters with opposite 3 cm / 2 cm errors: the command is the KF over both operators' positions (equal
     noise: near their mean), far from either operator alone."""
@@ -499,12 +510,7 @@ def test_master_fuses_every_operator_not_one():
     )
     ops = master_operators(s)
     st = MasterStation(MasterConfig.from_scenario(s), ops, t0_ns=T0, epoch=1, signals=SignalLog("m"))
-    ref = _reference_kf(s, 2)
-    out, pub = collect()
-    for k in range(130):
-        st.step(T0 + k * DT_NS, pub)
-        want = ref.step(np.array([op.position_m(k * 0.01) for op in ops]))
-        np.testing.assert_allclose(np.asarray(out[-1][1].state_m), want, rtol=0, atol=1e-12)
+    out = _steps_match_reference(st, ops, _reference_kf(s, 2), 130)
     z = np.array([op.position_m(1.29) for op in ops])[:, 0]  # near the errors' peak
     fused = np.asarray(out[-1][1].state_m)[0, 0]
     assert abs(fused - z.mean()) < 1e-3
@@ -519,12 +525,7 @@ def test_copilot_fuses_every_operator_not_one():
     )
     ops = copilot_operators(s)
     st = CopilotStation(CopilotConfig.from_scenario(s), ops, t0_ns=T0, epoch=1, signals=SignalLog("c"))
-    ref = _reference_kf(s, 3)
-    out, pub = collect()
-    for k in range(200):
-        st.step(T0 + k * DT_NS, pub)
-        want = ref.step(np.array([op.position_m(k * 0.01) for op in ops]))
-        np.testing.assert_allclose(np.asarray(out[-1][1].state_m), want, rtol=0, atol=1e-12)
+    out = _steps_match_reference(st, ops, _reference_kf(s, 3), 200)
     z = np.array([op.position_m(1.99) for op in ops])
     fused = np.asarray(out[-1][1].state_m)[:, 0]
     assert np.linalg.norm(fused - z.mean(axis=0)) < 1e-3
