@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from common.link import LinkConfig, LinkEvent
 from common.operators import (
     Deadman,
@@ -13,7 +11,7 @@ from common.operators import (
     SubjectiveError,
     SyntheticOperator,
 )
-from common.provenance import REPO_ROOT
+from common.provenance import repo_path
 from common.scenario import OperatorConfig, Scenario
 from common.task import TaskPath
 
@@ -34,9 +32,8 @@ def make_operator(
     cfg: OperatorConfig, task: TaskPath, seed: int, attentive_to: tuple[SubjectiveError, ...] = ()
 ) -> Operator:
     """A synthetic operator, or a replayed recording when `replay_csv` is set."""
-    if cfg.replay_csv:  # relative to the repo root, as the models are: the same file wherever it runs
-        path = Path(cfg.replay_csv)
-        return ReplayOperator.from_csv(path if path.is_absolute() else REPO_ROOT / path)
+    if cfg.replay_csv:  # relative to the repo root, as the models are
+        return ReplayOperator.from_csv(repo_path(cfg.replay_csv))
     spec = OperatorSpec(
         seed=seed, tremor_m=cfg.tremor_m, lag_s=cfg.lag_s, drift_m=cfg.drift_m, errors=_errors(cfg)
     )

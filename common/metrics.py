@@ -4,7 +4,7 @@ Every signal is sampled at the slave's control ticks on the shared clock by zero
 `warmup_s` after the slave first received a master command. A station stamps a tick's records with the
 time that tick actually started, a little after its slot t0 + k·period on the shared grid (offline:
 exactly on it), and each station's lateness differs; so the records are first put back on their slots
-(`on_grid`), and a tick's sample of another station's signal is that station's sample of the same slot,
+(`tick_slots`), and a tick's sample of another station's signal is that station's sample of the same slot,
 as offline. Without it, about half the slave's ticks sampled the master's previous tick in a
 distributed run. Baselines come from the same run's signals, over the ticks where their inputs exist, so
 every run shows where its strategy stands. Figures that cannot be computed are null, never NaN.
@@ -34,6 +34,31 @@ def on_grid(t_ns: np.ndarray, t0_ns: int, period_ns: int) -> np.ndarray:
     """Each time moved down to its control slot t0 + k·period (times before t0 to earlier slots)."""
     t = np.asarray(t_ns, dtype=np.int64)
     return t0_ns + (t - t0_ns) // period_ns * period_ns
+
+
+def tick_slots(t_ns: np.ndarray, st: StationSignals, t0_ns: int, period_ns: int) -> np.ndarray:
+    """The control slot each of a station's records belongs to.
+
+    The runtime stamps a tick's records with the tick's actual start, which its `loop` record gives as
+    slot + lateness (and the state read after the tick's physics with that start plus one period), so a
+    record is matched to its tick exactly, even one that started a period or more late. A record that
+    matches no start (receive-time stamps, runs without `loop` records) is moved down to its slot."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    out = on_grid(t, t0_ns, period_ns)
+    if "loop" not in st.signals:
+        return out
+    loop_t, loop_v = st.get("loop")
+    starts = loop_t.astype(np.int64) + loop_v[:, 0].astype(np.int64)  # lateness ns, exact in float64
+    order = np.argsort(starts, kind="stable")
+    starts, slots = starts[order], loop_t.astype(np.int64)[order]
+    found = np.zeros(len(t), dtype=bool)
+    for shift in (0, period_ns):  # the tick's start, then the end of its physics
+        q = t - shift
+        i = np.clip(np.searchsorted(starts, q), 0, len(starts) - 1)
+        hit = ~found & (starts[i] == q)
+        out = np.where(hit, slots[i] + shift, out)
+        found |= hit
+    return out
 
 
 def finite_or_none(obj):
@@ -172,7 +197,7 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
     s: Scenario = scenario_from_dict(slave.meta["scenario"])
     t0 = int(slave.meta["t0_ns"])
     period_ns = int(round(s.control_dt_s * 1e9))
-    ticks = on_grid(slave.get("final")[0], t0, period_ns)
+    ticks = tick_slots(slave.get("final")[0], slave, t0, period_ns)
     if "delayed" not in slave.signals:
         rejected = ", ".join(f"{k}={v}" for k, v in sorted(slave.rejected.items())) or "none"
         raise ValueError(
@@ -180,8 +205,9 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
             f"(messages it rejected: {rejected}; `stale` means older than safety.stale_after_s)"
         )
     # the first master command received (consumed from the link, accepted or not; DESIGN.md §7)
+    # (records at release times, not in order across inputs: the earliest)
     first_cmd_ns = int(
-        slave.get("forward_delay_s" if "forward_delay_s" in slave.signals else "delayed")[0][0]
+        slave.get("forward_delay_s" if "forward_delay_s" in slave.signals else "delayed")[0].min()
     )
     at = ticks[ticks >= first_cmd_ns + int(s.warmup_s * 1e9)]
     if len(at) == 0:
@@ -194,7 +220,7 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
         if st is None or name not in st.signals:
             return None
         t, v = st.get(name)
-        return zoh(on_grid(t, t0, period_ns), v, at)
+        return zoh(tick_slots(t, st, t0, period_ns), v, at)
 
     delayed_state = sampled(slave, "delayed")
     age_s = sampled(slave, "delayed_age_s")[:, 0]
@@ -230,10 +256,11 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
     )
     arb["master_only"] = _rms(m_x - r_x)
     if sig["copilot"] is not None:
-        # over the ticks where both commands exist (a co-pilot that starts late has none before)
+        # all over the ticks where both commands exist (a co-pilot that starts late has none before)
         c_x = sig["copilot"][:, 0]
         ok = np.isfinite(m_x) & np.isfinite(c_x)
         m_o, c_o, r_o = m_x[ok], c_x[ok], r_x[ok]
+        arb["master_only"] = _rms(m_o - r_o)
         if ok.any():
             arb["fixed_half"] = _rms(0.5 * c_o + 0.5 * m_o - r_o)
             arb["copilot_only"] = _rms(c_o - r_o)

@@ -11,6 +11,15 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MODELS_DIR = Path(os.environ.get("TELEOP_MODELS_DIR", REPO_ROOT / "models"))
 """Where the shipped models live (`TELEOP_MODELS_DIR` overrides, e.g. in a container)."""
+
+
+def repo_path(path: str | Path) -> Path:
+    """A path a scenario names (a model, a recording): as given if absolute, else from the repo root, so it
+    is the same file whatever directory a station runs in."""
+    p = Path(path)
+    return p if p.is_absolute() else REPO_ROOT / p
+
+
 PACKAGES = ("eclipse-zenoh", "numpy", "scipy", "torch", "pybullet", "filterpy", "rerun-sdk", "msgspec")
 
 

@@ -20,7 +20,7 @@ from common.control import (
 )
 from common.ddpg import load_actor
 from common.history import HistoryPredictor
-from common.provenance import MODELS_DIR, REPO_ROOT
+from common.provenance import MODELS_DIR, repo_path
 from common.safety import SafetyLimits
 from common.scenario import SURFACE_TOP_Z_M, Scenario
 
@@ -105,8 +105,7 @@ class SlaveConfig:
 def model_path(explicit: str | None, kind: str) -> Path:
     """The model file for `kind`: the scenario's (relative to the repo root) or the shipped one."""
     if explicit:
-        p = Path(explicit)
-        return p if p.is_absolute() else REPO_ROOT / p
+        return repo_path(explicit)
     return MODELS_DIR / SHIPPED_MODELS[kind]
 
 

@@ -454,8 +454,10 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
 def bench_steps_alone(scenario: Path, duration_s: float) -> dict:
     """Each station's step compute with nothing else to wait for: `scenario` (the 1 kHz full run's) in the
     offline runner (one process, simulated time, the stations stepped one after another, no recording),
-    with the collector frozen and off as in the real loop (common.runtime). The floor under the step
-    figures inside `teleop up`, where three loops, the router and the Zenoh threads share the CPUs."""
+    with the collector frozen and off as in the real loop (common.runtime). A step there also delivers what
+    it publishes into the other stations' links (decoding included), where `teleop up` hands it to Zenoh,
+    so this is the step's own work with a little more, and nothing of other loops, the router or the Zenoh
+    threads that share the CPUs inside `teleop up`."""
     import gc
 
     from common.metrics import loop_stats
@@ -464,14 +466,16 @@ def bench_steps_alone(scenario: Path, duration_s: float) -> dict:
 
     s = msgspec.structs.replace(load_scenario(scenario), duration_s=duration_s)
     with tempfile.TemporaryDirectory() as tmp:
+        gc_was_enabled = gc.isenabled()
         gc.collect()
         gc.freeze()
         gc.disable()
         try:
             run_offline(s, Path(tmp), rerun=False)
         finally:
-            gc.enable()
             gc.unfreeze()
+            if gc_was_enabled:
+                gc.enable()
         stations = read_signals(tmp)
     keep = ("step_us_p50", "step_us_p99", "step_cpu_us_p50", "step_cpu_us_p99")
     return {role: {k: loop_stats(st)[k] for k in keep} for role, st in stations.items()}
@@ -978,7 +982,8 @@ Step compute is wall time from the tick's start to the end of the station's step
 loop thread's own CPU time over the same step (`time.thread_time_ns`), so the difference is time the step
 spent preempted or waiting for the GIL. "Alone" is the same scenario's steps in the offline runner in this
 bench (one process, the stations one after another, no recording, the collector off as in the loop): each
-step's own compute with no other loop, router or Zenoh thread beside it. "Longest run" is the longest run
+step's own compute, plus handing what it publishes to the other stations' links in that process, with no
+other loop, router or Zenoh thread beside it. "Longest run" is the longest run
 of consecutive overruns, "CPU %"
 the station process's own CPU use at 1 kHz, its Rerun worker's in brackets (here and in the scaling
 table).

@@ -102,7 +102,7 @@ def evaluate(env, actor: ActorParams | None, episodes: int = EVAL_EPISODES, base
 class _Curve:
     """Stable-baselines3 callback: episode returns for the learning curve, a tqdm progress bar."""
 
-    def __new__(cls, total: int, label: str, step_ns: list[int] | None = None):
+    def __new__(cls, total: int, label: str, step_ns: list[int] | None = None, progress: bool = True):
         from stable_baselines3.common.callbacks import BaseCallback
 
         class Curve(BaseCallback):
@@ -113,6 +113,8 @@ class _Curve:
                 self._bar = None
 
             def _on_training_start(self) -> None:
+                if not progress:
+                    return
                 try:
                     from tqdm import tqdm
 
@@ -146,10 +148,12 @@ def train_one(
     seed: int,
     label: str,
     step_ns: list[int] | None = None,
+    progress: bool = True,
 ):
     """Train SB3 DDPG on `make_env()` with the paper's settings; return (model, episode returns, wall s).
 
-    `step_ns`, if given, receives perf_counter_ns at the end of every training step."""
+    `step_ns`, if given, receives perf_counter_ns at the end of every training step; `progress` shows a
+    tqdm bar."""
     import torch
     from stable_baselines3 import DDPG
 
@@ -173,7 +177,7 @@ def train_one(
         device="cpu",
         verbose=0,
     )
-    curve = _Curve(steps, label, step_ns)
+    curve = _Curve(steps, label, step_ns, progress)
     t = time.perf_counter()
     model.learn(total_timesteps=steps, callback=curve)
     return model, curve.returns, time.perf_counter() - t
@@ -253,8 +257,12 @@ def time_training(agent: str, steps: int | None = None, seed: int = 0, reward: s
     else:
         raise ValueError(f"agent must be 'ddpg1' or 'ddpg2', got {agent!r}")
     steps = steps or settings.total_steps
+    if steps < 2:
+        raise ValueError(f"steps must be >= 2 (a step time needs two), got {steps}")
     step_ns: list[int] = []
-    _, returns, wall_s = train_one(lambda: factory(reward), settings, steps, seed, f"bench/{agent}", step_ns)
+    _, returns, wall_s = train_one(
+        lambda: factory(reward), settings, steps, seed, f"bench/{agent}", step_ns, progress=False
+    )
     dt_ms = np.diff(np.asarray(step_ns, dtype=np.int64)) * 1e-6
     return {
         "agent": agent,

@@ -105,10 +105,11 @@ RECEIVE_STAMPED = {"forward_delay_s", "backward_delay_s", "copilot_delay_s"}
 
 
 def test_tick_stamps_late_by_different_amounts_per_station_give_the_offline_metrics(tmp_path):
-    """A distributed run stamps each tick's records with the time that tick started, a little after its
-    slot, by a different lateness per station and tick (here up to 0.9 period). Put back on their slots,
-    the metrics are the offline ones; sampled as stamped, about half the slave's ticks would see the
-    master's previous tick."""
+    """A distributed run stamps each tick's records with the time that tick started (its `loop` record:
+    slot + lateness), and the slave's state after the physics with that start plus a period; the lateness
+    differs per station and tick, here up to 0.9 period and, in one stretch, 1.5 periods (a backlog after
+    overruns). Matched to their ticks, the metrics are the offline ones; sampled as stamped, about half the
+    slave's ticks would see the master's previous tick."""
     from common.metrics import compute_metrics
     from common.signals import read_signals
 
@@ -118,11 +119,19 @@ def test_tick_stamps_late_by_different_amounts_per_station_give_the_offline_metr
     rng = np.random.default_rng(0)
     t0 = int(stations["slave"].meta["t0_ns"])
     P = int(round(stations["slave"].meta["control_dt_s"] * 1e9))
+    after_physics = {"ee", "force_measured", "joints"}  # the slave records these at the tick's end
     for st in stations.values():
-        lateness = rng.uniform(0.0, 0.9 * P, size=10_000).astype(np.int64)  # per tick of this station
+        lateness = rng.integers(0, int(0.9 * P), size=1000)  # per tick of this station
+        lateness[200:230] = int(1.5 * P)  # every start of this stretch a period and a half late
         for name, (t, v) in list(st.signals.items()):
-            if name not in RECEIVE_STAMPED and name != "loop":
-                st.signals[name] = (t + lateness[(t - t0) // P + 100], v)
+            if name in RECEIVE_STAMPED:
+                continue
+            shift = P if name in after_physics else 0
+            k = (t - shift - t0) // P
+            if name == "loop":
+                st.signals[name] = (t, np.column_stack([lateness[k], v[:, 1:]]))
+            else:
+                st.signals[name] = (t + lateness[k], v)
     late = compute_metrics(stations)
     for key in ("restored_vs_master_fused", "final_vs_ref", "slave_ee_vs_final", "delayed_vs_master_fused"):
         assert late["rmse_x"][key] == pytest.approx(exact["rmse_x"][key], rel=1e-12), key

@@ -282,7 +282,9 @@ def test_a_relative_replay_csv_is_read_from_the_repo_root(tmp_path, monkeypatch)
 
     t = np.linspace(0.0, 1.0, 11)
     write_csv(tmp_path / "rec.csv", t, np.column_stack([t, 2 * t, 3 * t]))
-    monkeypatch.setattr(assembly, "REPO_ROOT", tmp_path)
+    from common import provenance
+
+    monkeypatch.setattr(provenance, "REPO_ROOT", tmp_path)
     monkeypatch.chdir(tmp_path.parent)  # not where the file is
     s = scenario_from_dict({"masters": [{"replay_csv": "rec.csv"}, {}]})
     op = assembly.make_operator(s.masters[0], assembly.task_path(s), seed=0)
