@@ -324,6 +324,11 @@ def load_actor(path: str | Path, *, kind: str | None = None) -> ActorParams:
             raise ModelError(
                 f"model file {path}: actor maps {p.obs_dim} → {p.act_dim}, expected {OBS_DIM[kind]} → 1"
             )
+        if kind == "arbitration" and (p.low, p.high) != (-1.0, 1.0):
+            # the slave maps the raw tanh action u ∈ [−1, 1] onto weight_bounds itself (common.control)
+            raise ModelError(
+                f"model file {path}: an arbitration actor must act in [-1, 1], got [{p.low}, {p.high}]"
+            )
     return p
 
 

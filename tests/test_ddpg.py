@@ -11,6 +11,7 @@ from common.control import (
 )
 from common.ddpg import (
     LOGIT_CLIP,
+    OBS_DIM,
     ActorParams,
     ModelError,
     actor_forward,
@@ -180,3 +181,13 @@ def test_live_row_paths_equal_the_array_paths() -> None:
         np.testing.assert_allclose(
             actor_forward_rows(p, obs.tolist()), actor_forward(p, obs)[:, 0], rtol=1e-12, atol=1e-15
         )
+
+
+def test_an_arbitration_actor_must_act_in_tanh_units(tmp_path):
+    """The slave maps u ∈ [−1, 1] onto weight_bounds itself; an actor saved with [0, 1] would silently give
+    weights in the upper half of the bounds."""
+    save_actor(tmp_path / "a.npz", actor(OBS_DIM["arbitration"], "arbitration", low=0.0, high=1.0))
+    with pytest.raises(ModelError, match=r"must act in \[-1, 1\], got \[0.0, 1.0\]"):
+        load_actor(tmp_path / "a.npz", kind="arbitration")
+    save_actor(tmp_path / "b.npz", actor(OBS_DIM["arbitration"], "arbitration"))
+    assert load_actor(tmp_path / "b.npz", kind="arbitration").low == -1.0
