@@ -72,14 +72,14 @@ def finite_or_none(obj):
     return obj
 
 
-def rmse_x(a: np.ndarray, b: np.ndarray) -> float:
-    """RMSE of the x axis (the paper's figures), metres."""
-    return float(np.sqrt(np.nanmean((a[:, 0] - b[:, 0]) ** 2)))
+def rmse_x(a: np.ndarray, b: np.ndarray) -> float | None:
+    """RMSE of the x axis (the paper's figures), metres, over the ticks where both exist."""
+    return _rms(a[:, 0] - b[:, 0])
 
 
-def rmse_3d(a: np.ndarray, b: np.ndarray) -> float:
-    """RMS of the Euclidean error over all three axes, metres."""
-    return float(np.sqrt(np.nanmean(np.sum((a - b) ** 2, axis=1))))
+def rmse_3d(a: np.ndarray, b: np.ndarray) -> float | None:
+    """RMS of the Euclidean error over all three axes, metres, over the ticks where both exist."""
+    return _rms(np.sqrt(np.sum((a - b) ** 2, axis=1)))
 
 
 def positions(state_flat: np.ndarray) -> np.ndarray:
@@ -254,13 +254,13 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
     arb: dict[str, float | None] = dict.fromkeys(
         ("fixed_half", "master_only", "copilot_only", "oracle", "oracle_per_step")
     )
-    arb["master_only"] = _rms(m_x - r_x)
-    if sig["copilot"] is not None:
-        # all over the ticks where both commands exist (a co-pilot that starts late has none before)
-        c_x = sig["copilot"][:, 0]
-        ok = np.isfinite(m_x) & np.isfinite(c_x)
-        m_o, c_o, r_o = m_x[ok], c_x[ok], r_x[ok]
-        arb["master_only"] = _rms(m_o - r_o)
+    # all over the ticks where both commands exist (a co-pilot that starts late has none before)
+    c_x = sig["copilot"][:, 0] if sig["copilot"] is not None else None
+    ok = np.isfinite(m_x) & (np.isfinite(c_x) if c_x is not None else True)
+    m_o, r_o = m_x[ok], r_x[ok]
+    arb["master_only"] = _rms(m_o - r_o)
+    if c_x is not None:
+        c_o = c_x[ok]
         if ok.any():
             arb["fixed_half"] = _rms(0.5 * c_o + 0.5 * m_o - r_o)
             arb["copilot_only"] = _rms(c_o - r_o)

@@ -12,6 +12,7 @@ callbacks only enqueue payloads with their arrival time; one loop thread owns th
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import gc
 import logging
@@ -179,6 +180,28 @@ def clear_realtime_priority() -> bool:
 
 START_MARGIN_S = 1.0
 """When the master announces t0 itself (compose), the run starts this long after all stations are alive."""
+
+
+@contextlib.contextmanager
+def collector_off() -> Iterator[None]:
+    """No automatic garbage collection inside (process-wide), as a control loop runs; restored on exit.
+
+    Everything allocated before (imports, models, the robot) is long-lived: it is collected once and frozen
+    out of the collector's generations. What a loop keeps alive for a while (the ~500 messages a 0.5 s link
+    holds at 1 kHz, ~5 objects each) sits in the young generation, and every collection walked all of it
+    (all stations' steps in one process at 1 kHz: 15 collections in 8 s, 6-15 ms each, each on one tick).
+    The loop makes no cyclic garbage per tick (runs of 4 s and 12 s leave the same unreachable objects, all
+    from the setup), so nothing accumulates while the collector is off."""
+    was_enabled = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+        if was_enabled:
+            gc.enable()
 
 
 @dataclass
@@ -509,25 +532,19 @@ class StationRuntime:
         if self.run_dir is not None:
             writer = threading.Thread(target=self._write_segments, name="signal-segments", daemon=True)
             writer.start()
-        # Everything allocated so far (imports, models, the robot) is long-lived: freeze it out of the
-        # collector's generations so a collection during the loop only walks what the loop allocates.
-        gc.collect()
-        gc.freeze()
+        with collector_off():
+            self._run_loop(t0, end_ns, writer, next_announce, next_segment)
+        return self.stats
+
+    def _run_loop(self, t0: int, end_ns: int, writer, next_announce: int, next_segment: int) -> None:
+        """`_loop` with the machine set up for it (timer slack, GIL interval, idle QoS, real-time)."""
         set_timer_slack_ns(1)
         # A thread holding the GIL (a Zenoh callback, the Rerun feeder) keeps it until the switch interval
         # ends when the loop asks for it: 5 ms by default, 0.2 ms here.
         switch_interval_s = sys.getswitchinterval()
-        gc_was_enabled = gc.isenabled()
         qos_fd = None
         try:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-            # And no automatic collection while the loop runs (process-wide, so in every thread): what the
-            # loop keeps alive for a while (the ~500 messages a 0.5 s link holds at 1 kHz, ~5 objects each)
-            # sits in the young generation, and every collection walked all of it (all stations' steps in
-            # one process at 1 kHz: 15 collections in 8 s, 6-15 ms each, each on one tick). The loop makes
-            # no cyclic garbage per tick (runs of 4 s and 12 s leave the same unreachable objects, all from
-            # the setup), so nothing accumulates; the collector is back on when the loop ends.
-            gc.disable()
             qos_fd = hold_cpu_dma_latency(0) if self.low_latency_idle else None
             self.signals.meta["low_latency_idle"] = qos_fd is not None
             self._realtime = self.realtime_priority > 0 and set_realtime_priority(self.realtime_priority)
@@ -536,14 +553,11 @@ class StationRuntime:
             self._loop(t0, end_ns, writer, next_announce, next_segment)
         finally:
             self._running = False
-            if gc_was_enabled:
-                gc.enable()
             sys.setswitchinterval(switch_interval_s)  # process-wide: give it back
             if self._realtime:
                 self._realtime = not clear_realtime_priority()
             if qos_fd is not None:
                 os.close(qos_fd)  # releases the PM QoS request
-        return self.stats
 
     def _loop(self, t0: int, end_ns: int, writer, next_announce: int, next_segment: int) -> None:
         """The wall-clock loop of `run` (and its end: loop stats, peak RSS, the last signal segment)."""

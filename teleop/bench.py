@@ -458,24 +458,15 @@ def bench_steps_alone(scenario: Path, duration_s: float) -> dict:
     it publishes into the other stations' links (decoding included), where `teleop up` hands it to Zenoh,
     so this is the step's own work with a little more, and nothing of other loops, the router or the Zenoh
     threads that share the CPUs inside `teleop up`."""
-    import gc
-
     from common.metrics import loop_stats
+    from common.runtime import collector_off
     from common.signals import read_signals
     from teleop.offline import run_offline
 
     s = msgspec.structs.replace(load_scenario(scenario), duration_s=duration_s)
     with tempfile.TemporaryDirectory() as tmp:
-        gc_was_enabled = gc.isenabled()
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        try:
+        with collector_off():
             run_offline(s, Path(tmp), rerun=False)
-        finally:
-            gc.unfreeze()
-            if gc_was_enabled:
-                gc.enable()
         stations = read_signals(tmp)
     keep = ("step_us_p50", "step_us_p99", "step_cpu_us_p50", "step_cpu_us_p99")
     return {role: {k: loop_stats(st)[k] for k in keep} for role, st in stations.items()}
