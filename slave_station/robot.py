@@ -192,6 +192,8 @@ class IiwaSim:
         pb.changeDynamics(self._robot, self._tip_link, lateralFriction=1.0, physicsClientId=c)
 
         self.surface_id: int | None = None
+        m = self.material
+        self._nonlinear_contact = m.has_surface and m.hunt_crossley_exponent is not None
         if self.material.has_surface:
             self.surface_id = self._make_surface()
 
@@ -220,11 +222,12 @@ class IiwaSim:
             basePosition=pos,
             physicsClientId=c,
         )
+        stiffness, damping = m.contact_coefficients(0.0)
         pb.changeDynamics(
             body,
             -1,
-            contactStiffness=m.stiffness_n_m,
-            contactDamping=m.damping_n_s_m,
+            contactStiffness=stiffness,
+            contactDamping=damping,
             lateralFriction=m.lateral_friction,
             physicsClientId=c,
         )
@@ -331,10 +334,23 @@ class IiwaSim:
             self._send(self._q_from + ramp_rad * (k + 1) / n, qd_ff)
             if k == n - 1:
                 pen_vel_before = self._pen_com_velocity()
+            if self._nonlinear_contact:
+                self._update_contact_law()
             pb.stepSimulation(physicsClientId=self._client)
         # The pen's acceleration over the last physics step, to remove its inertia from the F/T reading.
         self._pen_accel_m_s2 = (self._pen_com_velocity() - pen_vel_before) / self.cfg.physics_dt_s
         self._q_from = self._q_cmd  # a step without a new command holds the last targets
+
+    def _update_contact_law(self) -> None:
+        """Give the surface the secant stiffness and damping of its contact law at the pen's current
+        indentation (common.materials: a Hunt–Crossley material's K and D depend on the depth)."""
+        c = self._client
+        points = pb.getContactPoints(bodyA=self.surface_id, bodyB=self._robot, physicsClientId=c)
+        depth_m = max((-p[8] for p in points), default=0.0)  # contactDistance < 0 while penetrating
+        stiffness, damping = self.material.contact_coefficients(depth_m)
+        pb.changeDynamics(
+            self.surface_id, -1, contactStiffness=stiffness, contactDamping=damping, physicsClientId=c
+        )
 
     def _pen_com_velocity(self) -> np.ndarray:
         link = pb.getLinkState(

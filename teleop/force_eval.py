@@ -569,9 +569,11 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
             "What the filter costs: the same spring–damper fitted on the simulator's true tip height and "
             f"speed (no estimator has them) reaches NRMSE {cells}. Every model above sees X̂_s, the "
             "Kalman-filtered state, whose tracking error during the moves is what their errors are made of.",
-            "All three simulated contacts are linear Kelvin–Voigt elements (`common/materials.py`), so a "
-            "spring–damper per material is the simulator's own law; what the rules can add is a correction "
-            "of the filter's lag where it differs between phases (table below).",
+            f"Simulated contact laws (`common/materials.py`): {_contact_laws(ref)}. On a Kelvin–Voigt "
+            "contact a spring–damper per material is the simulator's own law, and what the rules can add is "
+            "a correction of the filter's lag where it differs between phases (table below); on a "
+            "Hunt–Crossley contact they can also follow the stiffening with depth and the damping that "
+            "grows with it, which one spring–damper cannot (hence its larger error even on the true tip).",
         ]
     phases = m.get("error_by_phase")
     if phases:
@@ -608,6 +610,17 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
     lines += ["", "### Targets (issue 4)", "", "| target | measured | verdict |", "|---|---|---|"]
     lines += [f"| {t} | {v} | {verdict} |" for t, v, verdict in targets(m, ratio)]
     return "\n".join(lines) + "\n"
+
+
+def _contact_laws(materials) -> str:
+    """'hard silicon Kelvin–Voigt, …, sponge Hunt–Crossley (n = 1.5)' from common.materials."""
+    from common.materials import get_material
+
+    def law(name: str) -> str:
+        n = get_material(name).hunt_crossley_exponent
+        return "Kelvin–Voigt" if n is None else f"Hunt–Crossley (n = {n:g})"
+
+    return ", ".join(f"{name.replace('_', ' ')} {law(name)}" for name in materials)
 
 
 def targets(m: dict, master_ratio: float | None) -> list[tuple[str, str, str]]:

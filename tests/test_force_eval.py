@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from common.force_estimator import EstimatorSettings
+from common.materials import get_material
 from slave_station.trials import (
     TRIAL_MATERIALS,
     TrialSettings,
@@ -66,9 +67,12 @@ def test_force_eval_writes_the_contract(small_eval) -> None:
     assert set(m["paired_vs_baselines"]) == set(m["baselines"])
     for b in m["paired_vs_baselines"].values():
         assert all(e["trials"] == 2 and 0 <= e["wins"] <= 2 for e in b.values())
-    # the filter's cost: the same spring–damper on the true tip state does far better than on X̂_s
+    # the filter's cost: the same spring–damper on the true tip state does far better than on X̂_s where
+    # it is the simulator's own law (Kelvin–Voigt), and still better on the Hunt–Crossley sponge
     ref = m["reference_spring_damper_true_tip"]
-    assert all(ref[k]["rmse_n"] < 0.5 * m["baselines"]["spring_damper"][k]["rmse_n"] for k in ref)
+    for k in ref:
+        linear = get_material(k).hunt_crossley_exponent is None
+        assert ref[k]["rmse_n"] < (0.5 if linear else 1.0) * m["baselines"]["spring_damper"][k]["rmse_n"]
     # settings chosen by cross-validation over the training trials: one fold per training trial
     est = m["estimator"]
     assert est["cv_folds"] == 2 and est["cv_error"] > 0 and est["type1_cv_error"] > 0

@@ -243,6 +243,71 @@ def test_harder_material_gives_more_force() -> None:
         assert fz == pytest.approx(MATERIALS[name].stiffness_n_m * 0.002, rel=0.25)
 
 
+def test_sponge_follows_its_hunt_crossley_law_not_a_linear_spring() -> None:
+    """The simulated sponge's held force is k_hc δ^1.5 (common.materials), measured at the flange sensor:
+    at 1 mm it is 0.5^1.5 ≈ 0.35 of the force at 2 mm, where a linear spring would give 0.5."""
+    sponge = get_material("sponge")
+    fz_n = {}
+    for depth_m in (0.001, 0.002, 0.003):
+        with IiwaSim(RobotConfig(surface="sponge")) as sim:
+            states = descend_and_press(sim, depth_m=depth_m)
+            indent_m = sim.cfg.surface_top_z_m - states[-1].ee_pos_m[2]
+        fz_n[depth_m] = states[-1].force_n[2]
+        assert fz_n[depth_m] == pytest.approx(sponge.normal_force_n(indent_m, 0.0), rel=0.03)
+    assert fz_n[0.001] / fz_n[0.002] == pytest.approx(0.5**1.5, abs=0.02)
+    assert fz_n[0.003] / fz_n[0.002] == pytest.approx(1.5**1.5, abs=0.05)
+
+
+def test_sponge_loading_and_unloading_form_a_hysteresis_loop_that_closes_at_zero() -> None:
+    """Hunt–Crossley damping: at the same depth the force is higher pressing in than coming out, and it
+    falls to zero (no pull) as the pen leaves the surface."""
+    with IiwaSim(RobotConfig(surface="sponge")) as sim:
+        top = sim.cfg.surface_top_z_m
+        xy = (0.55, 0.0)
+        hold(sim, np.array([*xy, top + 0.002]), 60)
+        depth, force, rate = [], [], []
+        for k in range(200):  # one 2 s cycle from 2 mm above to 3 mm into the surface and back
+            z = top + 0.002 - 0.0025 * (1.0 - math.cos(2.0 * math.pi * k / 200))
+            sim.command(np.array([*xy, z]))
+            st = sim.step()
+            depth.append(top - st.ee_pos_m[2])
+            rate.append(-st.ee_vel_m_s[2])
+            force.append(st.force_n[2])
+    depth, force, rate = np.array(depth), np.array(force), np.array(rate)
+    near = np.abs(depth - 0.0015) < 0.0002
+    loading, unloading = near & (rate > 1e-3), near & (rate < -1e-3)
+    assert loading.any() and unloading.any()
+    assert force[loading].min() > force[unloading].max() + 0.05
+    assert force.min() > -0.01  # never pulls
+    assert np.abs(force[depth < 0.0]).max() < 0.01  # nothing out of contact
+
+
+def test_contact_coefficients_give_each_law() -> None:
+    from common.materials import MIN_CONTACT_DEPTH_M, REFERENCE_DEPTH_M
+
+    soft, sponge = get_material("soft_silicon"), get_material("sponge")
+    for depth_m in (0.0, 0.001, 0.003):  # Kelvin–Voigt: constant coefficients
+        assert soft.contact_coefficients(depth_m) == (soft.stiffness_n_m, soft.damping_n_s_m)
+    kv_n = soft.stiffness_n_m * 0.002 + soft.damping_n_s_m * 0.01
+    assert soft.normal_force_n(0.002, 0.01) == pytest.approx(kv_n)
+    assert sponge.contact_coefficients(REFERENCE_DEPTH_M) == pytest.approx(
+        (sponge.stiffness_n_m, sponge.damping_n_s_m)
+    )
+    for depth_m, rate_m_s in ((0.0005, 0.01), (0.002, -0.005), (0.0035, 0.02)):
+        k, d = sponge.contact_coefficients(depth_m)  # the secant reproduces the law at that depth
+        assert k * depth_m + d * rate_m_s == pytest.approx(sponge.normal_force_n(depth_m, rate_m_s))
+    k_hc = sponge.stiffness_n_m * REFERENCE_DEPTH_M**-0.5
+    lam = sponge.damping_n_s_m * REFERENCE_DEPTH_M**-1.5
+    assert sponge.normal_force_n(0.001, 0.01) == pytest.approx(k_hc * 0.001**1.5 + lam * 0.001**1.5 * 0.01)
+    assert sponge.contact_coefficients(0.0) == sponge.contact_coefficients(MIN_CONTACT_DEPTH_M)
+    assert all(v > 0.0 for v in sponge.contact_coefficients(0.0))  # PyBullet needs K·dt + D > 0
+    assert sponge.normal_force_n(0.0, 0.1) == 0.0 and sponge.normal_force_n(0.001, -1.0) == 0.0
+    with pytest.raises(ValueError, match="hunt_crossley_exponent"):
+        Material(
+            "bad", stiffness_n_m=1.0, damping_n_s_m=1.0, lateral_friction=0.5, hunt_crossley_exponent=0.5
+        )
+
+
 # --- isolation and determinism ---------------------------------------------------------------------------
 
 
