@@ -11,14 +11,18 @@ Premise (antecedent) and consequent use different views of the same features (DE
 - Premise: z-score normalisation and LDA, as Algorithm 1 has it. LDA here keeps every direction (its ≤ 5
   axes span the 5 independent feature directions); it only re-weights them so that materials and contact
   phases separate (paper Fig. 6).
-- Consequent: each rule is a local spring–damper per material. The regressor is X̂*_s = e ⊗ [1, δ⁺, δ̇⁺,
-  z̈⁺] (`contact_regressors`): e the one-hot material code (so the augmenting 1 becomes one offset per
-  material), δ⁺ = max(0, z_top − ẑ) the indentation below the known surface top, δ̇⁺ = −ż while indenting
-  and z̈⁺ = z̈ while indenting (0 in free air). A consequent linear in the raw z-scored features would have
-  to bend a straight line around the contact kink; with δ⁺ the kink is in the regressor, as it is in the
-  physics, and the rules let the local stiffness and damping differ where the filter's lag differs
-  (pressing, holding, lifting). Measured, that adds a few per cent over one rule on hard silicon and
-  almost nothing on sponge (docs/results.md): the filter's tracking error itself is not in X̂_s.
+- Consequent: each rule is a local Hunt–Crossley contact per material. The regressor is X̂*_s =
+  e ⊗ [1, δ⁺^1.5, δ⁺^1.5 δ̇⁺, z̈⁺] (`contact_regressors`): e the one-hot material code (so the augmenting 1
+  becomes one offset per material), δ⁺ = max(0, z_top − ẑ) the indentation below the known surface top,
+  δ̇⁺ = −ż and z̈⁺ = z̈ while indenting (0 in free air). The pen ends in a ball, so every contact's elastic
+  force grows as δ^1.5 (Hertz; common.materials); the exponent comes from the known tip geometry, as δ⁺
+  comes from the known surface top, and the rules fit each local stiffness and damping. A consequent
+  linear in the raw z-scored features would have to bend straight lines around the contact kink and the
+  δ^1.5 curve. Measured by cross-validation over the training trials (mean held-out RMSE / force range):
+  this basis 4.9 %, the linear spring–damper basis [1, δ⁺, δ̇⁺, z̈⁺] 8.9 %, both sets of terms together
+  6.4 %. The rules then let the local coefficients differ where the filter's lag differs (pressing,
+  holding, lifting); that adds a few per cent over one rule on hard silicon and almost nothing on the
+  others (docs/results.md): the filter's tracking error itself is not in X̂_s.
 
 Fit (Algorithm 1):
 1. z-score normalisation (scikit-learn `StandardScaler`) and LDA (`LinearDiscriminantAnalysis`) whose
@@ -71,11 +75,11 @@ from common.scenario import SURFACE_TOP_Z_M
 MATERIAL_CODES = ("hard_silicon", "soft_silicon", "sponge")
 """Materials the estimator knows, in the order of the one-hot code."""
 FEATURE_NAMES = ("z_m", "z_dot_m_s", "z_ddot_m_s2", *(f"is_{m}" for m in MATERIAL_CODES))
-CONTACT_TERMS = ("1", "indentation_mm", "indentation_rate_cm_s", "z_ddot_indenting_dm_s2")
-"""The per-material consequent terms [1, δ⁺, δ̇⁺, z̈⁺] of `contact_regressors`, with their units."""
+CONTACT_TERMS = ("1", "indentation_mm^1.5", "indentation_mm^1.5_x_rate_cm_s", "z_ddot_indenting_dm_s2")
+"""The per-material consequent terms [1, δ⁺^1.5, δ⁺^1.5 δ̇⁺, z̈⁺] of `contact_regressors`, with their units."""
 CONTACT_UNITS = (1e3, 1e2, 1e1)
 """Scale of δ⁺ (m → mm), δ̇⁺ (m/s → cm/s) and z̈⁺ (m/s² → dm/s²): terms of order one at typical contacts."""
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 
 
 def material_one_hot(material: str) -> np.ndarray:
@@ -105,19 +109,20 @@ def state_features_one(X_s_hat: np.ndarray, material_code: np.ndarray) -> np.nda
 
 
 def contact_regressors(X: np.ndarray, surface_z_m: float) -> np.ndarray:
-    """The consequent regressor X̂*_s = e ⊗ [1, δ⁺, δ̇⁺, z̈⁺] (N, 3 · 4) for features X (N, d).
+    """The consequent regressor X̂*_s = e ⊗ [1, δ⁺^1.5, δ⁺^1.5 δ̇⁺, z̈⁺] (N, 3 · 4) for features X (N, d).
 
     δ⁺ = max(0, z_top − ẑ) in mm, δ̇⁺ = −ż in cm/s and z̈⁺ = z̈ in dm/s² while ẑ < z_top (0 otherwise);
-    e is the material's one-hot code, so each rule holds one local spring–damper per material (Eq. 21's
-    augmentation by 1 becomes one offset per material)."""
+    e is the material's one-hot code, so each rule holds one local Hunt–Crossley contact per material
+    (Eq. 21's augmentation by 1 becomes one offset per material)."""
     X = np.asarray(X, dtype=np.float64)
     delta = surface_z_m - X[:, 0]
     on = delta > 0.0
+    d15 = np.where(on, delta * CONTACT_UNITS[0], 0.0) ** 1.5
     h = np.column_stack(
         [
             np.ones(len(X)),
-            np.where(on, delta, 0.0) * CONTACT_UNITS[0],
-            np.where(on, -X[:, 1], 0.0) * CONTACT_UNITS[1],
+            d15,
+            d15 * np.where(on, -X[:, 1], 0.0) * CONTACT_UNITS[1],
             np.where(on, X[:, 2], 0.0) * CONTACT_UNITS[2],
         ]
     )
@@ -443,10 +448,9 @@ class CompiledEstimator:
         self._k = k
         p = len(est.centres)
         self._p = p
-        # M_j over e ⊗ h as (k, p · 4): e @ T gives each rule's spring–damper row for the material
+        # M_j over e ⊗ h as (k, p · 4): e @ T gives each rule's contact-law row for the material
         self._T = est.theta[:, :, 0].reshape(p, k, -1).transpose(1, 0, 2).reshape(k, -1).copy()
         self._zs = est.surface_z_m
-        self._units = np.array([0.0, *CONTACT_UNITS])
         self._free = np.array([1.0, 0.0, 0.0, 0.0])  # h in free air: only the offset
         self._ea = -1.0 / (est.m_lower - 1.0)
         self._eb = -1.0 / (est.m_upper - 1.0)
@@ -459,9 +463,9 @@ class CompiledEstimator:
         diff = self._Ca - self._A @ x
         d2 = np.maximum((diff * diff).sum(axis=1), 1e-24)
         delta = self._zs - x[0]
-        if delta > 0.0:  # X̂*_s = e ⊗ [1, δ⁺, δ̇⁺, z̈⁺]
-            h = self._units * (1.0, delta, -x[1], x[2])
-            h[0] = 1.0
+        if delta > 0.0:  # X̂*_s = e ⊗ [1, δ⁺^1.5, δ⁺^1.5 δ̇⁺, z̈⁺]
+            d15 = (delta * CONTACT_UNITS[0]) ** 1.5
+            h = np.array((1.0, d15, d15 * -x[1] * CONTACT_UNITS[1], x[2] * CONTACT_UNITS[2]))
         else:
             h = self._free
         y = (x[3 : 3 + self._k] @ self._T).reshape(self._p, -1) @ h  # M_j X̂*_s per rule

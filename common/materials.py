@@ -1,44 +1,58 @@
 """Contact materials the pen can press on (§III-C of the paper: hard silicon, soft silicon, sponge).
 
-The paper gives no stiffness figures, so ours are order-of-magnitude estimates for a flat pen tip of radius
-a = 2.5 mm pressed into an elastic half-space, k = 2 a E / (1 − ν²) (Boussinesq flat punch):
+The pen ends in a ball of radius R = 5 mm (`PEN_TIP_RADIUS_M`, the collision sphere of the URDF's tool), so
+every contact is a sphere pressed into a flat, thick, soft half-space. The elastic part is Hertz's,
+F = (4/3) E* √R δ^1.5 with E* = E / (1 − ν²): the force grows as δ^1.5 because the contact circle grows
+with the depth, for every material alike. The paper gives no figures, so E and ν are order-of-magnitude
+estimates (force at the reference depth δ_ref = 2 mm in brackets):
 
-- hard silicon: Shore ~40A, E ≈ 1.5 MPa, ν ≈ 0.5  → k ≈ 1.0e4 N/m (20 N at 2 mm)
-- soft silicon: Shore ~10A, E ≈ 0.375 MPa, ν ≈ 0.5 → k ≈ 2.5e3 N/m (5 N at 2 mm, the default task)
-- sponge: open-cell foam, E ≈ 0.1 MPa, ν ≈ 0.3    → k ≈ 5.5e2 N/m (~1 N at 2 mm)
+- hard silicon: Shore ~40A, E ≈ 1.5 MPa, ν ≈ 0.5   → (4/3) E* √R ≈ 1.9e5 N/m^1.5 (17 N at 2 mm)
+- soft silicon: Shore ~10A, E ≈ 0.375 MPa, ν ≈ 0.5 → ≈ 4.7e4 N/m^1.5 (4.2 N at 2 mm, the default task)
+- sponge: open-cell foam, E ≈ 0.1 MPa, ν ≈ 0.3     → ≈ 1.0e4 N/m^1.5 (0.93 N at 2 mm)
 
-Damping is set by a relaxation time τ = c / k of a Kelvin–Voigt element, whose loss factor at frequency f is
-tan δ = 2π f τ: silicone rubbers recover in a few milliseconds (τ ≈ 5 ms hard, 20 ms soft: tan δ ≈ 0.03 and
-0.13 at 1 Hz), an open-cell polyurethane sponge more slowly (τ = 0.1 s: tan δ ≈ 0.6 at 1 Hz, at the lossy end
-of what such foams show), so the sponge is by far the most damped, relative to its stiffness and in absolute
-terms. (An earlier τ = 0.2 s meant tan δ ≈ 1.3 at 1 Hz, more than foams show.)
-Friction is the pen's coefficient on each surface (silicone is grippy, foam less so).
+Hertz assumes small indentations (δ ≪ R) of a continuum. At 0.5–3.5 mm under a 5 mm ball that is an
+extrapolation for every material, and a foam's cells buckle beyond a few per cent of local strain (a stress
+plateau, Gibson & Ashby) that would flatten its curve: the law is a stated first approximation, the same
+form for all three, not a model of foam micro-mechanics.
 
-Contact laws. Silicone under a flat punch is close to linear elastic at these depths (Boussinesq), so both
-silicones are Kelvin–Voigt elements, F = k δ + c δ̇. An open-cell foam is not: its cells bend and buckle, so
-its force grows faster than linearly with the indentation of a punch and its losses grow with the crushed
-volume. The law used for such soft contacts in haptics and contact identification is Hunt–Crossley (Hunt &
-Crossley 1975; identified online e.g. by Diolaiti et al. 2005 and Haddadi & Hashtrudi-Zaad 2012),
-F = k_hc δⁿ + λ δⁿ δ̇, here with n = 1.5. Unlike Kelvin–Voigt, its force and damping vanish together at first
-touch and at separation (no jump, no pull), and loading and unloading form a hysteresis loop. The sponge's
-k_hc and λ are set so that at the reference depth δ_ref = 2 mm its force per indentation (secant stiffness)
-and its damping are the estimates above: k_hc = k δ_ref^(1−n), λ = c δ_ref^(−n) (the same 1.1 N at 2 mm as
-before; 0.14 N at 0.5 mm instead of 0.28 N, 2.5 N at 3.5 mm instead of 1.9 N). Until 2026-12-15 the sponge
-was Kelvin–Voigt as well, and a spring–damper per material was then the simulator's own law for all three.
+Losses: the Hunt–Crossley law (Hunt & Crossley 1975), a law commonly used for soft contacts in haptics and
+contact identification (e.g. Diolaiti et al. 2005, Haddadi & Hashtrudi-Zaad 2012, who identify n per
+object; here n = 1.5 is fixed beforehand by the geometry), F = k_hc δⁿ + λ δⁿ δ̇: the damping grows with the
+contact like the stiffness does, so force and damping vanish together at first touch (no jump), and the
+loading–unloading loop closes at the origin. (A Kelvin–Voigt element F = k δ + c δ̇ jumps to c δ̇ at touch
+and would pull at separation were the solver's force not clipped at zero.) λ is set by a relaxation time
+τ = c / k at δ_ref, where Kelvin–Voigt's loss factor would be tan δ = 2π f τ: silicone rubbers recover in
+a few milliseconds (τ ≈ 5 ms hard, 20 ms soft: tan δ ≈ 0.03 and 0.13 at 1 Hz), an open-cell polyurethane
+sponge more slowly (τ = 0.1 s: tan δ ≈ 0.6 at 1 Hz, at the lossy end of what such foams show). Under
+Hunt–Crossley the effective τ is τ · δ / δ_ref (0.025 s at 0.5 mm, 0.175 s at 3.5 mm for the sponge), and
+the unloading force stays positive only while the pen withdraws slower than δ_ref / τ (0.4, 0.1 and
+0.02 m/s). Friction is the pen's coefficient on each surface (silicone is grippy, foam less so).
 
-The simulator is PyBullet's soft contact (contactStiffness / contactDamping, a spring–damper on the
-penetration). A Hunt–Crossley material is fed its secant coefficients at the current indentation before
-every physics step (`contact_coefficients`): K(δ) = k_hc δ^(n−1), D(δ) = λ δⁿ, so K δ + D δ̇ is the law
-above, with the indentation one physics step (2.5 ms) old.
+The simulator is PyBullet's soft contact (contactStiffness / contactDamping: a linear spring–damper on the
+penetration). Before every physics step the slave gives it the law's secant coefficients at the pen's
+indentation (`contact_coefficients`): K(δ) = k_hc δ^(n−1), D(δ) = λ δⁿ, so that K δ + D δ̇ is the law.
+The indentation is the contact point's, extrapolated two physics steps ahead (the contact point is one step
+old, and the solver's implicit step looks one further): within a few per cent of the law in a fast press.
+
+Until 2026-12-15 all three were Kelvin–Voigt elements with a flat-punch stiffness (k = 2 a E / (1 − ν²),
+a = 2.5 mm), which matched neither the pen's ball tip nor a foam, and made a spring–damper per material
+the simulator's own law (DESIGN.md §3 has the figures from then).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+PEN_TIP_RADIUS_M = 0.005
+"""R: radius of the pen's ball tip (the URDF's collision sphere; a test holds them equal)."""
+HERTZ_EXPONENT = 1.5
+"""n of a sphere on an elastic half-space (Hertz)."""
 REFERENCE_DEPTH_M = 0.002
 """δ_ref: the indentation at which a Hunt–Crossley material's stiffness and damping are `stiffness_n_m` and
 `damping_n_s_m`."""
+CONTACT_LAW_VERSION = 2
+"""Bumped whenever the simulated contact changes (part of the force trials' cache key)."""
 MIN_CONTACT_DEPTH_M = 5e-5
 """Indentation floor for the secant coefficients: at δ → 0 a Hunt–Crossley contact's K and D vanish, and
 PyBullet's soft contact needs K·dt + D > 0."""
@@ -95,12 +109,33 @@ class Material:
         return self.name != "none"
 
 
+def hertz_material(
+    name: str,
+    youngs_modulus_pa: float,
+    poisson_ratio: float,
+    relaxation_time_s: float,
+    lateral_friction: float,
+) -> Material:
+    """A Hunt–Crossley material for the pen's ball tip: k_hc = (4/3) E* √R (Hertz), given as its secant
+    stiffness at δ_ref, and damping τ times that stiffness at δ_ref (module docstring)."""
+    e_star_pa = youngs_modulus_pa / (1.0 - poisson_ratio**2)
+    k_hc = 4.0 / 3.0 * e_star_pa * math.sqrt(PEN_TIP_RADIUS_M)  # N/m^1.5
+    k_ref = k_hc * REFERENCE_DEPTH_M ** (HERTZ_EXPONENT - 1.0)  # secant: F(δ_ref) / δ_ref
+    return Material(
+        name,
+        stiffness_n_m=k_ref,
+        damping_n_s_m=relaxation_time_s * k_ref,
+        lateral_friction=lateral_friction,
+        hunt_crossley_exponent=HERTZ_EXPONENT,
+    )
+
+
 MATERIALS: dict[str, Material] = {
-    "hard_silicon": Material("hard_silicon", stiffness_n_m=1.0e4, damping_n_s_m=50.0, lateral_friction=0.8),
-    "soft_silicon": Material("soft_silicon", stiffness_n_m=2.5e3, damping_n_s_m=50.0, lateral_friction=1.0),
-    "sponge": Material(
-        "sponge", stiffness_n_m=5.5e2, damping_n_s_m=55.0, lateral_friction=0.6, hunt_crossley_exponent=1.5
+    "hard_silicon": hertz_material("hard_silicon", 1.5e6, 0.5, relaxation_time_s=0.005, lateral_friction=0.8),
+    "soft_silicon": hertz_material(
+        "soft_silicon", 0.375e6, 0.5, relaxation_time_s=0.02, lateral_friction=1.0
     ),
+    "sponge": hertz_material("sponge", 0.1e6, 0.3, relaxation_time_s=0.1, lateral_friction=0.6),
     "none": Material("none", stiffness_n_m=0.0, damping_n_s_m=0.0, lateral_friction=0.0),
 }
 """Every material a scenario may name; `none` means no surface (free air)."""

@@ -35,6 +35,7 @@ from common.force_estimator import (
     state_features,
     trial_folds,
 )
+from common.materials import REFERENCE_DEPTH_M
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,24 @@ def trial_settings():
     return TrialSettings(kalman_preset=KALMAN_PRESET)
 
 
+def contact_key() -> dict:
+    """What the simulated contact is made of: each material, and the constants and version of its law
+    (common.materials) and of the slave's physics step (part of the trials' cache key)."""
+    from common import materials as mt
+    from slave_station.robot import RobotConfig
+
+    return {
+        "materials": {m: asdict(mt.get_material(m)) for m in TRIAL_MATERIALS},
+        "contact": {
+            "law_version": mt.CONTACT_LAW_VERSION,
+            "reference_depth_m": mt.REFERENCE_DEPTH_M,
+            "min_contact_depth_m": mt.MIN_CONTACT_DEPTH_M,
+            "pen_tip_radius_m": mt.PEN_TIP_RADIUS_M,
+            "physics_substeps": RobotConfig().substeps,
+        },
+    }
+
+
 def load_or_generate_trials(out_dir: Path, n_trials: int, seed: int) -> dict[str, np.ndarray]:
     """The trial table from DIR/trials.parquet if it matches (settings, count, seed), else run them."""
     from slave_station.trials import STATE_COLUMNS as columns
@@ -75,11 +94,9 @@ def load_or_generate_trials(out_dir: Path, n_trials: int, seed: int) -> dict[str
     if columns != STATE_COLUMNS or materials != TRIAL_MATERIALS:
         raise RuntimeError("slave_station.trials and teleop.force_eval disagree on the trial columns")
     path = out_dir / "trials.parquet"
-    from common.materials import get_material
-
     key = {
         "settings": trial_settings_dict(trial_settings()),
-        "materials": {m: asdict(get_material(m)) for m in TRIAL_MATERIALS},
+        **contact_key(),
         "n_trials": n_trials,
         "seed": seed,
     }
@@ -162,11 +179,26 @@ def fit_estimator(d: dict[str, np.ndarray], train: np.ndarray, seed: int) -> tup
 # --- baselines -------------------------------------------------------------------------------------------
 
 
-class SpringDamper:
-    """Per material F = max(0, k (z0 − ẑ) − c ż) where ẑ < z0, else 0; k, c, z0 by least squares."""
+class _PerMaterialLaw:
+    """A physical force law fitted per material on (ẑ, ż): `_model(params, z, zd)`, `params[material]`."""
 
     def __init__(self) -> None:
         self.params: dict[int, np.ndarray] = {}
+
+    def predict(self, X: np.ndarray, material: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(X))
+        for k, p in self.params.items():
+            sel = material == k
+            out[sel] = self._model(p, X[sel, 0], X[sel, 1])
+        return out
+
+    @staticmethod
+    def _model(p: np.ndarray, z: np.ndarray, zd: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+
+class SpringDamper(_PerMaterialLaw):
+    """Per material F = max(0, k (z0 − ẑ) − c ż) where ẑ < z0, else 0; k, c, z0 by least squares."""
 
     @staticmethod
     def _model(p: np.ndarray, z: np.ndarray, zd: np.ndarray) -> np.ndarray:
@@ -191,12 +223,36 @@ class SpringDamper:
             self.params[int(k)] = res.x
         return self
 
-    def predict(self, X: np.ndarray, material: np.ndarray) -> np.ndarray:
-        out = np.zeros(len(X))
-        for k, p in self.params.items():
+
+class HuntCrossley(_PerMaterialLaw):
+    """Per material F = max(0, δⁿ (k + λ δ̇)) with δ = z0 − ẑ > 0, δ̇ = −ż, else 0; k, λ, z0 and n ∈ [1, 3]
+    by least squares. The form of the simulated contact law (common.materials): a reference for what a
+    physical model that knows the law reaches on the same features, not one of the issue's baselines."""
+
+    @staticmethod
+    def _model(p: np.ndarray, z: np.ndarray, zd: np.ndarray) -> np.ndarray:
+        k, lam, z0, n = p
+        delta = np.maximum(z0 - z, 0.0)
+        return np.where(z < z0, np.maximum(0.0, delta**n * (k - lam * zd)), 0.0)
+
+    def fit(self, X: np.ndarray, y: np.ndarray, material: np.ndarray) -> HuntCrossley:
+        from scipy.optimize import least_squares
+
+        sd = SpringDamper().fit(X, y, material)  # its k, c, z0 at 2 mm start the search
+        for k in np.unique(material):
             sel = material == k
-            out[sel] = self._model(p, X[sel, 0], X[sel, 1])
-        return out
+            z, zd, f = X[sel, 0], X[sel, 1], y[sel]
+            k_lin, c_lin, z0 = sd.params[int(k)]
+            scale = REFERENCE_DEPTH_M**-0.5  # secant at δ_ref → k_hc for n = 1.5
+            x0 = [max(k_lin, 1.0) * scale, max(c_lin, 0.0) * scale / REFERENCE_DEPTH_M, z0, 1.5]
+            res = least_squares(
+                lambda p, z=z, zd=zd, f=f: self._model(p, z, zd) - f,
+                x0=x0,
+                x_scale=[x0[0], max(x0[1], 1.0), 1e-3, 0.1],
+                bounds=([0.0, 0.0, -np.inf, 1.0], [np.inf, np.inf, np.inf, 3.0]),
+            )
+            self.params[int(k)] = res.x
+        return self
 
 
 def true_tip_features(d: dict[str, np.ndarray]) -> np.ndarray:
@@ -226,8 +282,8 @@ def type1_baseline(
 
 
 def single_rule_baseline(est: ForceEstimator, X: np.ndarray, y: np.ndarray) -> ForceEstimator:
-    """The same consequent terms with one rule (firing strength 1 everywhere): one global spring–damper
-    per material over e ⊗ [1, δ⁺, δ̇⁺, z̈⁺], fitted by WRLS; what the fuzzy rules add is the difference."""
+    """The same consequent terms with one rule (firing strength 1 everywhere): one global contact law per
+    material over e ⊗ [1, δ⁺^1.5, δ⁺^1.5 δ̇⁺, z̈⁺], by WRLS; what the fuzzy rules add is the difference."""
     one = replace(est, centres=est.centres.mean(axis=0, keepdims=True), meta=dict(est.meta))
     return one.refit_consequents(X, y, sigma=1.0, s0=EstimatorSettings().s0)
 
@@ -368,6 +424,7 @@ def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0)
     one = single_rule_baseline(est, X[train], y[train])
     lin = LinearRegression().fit(X[train], y[train])
     sd = SpringDamper().fit(X[train], y[train], d["material"][train])
+    hc = HuntCrossley().fit(X[train], y[train], d["material"][train])
     preds = {
         "it2": est.predict(X),
         "type1_fuzzy": t1.predict(X),
@@ -375,10 +432,15 @@ def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0)
         "single_rule": one.predict(X),
         "linear_regression": np.maximum(0.0, lin.predict(X)),  # clipped like every other model
         "spring_damper": sd.predict(X, d["material"]),
+        "hunt_crossley": hc.predict(X, d["material"]),
     }
-    Xt = true_tip_features(d)  # reference only: the same spring–damper fitted on the true tip state
-    true_sd = SpringDamper().fit(Xt[train], y[train], d["material"][train])
-    true_tip = per_material_errors(d, true_sd.predict(Xt, d["material"]), test)
+    Xt = true_tip_features(d)  # reference only: the same physical models fitted on the true tip state
+    true_tip = {
+        name: per_material_errors(
+            d, model().fit(Xt[train], y[train], d["material"][train]).predict(Xt, d["material"]), test
+        )
+        for name, model in (("spring_damper", SpringDamper), ("hunt_crossley", HuntCrossley))
+    }
     compiled = est.compile()
     sample = X[test][:: max(1, test.sum() // 200)]
     if not np.allclose([compiled(x) for x in sample], est.predict(sample), atol=1e-9):
@@ -417,13 +479,29 @@ def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0)
             "cluster_samples": est.meta.get("cluster_samples"),
             "fcm_iterations": est.meta.get("fcm_iterations"),
         },
-        "reference_spring_damper_true_tip": true_tip,
+        "reference_spring_damper_true_tip": true_tip["spring_damper"],
+        "reference_hunt_crossley_true_tip": true_tip["hunt_crossley"],
         "spring_damper_params": {
             TRIAL_MATERIALS[k]: {"k_n_m": float(p[0]), "c_n_s_m": float(p[1]), "z0_m": float(p[2])}
             for k, p in sd.params.items()
         },
+        "hunt_crossley_params": {
+            TRIAL_MATERIALS[k]: {
+                "k": float(p[0]),
+                "lambda": float(p[1]),
+                "z0_m": float(p[2]),
+                "n": float(p[3]),
+            }
+            for k, p in hc.params.items()
+        },
         "split": {m: v.tolist() for m, v in split.items()},
-        "trials": {"n_trials": n_trials, "n_train": n_train, "seed": seed, "rows": int(len(y))},
+        "trials": {
+            "n_trials": n_trials,
+            "n_train": n_train,
+            "seed": seed,
+            "rows": int(len(y)),
+            "materials": contact_key()["materials"],  # the simulated contact laws these trials ran on
+        },
         "timing_s": {"trials": trials_s},
         "paper_rmse": PAPER_RMSE,
     }
@@ -557,23 +635,34 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
         "Radius, fuzzifiers, b̲ and σ are chosen by cross-validation over the training trials only (one "
         f"trial per material held out per fold): IT2 {_pct(e.get('cv_error'))}, type-1 "
         f"{_pct(e.get('type1_cv_error'))} (mean held-out RMSE / training force range). Consequents: a "
-        "local spring–damper per rule and material over "
+        "local Hunt–Crossley contact per rule and material over "
         f"{', '.join(e.get('consequent_terms', []))}; `single rule` is the same terms with one rule; every "
         "model's output is clipped at 0 N.",
     ]
     ref = m.get("reference_spring_damper_true_tip")
     if ref:
-        cells = ", ".join(f"{mat.replace('_', ' ')} {100 * e['nrmse']:.2f} %" for mat, e in ref.items())
+
+        def cells(r: dict) -> str:
+            return ", ".join(f"{mat.replace('_', ' ')} {100 * e['nrmse']:.2f} %" for mat, e in r.items())
+
+        hc_ref = m.get("reference_hunt_crossley_true_tip")
+        hc_text = (
+            f"the Hunt–Crossley form reaches NRMSE {cells(hc_ref)}, the spring–damper " if hc_ref else ""
+        )
         lines += [
             "",
-            "What the filter costs: the same spring–damper fitted on the simulator's true tip height and "
-            f"speed (no estimator has them) reaches NRMSE {cells}. Every model above sees X̂_s, the "
-            "Kalman-filtered state, whose tracking error during the moves is what their errors are made of.",
-            f"Simulated contact laws (`common/materials.py`): {_contact_laws(ref)}. On a Kelvin–Voigt "
-            "contact a spring–damper per material is the simulator's own law, and what the rules can add is "
-            "a correction of the filter's lag where it differs between phases (table below); on a "
-            "Hunt–Crossley contact they can also follow the stiffening with depth and the damping that "
-            "grows with it, which one spring–damper cannot (hence its larger error even on the true tip).",
+            "What the filter costs: fitted on the simulator's true tip height and speed (no estimator has "
+            f"them), {hc_text or 'the spring–damper reaches NRMSE '}{cells(ref)}. Every model above sees "
+            "X̂_s, the Kalman-filtered state, whose tracking error during the moves is what their errors are "
+            "made of.",
+            f"Simulated contact laws (`common/materials.py`, as recorded with the trials): "
+            f"{_contact_laws(m['trials'].get('materials'))}. The `hunt crossley` column is that law's form "
+            "fitted per material on the same X̂_s and training trials (k, λ, z0 and n free, nonlinear least "
+            "squares): a physical model that knows the simulator's law, shown as a reference and not one of "
+            "the issue's baselines. The fuzzy rules use the same form with n fixed at the ball tip's 1.5 "
+            "(linear in their coefficients); the spring–damper is the linear form, as it would be for a real "
+            "material. What the rules add over one rule is a correction of the filter's lag where it "
+            "differs between phases (table below).",
         ]
     phases = m.get("error_by_phase")
     if phases:
@@ -612,15 +701,16 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def _contact_laws(materials) -> str:
-    """'hard silicon Kelvin–Voigt, …, sponge Hunt–Crossley (n = 1.5)' from common.materials."""
-    from common.materials import get_material
+def _contact_laws(materials: dict | None) -> str:
+    """'hard silicon Hunt–Crossley (n = 1.5), …' from the materials a force-eval recorded with its trials."""
+    if not materials:
+        return "not recorded with these trials"
 
-    def law(name: str) -> str:
-        n = get_material(name).hunt_crossley_exponent
+    def law(m: dict) -> str:
+        n = m.get("hunt_crossley_exponent")
         return "Kelvin–Voigt" if n is None else f"Hunt–Crossley (n = {n:g})"
 
-    return ", ".join(f"{name.replace('_', ' ')} {law(name)}" for name in materials)
+    return ", ".join(f"{name.replace('_', ' ')} {law(m)}" for name, m in materials.items())
 
 
 def targets(m: dict, master_ratio: float | None) -> list[tuple[str, str, str]]:

@@ -24,6 +24,7 @@ from common.fuzzy import (
     weighted_ls,
     wrls_step,
 )
+from common.materials import get_material
 
 
 def blobs(seed: int = 0, n: int = 200) -> tuple[np.ndarray, np.ndarray]:
@@ -123,8 +124,9 @@ def test_contact_regressors_put_the_kink_at_the_surface() -> None:
     assert np.all(R[:, [0, 2]] == 0.0)  # other materials' terms are off
     np.testing.assert_allclose(R[:, 1, 0], 1.0)  # the material's offset
     np.testing.assert_allclose(R[:2, 1, 1:], 0.0)  # in free air (or just touching) only the offset
-    np.testing.assert_allclose(R[2:, 1, 1], [1.0, 2.0])  # indentation in mm
-    np.testing.assert_allclose(R[2, 1, 2:], [-2.0, -3.0])  # −ż in cm/s, z̈ in dm/s²
+    np.testing.assert_allclose(R[2:, 1, 1], [1.0, 2.0**1.5])  # (indentation in mm)^1.5
+    np.testing.assert_allclose(R[2, 1, 2:], [-2.0, -3.0])  # δ^1.5 · (−ż in cm/s), z̈ in dm/s²
+    np.testing.assert_allclose(R[3, 1, 2:], [0.0, 0.0])
 
 
 def test_folds_hold_out_every_material_and_need_two_groups() -> None:
@@ -142,17 +144,20 @@ def test_folds_hold_out_every_material_and_need_two_groups() -> None:
 def synthetic_contact(
     seed: int, n_per: int = 1200, depth_m: float = 0.002
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Spring–damper contacts F = max(0, k δ − c ż), δ = 0.2 − z, on three materials (like the sim)."""
+    """Hunt–Crossley contacts F = max(0, k_hc δ^1.5 − λ δ^1.5 ż), δ = 0.2 − z, on the three materials
+    (common.materials, the simulator's laws), measured with sensor noise of 0.5 % of the material's force
+    at 2 mm (without noise one rule per material is exact, and only the WRLS prior's fading is left to
+    choose σ by)."""
     rng = np.random.default_rng(seed)
-    k = {"hard_silicon": 1e4, "soft_silicon": 2.5e3, "sponge": 5.5e2}
-    c = {"hard_silicon": 50.0, "soft_silicon": 50.0, "sponge": 44.0}
     X, y, cat = [], [], []
     for mi, m in enumerate(MATERIAL_CODES):
         t = np.arange(n_per) * 0.01
         z = 0.2005 - depth_m * (1 - np.cos(2 * np.pi * t / rng.uniform(2.0, 3.0)))
         zd = np.gradient(z, 0.01)
         zdd = np.gradient(zd, 0.01)
-        f = np.where(z < 0.2, np.maximum(0.0, k[m] * (0.2 - z) - c[m] * zd), 0.0)
+        law = get_material(m)
+        f = np.array([law.normal_force_n(0.2 - zi, -zdi) for zi, zdi in zip(z, zd, strict=True)])
+        f = f + 0.005 * law.normal_force_n(0.002, 0.0) * rng.standard_normal(n_per)
         state = np.zeros((n_per, 3, 3))
         state[:, 2] = np.column_stack([z, zd, zdd])
         X.append(state_features(state, material_one_hot(m)))

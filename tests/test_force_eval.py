@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -67,12 +68,14 @@ def test_force_eval_writes_the_contract(small_eval) -> None:
     assert set(m["paired_vs_baselines"]) == set(m["baselines"])
     for b in m["paired_vs_baselines"].values():
         assert all(e["trials"] == 2 and 0 <= e["wins"] <= 2 for e in b.values())
-    # the filter's cost: the same spring–damper on the true tip state does far better than on X̂_s where
-    # it is the simulator's own law (Kelvin–Voigt), and still better on the Hunt–Crossley sponge
-    ref = m["reference_spring_damper_true_tip"]
+    # the filter's cost: the simulator's own law (Hunt–Crossley) fitted on the true tip state does far
+    # better than the same form on X̂_s; the linear spring–damper cannot get near it even there
+    ref, sd_ref = m["reference_hunt_crossley_true_tip"], m["reference_spring_damper_true_tip"]
     for k in ref:
-        linear = get_material(k).hunt_crossley_exponent is None
-        assert ref[k]["rmse_n"] < (0.5 if linear else 1.0) * m["baselines"]["spring_damper"][k]["rmse_n"]
+        assert ref[k]["rmse_n"] < 0.5 * m["baselines"]["hunt_crossley"][k]["rmse_n"]
+        assert ref[k]["rmse_n"] < 0.5 * sd_ref[k]["rmse_n"]
+    # the contact laws the trials ran on are recorded with them (force-report labels from these)
+    assert m["trials"]["materials"] == {k: asdict(get_material(k)) for k in TRIAL_MATERIALS}
     # settings chosen by cross-validation over the training trials: one fold per training trial
     est = m["estimator"]
     assert est["cv_folds"] == 2 and est["cv_error"] > 0 and est["type1_cv_error"] > 0
@@ -174,3 +177,17 @@ def test_targets_say_missed_and_when_a_ranking_is_within_noise() -> None:
     assert rows["hard silicon: IT2 below spring damper"] == "**missed** (within 2 s.e.)"
     assert rows["fit ≤ 2 s"] == "**missed**" and rows["inference p99 ≤ 50 µs"] == "met"
     assert rows["force at the master ≤ 0.5 × direct reflection"] == "**missed**"
+
+
+def test_hunt_crossley_baseline_recovers_a_known_law() -> None:
+    """The reference fitter on noiseless samples of F = δ^1.7 (k + λ δ̇): its parameters come back."""
+    rng = np.random.default_rng(0)
+    z0, k, lam, n = 0.2, 2.0e5, 4.0e6, 1.7
+    z = z0 - rng.uniform(-0.002, 0.004, 3000)
+    zd = rng.uniform(-0.02, 0.02, 3000)
+    delta = np.maximum(z0 - z, 0.0)
+    f = np.where(z < z0, np.maximum(0.0, delta**n * (k - lam * zd)), 0.0)
+    X = np.column_stack([z, zd, np.zeros((3000, 4))])
+    hc = force_eval.HuntCrossley().fit(X, f, np.zeros(3000, dtype=int))
+    np.testing.assert_allclose(hc.params[0], [k, lam, z0, n], rtol=1e-3)
+    np.testing.assert_allclose(hc.predict(X, np.zeros(3000, dtype=int)), f, atol=1e-6)

@@ -226,10 +226,12 @@ def test_pressing_into_soft_silicon_pushes_up_with_plausible_force() -> None:
         states = descend_and_press(sim, depth_m=0.002)
     forces = np.array([s.force_n for s in states])
     fz = forces[:, 2]
-    # Spring law k·δ = 2.5e3 N/m · 2 mm = 5 N; lateral only static friction.
+    # Hertz law (common.materials): 4.2 N at 2 mm. Laterally only static friction, which holds what the
+    # stop at 5 cm/s left (2.2 N here): inside the friction cone |F_t| <= μ F_z.
     assert np.all(fz > 0)
     assert 3.0 < fz.mean() < 8.0
-    assert np.abs(forces[:, :2]).max() < 0.3 * fz.mean()
+    mu = get_material("soft_silicon").lateral_friction
+    assert (np.linalg.norm(forces[:, :2], axis=1) <= mu * fz * (1 + 1e-6)).all()
     assert states[-1].ee_pos_m[2] == pytest.approx(0.198, abs=5e-4)
 
 
@@ -243,53 +245,71 @@ def test_harder_material_gives_more_force() -> None:
         assert fz == pytest.approx(MATERIALS[name].stiffness_n_m * 0.002, rel=0.25)
 
 
-def test_sponge_follows_its_hunt_crossley_law_not_a_linear_spring() -> None:
-    """The simulated sponge's held force is k_hc δ^1.5 (common.materials), measured at the flange sensor:
-    at 1 mm it is 0.5^1.5 ≈ 0.35 of the force at 2 mm, where a linear spring would give 0.5."""
-    sponge = get_material("sponge")
+@pytest.mark.parametrize("name", ["hard_silicon", "soft_silicon", "sponge"])
+def test_held_force_follows_the_hertz_law_not_a_linear_spring(name: str) -> None:
+    """The held force at the flange sensor is k_hc δ^1.5 (common.materials): at 1 mm it is 0.5^1.5 ≈ 0.35
+    of the force at 2 mm, where a linear spring would give 0.5."""
+    m = get_material(name)
     fz_n = {}
     for depth_m in (0.001, 0.002, 0.003):
-        with IiwaSim(RobotConfig(surface="sponge")) as sim:
+        with IiwaSim(RobotConfig(surface=name)) as sim:
             states = descend_and_press(sim, depth_m=depth_m)
             indent_m = sim.cfg.surface_top_z_m - states[-1].ee_pos_m[2]
         fz_n[depth_m] = states[-1].force_n[2]
-        assert fz_n[depth_m] == pytest.approx(sponge.normal_force_n(indent_m, 0.0), rel=0.03)
+        assert fz_n[depth_m] == pytest.approx(m.normal_force_n(indent_m, 0.0), rel=0.03)
     assert fz_n[0.001] / fz_n[0.002] == pytest.approx(0.5**1.5, abs=0.02)
     assert fz_n[0.003] / fz_n[0.002] == pytest.approx(1.5**1.5, abs=0.05)
 
 
-def test_sponge_loading_and_unloading_form_a_hysteresis_loop_that_closes_at_zero() -> None:
-    """Hunt–Crossley damping: at the same depth the force is higher pressing in than coming out, and it
-    falls to zero (no pull) as the pen leaves the surface."""
-    with IiwaSim(RobotConfig(surface="sponge")) as sim:
+def press_and_lift(name: str, period_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One cosine cycle from 2 mm above the surface to 3 mm into it and back: depth (m), its rate (m/s,
+    > 0 pressing in) and the measured normal force (N) per tick."""
+    with IiwaSim(RobotConfig(surface=name)) as sim:
         top = sim.cfg.surface_top_z_m
         xy = (0.55, 0.0)
         hold(sim, np.array([*xy, top + 0.002]), 60)
-        depth, force, rate = [], [], []
-        for k in range(200):  # one 2 s cycle from 2 mm above to 3 mm into the surface and back
-            z = top + 0.002 - 0.0025 * (1.0 - math.cos(2.0 * math.pi * k / 200))
-            sim.command(np.array([*xy, z]))
+        n = int(round(period_s / sim.cfg.control_dt_s))
+        depth, rate, force = [], [], []
+        for k in range(n):
+            sim.command(np.array([*xy, top + 0.002 - 0.0025 * (1.0 - math.cos(2.0 * math.pi * k / n))]))
             st = sim.step()
             depth.append(top - st.ee_pos_m[2])
             rate.append(-st.ee_vel_m_s[2])
             force.append(st.force_n[2])
-    depth, force, rate = np.array(depth), np.array(force), np.array(rate)
-    near = np.abs(depth - 0.0015) < 0.0002
+    return np.array(depth), np.array(rate), np.array(force)
+
+
+@pytest.mark.parametrize("name", ["soft_silicon", "sponge"])
+@pytest.mark.parametrize("period_s", [2.0, 0.5])
+def test_pressing_and_lifting_follow_the_hunt_crossley_law(name: str, period_s: float) -> None:
+    """Over a whole press and lift the measured force is the law's F = k_hc δ^1.5 + λ δ^1.5 δ̇ at the
+    measured depth and rate (1 % of the force at 2 mm; a Kelvin–Voigt sponge is off by 30 %, a
+    Hunt–Crossley stiffness with constant damping by 17 %, the depth without look-ahead by 6 % in the
+    0.5 s cycle). Near first touch the force is small (no Kelvin–Voigt jump to c·δ̇), it never pulls, and
+    it lies above the elastic force pressing in and below it coming out (the loop)."""
+    m = get_material(name)
+    f_ref = m.normal_force_n(0.002, 0.0)
+    depth, rate, force = press_and_lift(name, period_s)
+    law = np.array([m.normal_force_n(d, r) for d, r in zip(depth, rate, strict=True)])
+    assert np.sqrt(np.mean((force - law) ** 2)) < 0.01 * f_ref
+    touching = (depth > 0.0) & (depth < 0.0002) & (rate > 1e-3)
+    assert (force[touching] < 0.1 * f_ref).all()
+    assert force.min() > -1e-3 * f_ref and np.abs(force[depth < 0.0]).max() < 1e-3 * f_ref
+    elastic = np.array([m.normal_force_n(d, 0.0) for d in depth])
+    near = np.abs(depth - 0.0015) < 0.0005
     loading, unloading = near & (rate > 1e-3), near & (rate < -1e-3)
     assert loading.any() and unloading.any()
-    assert force[loading].min() > force[unloading].max() + 0.05
-    assert force.min() > -0.01  # never pulls
-    assert np.abs(force[depth < 0.0]).max() < 0.01  # nothing out of contact
+    assert (force[loading] > elastic[loading]).all() and (force[unloading] < elastic[unloading]).all()
 
 
 def test_contact_coefficients_give_each_law() -> None:
     from common.materials import MIN_CONTACT_DEPTH_M, REFERENCE_DEPTH_M
 
-    soft, sponge = get_material("soft_silicon"), get_material("sponge")
+    kv = Material("kv", stiffness_n_m=2.5e3, damping_n_s_m=50.0, lateral_friction=1.0)
     for depth_m in (0.0, 0.001, 0.003):  # Kelvin–Voigt: constant coefficients
-        assert soft.contact_coefficients(depth_m) == (soft.stiffness_n_m, soft.damping_n_s_m)
-    kv_n = soft.stiffness_n_m * 0.002 + soft.damping_n_s_m * 0.01
-    assert soft.normal_force_n(0.002, 0.01) == pytest.approx(kv_n)
+        assert kv.contact_coefficients(depth_m) == (2.5e3, 50.0)
+    assert kv.normal_force_n(0.002, 0.01) == pytest.approx(2.5e3 * 0.002 + 50.0 * 0.01)
+    sponge = get_material("sponge")
     assert sponge.contact_coefficients(REFERENCE_DEPTH_M) == pytest.approx(
         (sponge.stiffness_n_m, sponge.damping_n_s_m)
     )
@@ -306,6 +326,22 @@ def test_contact_coefficients_give_each_law() -> None:
         Material(
             "bad", stiffness_n_m=1.0, damping_n_s_m=1.0, lateral_friction=0.5, hunt_crossley_exponent=0.5
         )
+
+
+def test_hertz_materials_from_their_moduli(urdf_root: ET.Element) -> None:
+    """k_hc = (4/3) E/(1 − ν²) √R for the URDF's tip ball, and the documented forces at 2 mm."""
+    from common.materials import PEN_TIP_RADIUS_M, hertz_material
+
+    radii = [float(s.get("radius")) for s in urdf_root.iter("sphere")]
+    assert radii == [PEN_TIP_RADIUS_M]
+    m = hertz_material("x", 1.5e6, 0.5, relaxation_time_s=0.005, lateral_friction=0.8)
+    k_hc = 4.0 / 3.0 * 1.5e6 / 0.75 * math.sqrt(PEN_TIP_RADIUS_M)
+    assert m.normal_force_n(0.001, 0.0) == pytest.approx(k_hc * 0.001**1.5)
+    assert m.damping_n_s_m == pytest.approx(0.005 * m.stiffness_n_m)
+    forces = {
+        n: get_material(n).normal_force_n(0.002, 0.0) for n in ("hard_silicon", "soft_silicon", "sponge")
+    }
+    assert forces == pytest.approx({"hard_silicon": 16.9, "soft_silicon": 4.22, "sponge": 0.927}, rel=0.01)
 
 
 # --- isolation and determinism ---------------------------------------------------------------------------
