@@ -417,6 +417,10 @@ class ForceEstimator:
         h = json.loads(str(d["header"]))
         if h.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"estimator format {h.get('format_version')!r}, expected {FORMAT_VERSION}")
+        if tuple(h.get("contact_terms", ())) != CONTACT_TERMS:
+            raise ValueError(
+                f"estimator consequent terms {h.get('contact_terms')!r}, expected {CONTACT_TERMS}"
+            )
         return cls(
             mean=np.asarray(d["mean"], dtype=np.float64),
             scale=np.asarray(d["scale"], dtype=np.float64),

@@ -34,9 +34,12 @@ indentation (`contact_coefficients`): K(δ) = k_hc δ^(n−1), D(δ) = λ δⁿ,
 The indentation is the contact point's, extrapolated two physics steps ahead (the contact point is one step
 old, and the solver's implicit step looks one further): within a few per cent of the law in a fast press.
 
+The two silicones' damping at 2 mm coincides (42 N·s/m: τ · k is the same product for both); their
+relaxation times, and so their loss factors, differ fourfold.
+
 Until 2026-12-15 all three were Kelvin–Voigt elements with a flat-punch stiffness (k = 2 a E / (1 − ν²),
 a = 2.5 mm), which matched neither the pen's ball tip nor a foam, and made a spring–damper per material
-the simulator's own law (DESIGN.md §3 has the figures from then).
+the simulator's own law; an interim step made only the sponge Hunt–Crossley (DESIGN.md §3 has both).
 """
 
 from __future__ import annotations

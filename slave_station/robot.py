@@ -239,6 +239,7 @@ class IiwaSim:
     def reset(self) -> RobotState:
         """Put the joints at the rest posture (pen down, at rest) and hold them for one settling tick."""
         self._ik_aim_offset_m = np.zeros(3)
+        self._contact_depth_m = 0.0
         # Last full IK solution and its target, their change since the solve before, the Jacobian's
         # pseudo-inverse there, and the ticks since that solve (ik_every_ticks > 1 only).
         self._ik_q: np.ndarray | None = None

@@ -7,10 +7,11 @@ Commands (registered on the `teleop` CLI by `register`):
     teleop train force --out DIR [--seed N]                            # DIR/force_estimator.npz
 
 The trials (slave_station.trials, PyBullet) are cached in DIR/trials.parquet and reused when their
-settings, count and seed match. Per material, `--train` trials chosen at random (seeded) train the one
-estimator for all three materials; the rest are the test set. `rmse_n` is the mean over test trials of
-each trial's RMSE of the normal force; `nrmse` divides it by the measured force's range over that
-material's test trials (DESIGN.md §7).
+settings, count, seed and simulated contact (`contact_key`: every material and the law's constants)
+match. Per material, `--train` trials chosen at random (seeded) train the one estimator for all three
+materials; the rest are the test set. `rmse_n` is the mean over test trials of each trial's RMSE of the
+normal force; `nrmse` divides it by the measured force's range over that material's test trials
+(DESIGN.md §7).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from common.force_estimator import (
     trial_folds,
 )
 from common.materials import REFERENCE_DEPTH_M
+from common.scenario import SURFACE_TOP_Z_M
 
 log = logging.getLogger(__name__)
 
@@ -225,31 +227,37 @@ class SpringDamper(_PerMaterialLaw):
 
 
 class HuntCrossley(_PerMaterialLaw):
-    """Per material F = max(0, δⁿ (k + λ δ̇)) with δ = z0 − ẑ > 0, δ̇ = −ż, else 0; k, λ, z0 and n ∈ [1, 3]
-    by least squares. The form of the simulated contact law (common.materials): a reference for what a
-    physical model that knows the law reaches on the same features, not one of the issue's baselines."""
+    """Per material F = max(0, δⁿ (k + λ δ̇)) with δ = z_top − ẑ > 0 below the known surface top and
+    δ̇ = −ż, else 0; k > 0, λ of either sign (like the spring–damper's c, it absorbs the filter's lag) and
+    n ∈ [1, 3] by least squares. The form of the simulated contact law (common.materials), with the surface
+    top the estimator also knows: a reference for what a physical model of the right form reaches on the
+    same features, not one of the issue's baselines."""
 
-    @staticmethod
-    def _model(p: np.ndarray, z: np.ndarray, zd: np.ndarray) -> np.ndarray:
-        k, lam, z0, n = p
-        delta = np.maximum(z0 - z, 0.0)
-        return np.where(z < z0, np.maximum(0.0, delta**n * (k - lam * zd)), 0.0)
+    def __init__(self, surface_z_m: float = SURFACE_TOP_Z_M) -> None:
+        super().__init__()
+        self.surface_z_m = surface_z_m
+
+    def _model(self, p: np.ndarray, z: np.ndarray, zd: np.ndarray) -> np.ndarray:
+        k, lam, n = p
+        delta = np.maximum(self.surface_z_m - z, 0.0)
+        return np.where(delta > 0.0, np.maximum(0.0, delta**n * (k - lam * zd)), 0.0)
 
     def fit(self, X: np.ndarray, y: np.ndarray, material: np.ndarray) -> HuntCrossley:
         from scipy.optimize import least_squares
 
-        sd = SpringDamper().fit(X, y, material)  # its k, c, z0 at 2 mm start the search
+        sd = SpringDamper().fit(X, y, material)  # its k, c at δ_ref start the search
         for k in np.unique(material):
             sel = material == k
             z, zd, f = X[sel, 0], X[sel, 1], y[sel]
-            k_lin, c_lin, z0 = sd.params[int(k)]
+            k_lin, c_lin, _ = sd.params[int(k)]
             scale = REFERENCE_DEPTH_M**-0.5  # secant at δ_ref → k_hc for n = 1.5
-            x0 = [max(k_lin, 1.0) * scale, max(c_lin, 0.0) * scale / REFERENCE_DEPTH_M, z0, 1.5]
+            k0 = max(k_lin, 1.0) * scale
+            lam0 = c_lin * scale / REFERENCE_DEPTH_M
             res = least_squares(
                 lambda p, z=z, zd=zd, f=f: self._model(p, z, zd) - f,
-                x0=x0,
-                x_scale=[x0[0], max(x0[1], 1.0), 1e-3, 0.1],
-                bounds=([0.0, 0.0, -np.inf, 1.0], [np.inf, np.inf, np.inf, 3.0]),
+                x0=[k0, lam0, 1.5],
+                x_scale=[k0, max(abs(lam0), 1e-3 * k0 / REFERENCE_DEPTH_M), 0.1],
+                bounds=([0.0, -np.inf, 1.0], [np.inf, np.inf, 3.0]),
             )
             self.params[int(k)] = res.x
         return self
@@ -489,8 +497,7 @@ def evaluate(out_dir: Path, n_trials: int = 50, n_train: int = 3, seed: int = 0)
             TRIAL_MATERIALS[k]: {
                 "k": float(p[0]),
                 "lambda": float(p[1]),
-                "z0_m": float(p[2]),
-                "n": float(p[3]),
+                "n": float(p[2]),
             }
             for k, p in hc.params.items()
         },
@@ -657,12 +664,16 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
             "made of.",
             f"Simulated contact laws (`common/materials.py`, as recorded with the trials): "
             f"{_contact_laws(m['trials'].get('materials'))}. The `hunt crossley` column is that law's form "
-            "fitted per material on the same X̂_s and training trials (k, λ, z0 and n free, nonlinear least "
-            "squares): a physical model that knows the simulator's law, shown as a reference and not one of "
-            "the issue's baselines. The fuzzy rules use the same form with n fixed at the ball tip's 1.5 "
-            "(linear in their coefficients); the spring–damper is the linear form, as it would be for a real "
-            "material. What the rules add over one rule is a correction of the filter's lag where it "
-            "differs between phases (table below).",
+            "fitted per material on the same X̂_s and training trials below the known surface top (k, λ, "
+            "n free; nonlinear least squares): a physical model of the simulator's form, shown as a "
+            "reference and not one of the issue's baselines. The fuzzy rules use the same form with n fixed "
+            "at the ball tip's 1.5, linear in their coefficients; the spring–damper is the linear form. "
+            "Most of IT2's lead over the spring–damper is that exponent, which the simulator shares with "
+            "the rules (one rule with the same terms, `single rule`, is nearly as far ahead); a real "
+            "material's exponent would not be known this exactly, and with linear terms in the rules IT2 "
+            "lost to the spring–damper on soft silicon (DESIGN.md §3). What the rules add over one rule is "
+            "a correction of the filter's lag where "
+            "it differs between phases (table below).",
         ]
     phases = m.get("error_by_phase")
     if phases:

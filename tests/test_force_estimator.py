@@ -187,7 +187,7 @@ def test_fit_generalises_per_material(fitted) -> None:
 
 
 def test_consequents_extrapolate_to_deeper_presses_like_a_spring(fitted) -> None:
-    """Trained on ≤ 4 mm of stroke, tested on 6 mm: local spring–dampers extend linearly in depth."""
+    """Trained on ≤ 4 mm of stroke, tested on 6 mm: local Hunt–Crossley contacts extend as δ^1.5."""
     est, _, _ = fitted
     X, y, _ = synthetic_contact(2, depth_m=0.003)
     pred = est.predict(X)

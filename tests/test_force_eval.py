@@ -120,6 +120,27 @@ def test_force_eval_reuses_its_cached_trials(small_eval, monkeypatch) -> None:
     assert again["materials"] == m["materials"]
 
 
+def test_a_changed_contact_law_regenerates_the_cached_trials(small_eval, monkeypatch, tmp_path) -> None:
+    out, _ = small_eval
+    import common.materials as mt
+    import slave_station.trials as trials
+
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "trials.parquet").write_bytes((out / "trials.parquet").read_bytes())
+    calls = []
+
+    def fake(n_trials, seed, settings):
+        calls.append(n_trials)
+        raise RuntimeError("regenerating")
+
+    monkeypatch.setattr(trials, "generate_trials", fake)
+    monkeypatch.setattr(mt, "CONTACT_LAW_VERSION", mt.CONTACT_LAW_VERSION + 1)
+    with pytest.raises(RuntimeError, match="regenerating"):
+        force_eval.load_or_generate_trials(cache, 4, 5)
+    assert calls == [4]
+
+
 def test_force_report_replaces_only_its_section(small_eval, tmp_path) -> None:
     out, m = small_eval
     results = tmp_path / "results.md"
@@ -130,6 +151,11 @@ def test_force_report_replaces_only_its_section(small_eval, tmp_path) -> None:
     assert "keep me" in text and text.count("<!-- BEGIN force-estimation -->") == 1
     assert "0.097904" in text and f"{m['materials']['sponge']['rmse_n']:.4f} N" in text
     assert "IT2 RMSE − baseline RMSE" in text
+    assert "sponge Hunt–Crossley (n = 1.5)" in text
+    # the contact laws are labelled from what the trials recorded, not from today's code
+    old = json.loads(json.dumps(m))
+    old["trials"]["materials"]["sponge"]["hunt_crossley_exponent"] = None
+    assert "sponge Kelvin–Voigt" in force_eval.results_section(old, None, str(out))
 
 
 def test_cli_rejects_bad_split(tmp_path, capsys) -> None:
@@ -188,6 +214,6 @@ def test_hunt_crossley_baseline_recovers_a_known_law() -> None:
     delta = np.maximum(z0 - z, 0.0)
     f = np.where(z < z0, np.maximum(0.0, delta**n * (k - lam * zd)), 0.0)
     X = np.column_stack([z, zd, np.zeros((3000, 4))])
-    hc = force_eval.HuntCrossley().fit(X, f, np.zeros(3000, dtype=int))
-    np.testing.assert_allclose(hc.params[0], [k, lam, z0, n], rtol=1e-3)
+    hc = force_eval.HuntCrossley(surface_z_m=z0).fit(X, f, np.zeros(3000, dtype=int))
+    np.testing.assert_allclose(hc.params[0], [k, lam, n], rtol=1e-3)
     np.testing.assert_allclose(hc.predict(X, np.zeros(3000, dtype=int)), f, atol=1e-6)

@@ -226,12 +226,13 @@ def test_pressing_into_soft_silicon_pushes_up_with_plausible_force() -> None:
         states = descend_and_press(sim, depth_m=0.002)
     forces = np.array([s.force_n for s in states])
     fz = forces[:, 2]
-    # Hertz law (common.materials): 4.2 N at 2 mm. Laterally only static friction, which holds what the
-    # stop at 5 cm/s left (2.2 N here): inside the friction cone |F_t| <= μ F_z.
+    # Hertz law (common.materials): 4.2 N at 2 mm. Laterally only static friction holding what the stop
+    # from 5 cm/s left: the tip ~5 µm off target in x, 2.2 N (0.51 F_z; 1.0 N, 0.21 F_z, on the linear
+    # Kelvin–Voigt contact before 2026-12-15). The solver keeps it within μ F_z = F_z by construction, so
+    # the bound here is tighter than that: a lateral load near sliding would be a new artefact.
     assert np.all(fz > 0)
     assert 3.0 < fz.mean() < 8.0
-    mu = get_material("soft_silicon").lateral_friction
-    assert (np.linalg.norm(forces[:, :2], axis=1) <= mu * fz * (1 + 1e-6)).all()
+    assert (np.linalg.norm(forces[:, :2], axis=1) < 0.6 * fz).all()
     assert states[-1].ee_pos_m[2] == pytest.approx(0.198, abs=5e-4)
 
 
@@ -261,13 +262,16 @@ def test_held_force_follows_the_hertz_law_not_a_linear_spring(name: str) -> None
     assert fz_n[0.003] / fz_n[0.002] == pytest.approx(1.5**1.5, abs=0.05)
 
 
-def press_and_lift(name: str, period_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def press_and_lift(
+    name: str, period_s: float, control_dt_s: float = 0.01
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One cosine cycle from 2 mm above the surface to 3 mm into it and back: depth (m), its rate (m/s,
-    > 0 pressing in) and the measured normal force (N) per tick."""
-    with IiwaSim(RobotConfig(surface=name)) as sim:
+    > 0 pressing in) and the measured normal force (N) per tick. At a 1 kHz tick one physics step a tick."""
+    substeps = 4 if control_dt_s == 0.01 else 1
+    with IiwaSim(RobotConfig(surface=name, control_dt_s=control_dt_s, substeps=substeps)) as sim:
         top = sim.cfg.surface_top_z_m
         xy = (0.55, 0.0)
-        hold(sim, np.array([*xy, top + 0.002]), 60)
+        hold(sim, np.array([*xy, top + 0.002]), int(0.6 / control_dt_s))
         n = int(round(period_s / sim.cfg.control_dt_s))
         depth, rate, force = [], [], []
         for k in range(n):
@@ -279,9 +283,18 @@ def press_and_lift(name: str, period_s: float) -> tuple[np.ndarray, np.ndarray, 
     return np.array(depth), np.array(rate), np.array(force)
 
 
-@pytest.mark.parametrize("name", ["soft_silicon", "sponge"])
-@pytest.mark.parametrize("period_s", [2.0, 0.5])
-def test_pressing_and_lifting_follow_the_hunt_crossley_law(name: str, period_s: float) -> None:
+@pytest.mark.parametrize(
+    ("name", "period_s", "control_dt_s"),
+    [
+        ("hard_silicon", 0.5, 0.01),
+        ("soft_silicon", 2.0, 0.01),
+        ("soft_silicon", 0.5, 0.01),
+        ("sponge", 2.0, 0.01),
+        ("sponge", 0.5, 0.01),
+        ("sponge", 0.5, 0.001),
+    ],
+)
+def test_pressing_and_lifting_follow_the_hunt_crossley_law(name: str, period_s: float, control_dt_s) -> None:
     """Over a whole press and lift the measured force is the law's F = k_hc δ^1.5 + λ δ^1.5 δ̇ at the
     measured depth and rate (1 % of the force at 2 mm; a Kelvin–Voigt sponge is off by 30 %, a
     Hunt–Crossley stiffness with constant damping by 17 %, the depth without look-ahead by 6 % in the
@@ -289,7 +302,7 @@ def test_pressing_and_lifting_follow_the_hunt_crossley_law(name: str, period_s: 
     it lies above the elastic force pressing in and below it coming out (the loop)."""
     m = get_material(name)
     f_ref = m.normal_force_n(0.002, 0.0)
-    depth, rate, force = press_and_lift(name, period_s)
+    depth, rate, force = press_and_lift(name, period_s, control_dt_s)
     law = np.array([m.normal_force_n(d, r) for d, r in zip(depth, rate, strict=True)])
     assert np.sqrt(np.mean((force - law) ** 2)) < 0.01 * f_ref
     touching = (depth > 0.0) & (depth < 0.0002) & (rate > 1e-3)
