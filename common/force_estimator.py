@@ -18,11 +18,12 @@ Premise (antecedent) and consequent use different views of the same features (DE
   force grows as δ^1.5 (Hertz; common.materials); the exponent comes from the known tip geometry, as δ⁺
   comes from the known surface top, and the rules fit each local stiffness and damping. A consequent
   linear in the raw z-scored features would have to bend straight lines around the contact kink and the
-  δ^1.5 curve. Measured by cross-validation over the training trials (mean held-out RMSE / force range):
-  this basis 4.9 %, the linear spring–damper basis [1, δ⁺, δ̇⁺, z̈⁺] 8.9 %, both sets of terms together
-  6.4 %. The rules then let the local coefficients differ where the filter's lag differs (pressing,
-  holding, lifting); that adds a few per cent over one rule on hard silicon and almost nothing on the
-  others (docs/results.md): the filter's tracking error itself is not in X̂_s.
+  δ^1.5 curve. Measured once (2026-12-15, force-eval's training trials, `meta["cv_error"]` with a local
+  variant of `contact_regressors`, not kept in the code): this basis 4.9 %, the linear spring–damper basis
+  [1, δ⁺, δ̇⁺, z̈⁺] 8.9 %, both sets of terms together 6.4 % (mean held-out RMSE / force range). The
+  rules then let the local coefficients differ where the filter's lag differs (pressing, holding,
+  lifting); that adds a few per cent over one rule on hard silicon and nothing measurable on the others
+  (docs/results.md): the filter's tracking error itself is not in X̂_s.
 
 Fit (Algorithm 1):
 1. z-score normalisation (scikit-learn `StandardScaler`) and LDA (`LinearDiscriminantAnalysis`) whose

@@ -32,7 +32,7 @@ The simulator is PyBullet's soft contact (contactStiffness / contactDamping: a l
 penetration). Before every physics step the slave gives it the law's secant coefficients at the pen's
 indentation (`contact_coefficients`): K(δ) = k_hc δ^(n−1), D(δ) = λ δⁿ, so that K δ + D δ̇ is the law.
 The indentation is the contact point's, extrapolated two physics steps ahead (the contact point is one step
-old, and the solver's implicit step looks one further): within a few per cent of the law in a fast press.
+old, and the solver's implicit step looks one further): within 1 % of the law in a 0.5 s press and lift.
 
 The two silicones' damping at 2 mm coincides (42 N·s/m: τ · k is the same product for both); their
 relaxation times, and so their loss factors, differ fourfold.

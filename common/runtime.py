@@ -42,8 +42,8 @@ PRESENCE = -1
 """Arrival-queue index of a liveliness change (not an inbox)."""
 
 SEGMENT_S = 1.0
-"""Signals are written as an append-only segment this often, so a killed station loses about this much (and
-the time the loop takes to encode the last one)."""
+"""Signals are written as an append-only segment this often, so a killed station loses about this much plus
+the time the loop takes to encode the last one: about 1 s typically, up to ~3 s on a starved machine."""
 SEGMENT_PIECES_PER_TICK_NS = 30_000
 """After every step the loop encodes pieces of the pending signal segment for this long (`segment_pieces`:
 ~5 µs each). A 1 kHz slave's segment is ~560 pieces, ~4 ms, so it is done ~150 ms into its second. Encoding
@@ -669,7 +669,8 @@ class StationRuntime:
 
     def _write_segments(self) -> None:
         """Writer thread: one append-only signal segment per second, so a killed station loses about its last
-        second (plus the ~0.2 s the loop takes to encode it). The loop encodes them (`segment_pieces`); this
+        second plus the time the loop takes to encode it (~0.2 s typically; up to ~3 s in all on a starved
+        machine). The loop encodes them (`segment_pieces`); this
         thread only writes the pieces, which releases the GIL."""
         index = 0
         while (pieces := self._segments.get()) is not None:

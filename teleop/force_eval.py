@@ -87,7 +87,8 @@ def contact_key() -> dict:
 
 
 def load_or_generate_trials(out_dir: Path, n_trials: int, seed: int) -> dict[str, np.ndarray]:
-    """The trial table from DIR/trials.parquet if it matches (settings, count, seed), else run them."""
+    """The trial table from DIR/trials.parquet if it matches (settings, count, seed, `contact_key`), else
+    run them."""
     from slave_station.trials import STATE_COLUMNS as columns
     from slave_station.trials import TRIAL_MATERIALS as materials
     from slave_station.trials import generate_trials, read_trials, write_trials
@@ -228,7 +229,7 @@ class SpringDamper(_PerMaterialLaw):
 
 class HuntCrossley(_PerMaterialLaw):
     """Per material F = max(0, δⁿ (k + λ δ̇)) with δ = z_top − ẑ > 0 below the known surface top and
-    δ̇ = −ż, else 0; k > 0, λ of either sign (like the spring–damper's c, it absorbs the filter's lag) and
+    δ̇ = −ż, else 0; k ≥ 0, λ of either sign (like the spring–damper's c, it absorbs the filter's lag) and
     n ∈ [1, 3] by least squares. The form of the simulated contact law (common.materials), with the surface
     top the estimator also knows: a reference for what a physical model of the right form reaches on the
     same features, not one of the issue's baselines."""
@@ -642,7 +643,7 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
         "Radius, fuzzifiers, b̲ and σ are chosen by cross-validation over the training trials only (one "
         f"trial per material held out per fold): IT2 {_pct(e.get('cv_error'))}, type-1 "
         f"{_pct(e.get('type1_cv_error'))} (mean held-out RMSE / training force range). Consequents: a "
-        "local Hunt–Crossley contact per rule and material over "
+        f"local {_consequent_law(e.get('consequent_terms', []))} per rule and material over "
         f"{', '.join(e.get('consequent_terms', []))}; `single rule` is the same terms with one rule; every "
         "model's output is clipped at 0 N.",
     ]
@@ -663,17 +664,8 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
             "X̂_s, the Kalman-filtered state, whose tracking error during the moves is what their errors are "
             "made of.",
             f"Simulated contact laws (`common/materials.py`, as recorded with the trials): "
-            f"{_contact_laws(m['trials'].get('materials'))}. The `hunt crossley` column is that law's form "
-            "fitted per material on the same X̂_s and training trials below the known surface top (k, λ, "
-            "n free; nonlinear least squares): a physical model of the simulator's form, shown as a "
-            "reference and not one of the issue's baselines. The fuzzy rules use the same form with n fixed "
-            "at the ball tip's 1.5, linear in their coefficients; the spring–damper is the linear form. "
-            "Most of IT2's lead over the spring–damper is that exponent, which the simulator shares with "
-            "the rules (one rule with the same terms, `single rule`, is nearly as far ahead); a real "
-            "material's exponent would not be known this exactly, and with linear terms in the rules IT2 "
-            "lost to the spring–damper on soft silicon (DESIGN.md §3). What the rules add over one rule is "
-            "a correction of the filter's lag where "
-            "it differs between phases (table below).",
+            f"{_contact_laws(m['trials'].get('materials'))}.",
+            *_hertz_prose(m),
         ]
     phases = m.get("error_by_phase")
     if phases:
@@ -710,6 +702,37 @@ def results_section(m: dict, run: dict | None = None, source: str = "") -> str:
     lines += ["", "### Targets (issue 4)", "", "| target | measured | verdict |", "|---|---|---|"]
     lines += [f"| {t} | {v} | {verdict} |" for t, v, verdict in targets(m, ratio)]
     return "\n".join(lines) + "\n"
+
+
+def _consequent_law(terms: list[str]) -> str:
+    """What the recorded consequent terms describe: δ^1.5 terms are a Hunt–Crossley contact."""
+    return "Hunt–Crossley contact" if any("^1.5" in t for t in terms) else "spring–damper"
+
+
+def _hertz_prose(m: dict) -> list[str]:
+    """The paragraph on the reference and the exponent, only when the metrics hold what it describes."""
+    mats = (m.get("trials") or {}).get("materials") or {}
+    hertz = bool(mats) and all(v.get("hunt_crossley_exponent") == 1.5 for v in mats.values())
+    if not (hertz and "hunt_crossley" in m["baselines"]):
+        return []
+    shared = _consequent_law(m["estimator"].get("consequent_terms", [])) == "Hunt–Crossley contact"
+    text = (
+        "The `hunt crossley` column is that law's form fitted per material on the same X̂_s and training "
+        "trials below the known surface top (k, λ, n free; nonlinear least squares): a physical model of "
+        "the simulator's form, shown as a reference and not one of the issue's baselines."
+    )
+    if shared:
+        text += (
+            " The fuzzy rules use the same form with n fixed at the ball tip's 1.5, linear in their "
+            "coefficients; the spring–damper is the linear form. Most of IT2's lead over the spring–damper "
+            "is that exponent, which the simulator shares with the rules (compare `single rule`, the same "
+            "terms with one rule); a real material's exponent would not be known this exactly, and with "
+            "linear terms in the rules IT2 lost to the spring–damper on soft silicon (DESIGN.md §3)."
+        )
+    return [
+        text + " What the rules add over one rule, where they add anything, is a correction of the "
+        "filter's lag where it differs between phases (table below)."
+    ]
 
 
 def _contact_laws(materials: dict | None) -> str:

@@ -186,7 +186,7 @@ def test_fit_generalises_per_material(fitted) -> None:
     assert est.meta["cv_folds"] == 3 and est.meta["sigma"] == 1.0  # stationary data: no forgetting
 
 
-def test_consequents_extrapolate_to_deeper_presses_like_a_spring(fitted) -> None:
+def test_consequents_extrapolate_to_deeper_presses_as_hunt_crossley(fitted) -> None:
     """Trained on ≤ 4 mm of stroke, tested on 6 mm: local Hunt–Crossley contacts extend as δ^1.5."""
     est, _, _ = fitted
     X, y, _ = synthetic_contact(2, depth_m=0.003)
@@ -220,6 +220,18 @@ def test_compiled_path_agrees_and_save_load_roundtrips(fitted, tmp_path) -> None
     np.testing.assert_array_equal(back.predict(sample), est.predict(sample))
     assert back.rules == est.rules and back.b_lower == est.b_lower
     assert back.meta == est.meta
+    # a file written with other consequent terms (or an older format) is refused, not misread
+    import json
+
+    for key, value in (
+        ("contact_terms", ["1", "indentation_mm", "indentation_rate_cm_s", "z"]),
+        ("format_version", 2),
+    ):
+        d = est.to_arrays()
+        header = json.loads(str(d["header"])) | {key: value}
+        d["header"] = np.array(json.dumps(header))
+        with pytest.raises(ValueError, match="consequent terms" if key == "contact_terms" else "format"):
+            ForceEstimator.from_arrays(d)
 
 
 def test_online_update_adapts_to_a_stiffer_surface(fitted) -> None:

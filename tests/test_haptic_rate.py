@@ -693,8 +693,8 @@ def test_segments_are_encoded_within_their_second_even_without_slack(tmp_path, s
     """The loop encodes each 1 s signal segment itself, piece by piece, for a bounded time after every
     step. With steps of 0.85 ms at 1 kHz there is no 0.3 ms slack, yet none is finished in one go on a
     boundary tick, every segment is on disk within two seconds of being taken (within 0.9 s with slack;
-    a killed station loses up to about 2 s), and the segments read back as everything recorded up to the
-    last one."""
+    a killed station then loses up to ~3 s: the segment plus its encoding), and the segments read back
+    as everything recorded up to the last one."""
     from common.signals import read_signals
 
     rt = _bare_runtime(100.0)

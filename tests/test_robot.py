@@ -242,7 +242,7 @@ def test_harder_material_gives_more_force() -> None:
         with IiwaSim(RobotConfig(surface=name)) as sim:
             fz_n[name] = float(np.mean([s.force_n[2] for s in descend_and_press(sim, depth_m=0.002)]))
     assert 0 < fz_n["sponge"] < fz_n["soft_silicon"] < fz_n["hard_silicon"]
-    for name, fz in fz_n.items():  # within 25 % of k·δ
+    for name, fz in fz_n.items():  # within 25 % of k·δ (stiffness_n_m is the secant at 2 mm)
         assert fz == pytest.approx(MATERIALS[name].stiffness_n_m * 0.002, rel=0.25)
 
 
