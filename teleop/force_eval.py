@@ -16,6 +16,7 @@ normal force; `nrmse` divides it by the measured force's range over that materia
 
 from __future__ import annotations
 
+import abc
 import argparse
 import json
 import logging
@@ -182,7 +183,7 @@ def fit_estimator(d: dict[str, np.ndarray], train: np.ndarray, seed: int) -> tup
 # --- baselines -------------------------------------------------------------------------------------------
 
 
-class _PerMaterialLaw:
+class _PerMaterialLaw(abc.ABC):
     """A physical force law fitted per material on (ẑ, ż): `_model(params, z, zd)`, `params[material]`."""
 
     def __init__(self) -> None:
@@ -195,9 +196,9 @@ class _PerMaterialLaw:
             out[sel] = self._model(p, X[sel, 0], X[sel, 1])
         return out
 
-    @staticmethod
-    def _model(p: np.ndarray, z: np.ndarray, zd: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _model(self, p: np.ndarray, z: np.ndarray, zd: np.ndarray) -> np.ndarray:
+        """The law's force (N) for parameters p at filtered heights z (m) and vertical speeds zd (m/s)."""
 
 
 class SpringDamper(_PerMaterialLaw):
