@@ -194,7 +194,6 @@ class IiwaSim:
         self.surface_id: int | None = None
         m = self.material
         self._nonlinear_contact = m.has_surface and m.hunt_crossley_exponent is not None
-        self._contact_depth_m = 0.0  # the pen's indentation at the last physics step (Hunt–Crossley)
         if self.material.has_surface:
             self.surface_id = self._make_surface()
 
@@ -239,7 +238,7 @@ class IiwaSim:
     def reset(self) -> RobotState:
         """Put the joints at the rest posture (pen down, at rest) and hold them for one settling tick."""
         self._ik_aim_offset_m = np.zeros(3)
-        self._contact_depth_m = 0.0
+        self._contact_depth_m = 0.0  # the pen's indentation at the last physics step (Hunt–Crossley)
         # Last full IK solution and its target, their change since the solve before, the Jacobian's
         # pseudo-inverse there, and the ticks since that solve (ik_every_ticks > 1 only).
         self._ik_q: np.ndarray | None = None

@@ -37,7 +37,7 @@ from common.force_estimator import (
     state_features,
     trial_folds,
 )
-from common.materials import REFERENCE_DEPTH_M
+from common.materials import HERTZ_EXPONENT, REFERENCE_DEPTH_M
 from common.scenario import SURFACE_TOP_Z_M
 
 log = logging.getLogger(__name__)
@@ -713,7 +713,7 @@ def _consequent_law(terms: list[str]) -> str:
 def _hertz_prose(m: dict) -> list[str]:
     """The paragraph on the reference and the exponent, only when the metrics hold what it describes."""
     mats = (m.get("trials") or {}).get("materials") or {}
-    hertz = bool(mats) and all(v.get("hunt_crossley_exponent") == 1.5 for v in mats.values())
+    hertz = bool(mats) and all(v.get("hunt_crossley_exponent") == HERTZ_EXPONENT for v in mats.values())
     if not (hertz and "hunt_crossley" in m["baselines"]):
         return []
     shared = _consequent_law(m["estimator"].get("consequent_terms", [])) == "Hunt–Crossley contact"
