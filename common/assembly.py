@@ -109,16 +109,24 @@ def _link(s: Scenario, delay_s: float, salt: int, direction: str) -> LinkConfig:
 ROLES = ("master", "copilot", "slave")
 
 
+def estop_engages(msg) -> bool:
+    """An emergency stop that engages (always safe to execute, confirmed or not)."""
+    return bool(msg.engaged)
+
+
 def station_inputs(role: str, s: Scenario, run_id: str, signals) -> list[tuple[str, object]]:
     """(key expression, Inbox) pairs a station subscribes to, each with its link emulation."""
     from common import keys
     from common.inbox import Inbox
     from common.link import LinkConfig
-    from common.messages import CopilotCommand, EmergencyStop, MasterCommand, SlaveState
+    from common.messages import CopilotCommand, EmergencyStop, MasterCommand, SlaveState, StreamGuard
 
     # Every station hears the emergency stop, assumed to travel on its own low-latency safety channel
-    # (no emulated delay); any station may raise it.
-    estop = (keys.estop(run_id), Inbox("estop", EmergencyStop, LinkConfig(), signals, set(ROLES)))
+    # (no emulated delay); any station may raise it. A stop engages at once, even from a sender not yet
+    # confirmed; a reset counts only on a confirmed stream: two in-sequence messages of its sender (a stop
+    # and its reset, or `teleop estop`'s three repeats).
+    estop_guard = StreamGuard(set(ROLES), confirm_run=2, fail_safe=estop_engages)
+    estop = (keys.estop(run_id), Inbox("estop", EmergencyStop, LinkConfig(), signals, guard=estop_guard))
     if role == "master":
         return [
             (

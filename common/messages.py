@@ -10,6 +10,8 @@ short machine-readable reason, which stations count per reason (`metrics.json` �
 from __future__ import annotations
 
 import math
+from collections import Counter, OrderedDict
+from collections.abc import Callable
 from typing import ClassVar
 
 import msgspec
@@ -31,6 +33,10 @@ class Rejected(Exception):
         self.detail = detail
 
 
+class Held(Rejected):
+    """Rejected for now: held unconfirmed by a StreamGuard, which counts it (`StreamGuard.unconfirmed`)."""
+
+
 REJECT_REASONS = (
     "oversized",
     "malformed",  # not MessagePack, wrong types, missing or unknown fields, unknown message type
@@ -42,6 +48,8 @@ REJECT_REASONS = (
     "duplicate_or_replay",  # seq accepted before, or older than the replay window, in the same boot epoch
     "out_of_order",  # seq never accepted, below the newest accepted one (overtaken; or a lost one replayed)
     "old_epoch",  # a message from a previous boot of a station that has since restarted
+    "unconfirmed_epoch",  # a sender's first messages or a new boot epoch, not yet confirmed by a run
+    "unconfirmed_jump",  # a seq more than one ahead of the newest, not yet confirmed by a run
     "wrong_type",  # a valid message on a key that carries another type
     "overloaded",  # dropped unread: the receiver's backlog on that key was full (a flood)
 )
@@ -198,44 +206,143 @@ def decode(payload: bytes, expected: type[_Msg] | None = None) -> Message:
 class StreamGuard:
     """Per-stream ordering checks for one receiver: known senders, boot epochs, sequence numbers.
 
-    A restarted sender has a newer boot `epoch`, so its fresh sequence numbers are accepted; anything from
-    an older epoch, or a `seq` not above the newest accepted one of the current epoch, is rejected: only
-    the newest state is wanted, so nothing below the newest is ever accepted. Which of the latter is which
-    is told by a bitmap of which of the last `REPLAY_WINDOW` sequence numbers were accepted (like IPsec's
+    Each sender has one *confirmed* stream (boot `epoch`, newest accepted `seq`). Only the next message of
+    it, `seq = newest + 1`, is accepted at once; only the newest state is wanted, so nothing at or below the
+    newest is ever accepted. Anything else newer (a sender's first messages, a new boot epoch, or a jump
+    ahead within the epoch, as after a lost message) is *held unconfirmed* (raises `Held`) until
+    `confirm_run` held messages of one epoch with consecutive seqs confirm it (a run that starts right
+    after the confirmed newest counts the newest): the run's newest message is accepted and its stream
+    becomes the confirmed one. So no single message, whatever its epoch
+    or seq (a forged one, or a bit flip that still decodes), can make the genuine messages after it look
+    old: the genuine stream keeps driving, and a genuine start, restart or gap costs `confirm_run − 1`
+    messages. Held messages that no run confirms are counted by reason, `unconfirmed_epoch` or
+    `unconfirmed_jump` (`counts()`); those of a confirming run are not, so a clean run counts none.
+    At most `MAX_HELD` held messages per sender are remembered (the oldest arrival goes first): a flood of
+    unconfirmed ones bounds memory, and can delay a confirmation only by pushing a genuine run's first
+    member out before its last arrives.
+
+    `fail_safe(msg)` True: the message is accepted even unconfirmed, without moving the stream (an
+    emergency stop that engages: a stop is always safe to execute; its reset is not).
+
+    Below the newest, a bitmap of which of the last `REPLAY_WINDOW` seqs were accepted (like IPsec's
     anti-replay window, RFC 4303 §3.4.3, though that one accepts unseen seqs inside the window, and these
-    messages are not authenticated): a `seq` accepted before, or older than the window, is
-    `duplicate_or_replay`; one never accepted inside the window is `out_of_order`, usually a message that a
-    newer one overtook, possibly a replay of one that was lost or dropped. The window spans 1024 sends,
-    10 s at 100 Hz and 1 s at 1 kHz.
+    messages are not authenticated) tells the reasons apart: a `seq` accepted before, or older than the
+    window, is `duplicate_or_replay`; one never accepted is `out_of_order`, usually a message that a newer
+    one overtook, possibly a replay of one that was lost or dropped. The window spans 1024 sends, 10 s at
+    100 Hz and 1 s at 1 kHz.
     """
 
     REPLAY_WINDOW = 1024
+    CONFIRM_RUN = 3
+    MAX_HELD = 256
     _WINDOW_MASK = (1 << REPLAY_WINDOW) - 1
 
-    def __init__(self, allowed_stations: set[str] | None = None) -> None:
+    def __init__(
+        self,
+        allowed_stations: set[str] | None = None,
+        *,
+        confirm_run: int = CONFIRM_RUN,
+        fail_safe: Callable[[Message], bool] | None = None,
+    ) -> None:
+        if confirm_run < 1:
+            raise ValueError(f"confirm_run must be >= 1, got {confirm_run}")
         self.allowed_stations = allowed_stations
+        self.confirm_run = confirm_run
+        self.fail_safe = fail_safe
         # station -> (epoch, newest accepted seq, bit i set = seq (newest − i) was accepted)
         self._last: dict[str, tuple[int, int, int]] = {}
+        # station -> held (epoch, seq) -> (reason, message), in arrival order; reason None: it executed
+        self._held: dict[str, OrderedDict[tuple[int, int], tuple[str | None, Message]]] = {}
+        self._counts: Counter[str] = Counter()
 
     def check(self, msg: Message) -> Message:
-        if self.allowed_stations is not None and msg.station not in self.allowed_stations:
-            raise Rejected("unknown_station", f"station {msg.station!r} is not a sender on this stream")
-        last = self._last.get(msg.station)
-        seen = 1
+        """`msg` if it may be executed; else raise Rejected with the reason."""
+        station = msg.station
+        if self.allowed_stations is not None and station not in self.allowed_stations:
+            raise Rejected("unknown_station", f"station {station!r} is not a sender on this stream")
+        last = self._last.get(station)
+        reason = "unconfirmed_epoch"
         if last is not None:
             epoch, seq, window = last
             if msg.epoch < epoch:
-                raise Rejected("old_epoch", f"{msg.station} epoch {msg.epoch} < {epoch}")
+                raise Rejected("old_epoch", f"{station} epoch {msg.epoch} < {epoch}")
             if msg.epoch == epoch:
                 behind = seq - msg.seq
                 if behind >= 0:
                     if behind >= self.REPLAY_WINDOW or window >> behind & 1:
-                        raise Rejected("duplicate_or_replay", f"{msg.station} seq {msg.seq} <= {seq}")
-                    raise Rejected("out_of_order", f"{msg.station} seq {msg.seq} < {seq}, not seen before")
-                ahead = -behind  # no upper bound on seq: never build a shift wider than the window
-                seen = 1 if ahead >= self.REPLAY_WINDOW else ((window << ahead) | 1) & self._WINDOW_MASK
-        self._last[msg.station] = (msg.epoch, msg.seq, seen)
-        return msg
+                        raise Rejected("duplicate_or_replay", f"{station} seq {msg.seq} <= {seq}")
+                    raise Rejected("out_of_order", f"{station} seq {msg.seq} < {seq}, not seen before")
+                if behind == -1:  # the next one: in sequence
+                    self._last[station] = (epoch, msg.seq, ((window << 1) | 1) & self._WINDOW_MASK)
+                    held = self._held.get(station)
+                    if held and (epoch, msg.seq) in held:  # a forged copy of this seq, held as a jump
+                        self._discard(held.pop((epoch, msg.seq))[0])
+                    return msg
+                reason = "unconfirmed_jump"
+        return self._hold(msg, reason)
+
+    def _hold(self, msg: Message, reason: str) -> Message:
+        """Hold an unconfirmed message; if it completes a run of `confirm_run` consecutive seqs (counting
+        the confirmed newest when the run starts right after it), accept the run's newest message."""
+        station, epoch = msg.station, msg.epoch
+        held = self._held.setdefault(station, OrderedDict())
+        if (epoch, msg.seq) in held:
+            raise Rejected("duplicate_or_replay", f"{station} epoch {epoch} seq {msg.seq} is held")
+        executes = self.fail_safe is not None and self.fail_safe(msg)
+        held[(epoch, msg.seq)] = (None if executes else reason, msg)
+        if not executes:
+            self._counts[reason] += 1
+        if len(held) > self.MAX_HELD:
+            self._discard(held.popitem(last=False)[1][0])
+        last = self._last.get(station)
+        after = last[1] + 1 if last is not None and last[0] == epoch else None
+        need = self.confirm_run - 1
+        lo = hi = msg.seq
+        while lo > msg.seq - need and (epoch, lo - 1) in held:
+            lo -= 1
+        if lo == after:
+            need -= 1
+        while hi - lo < need and (epoch, hi + 1) in held:
+            hi += 1
+        if hi - lo < need:
+            if executes:
+                return msg
+            raise Held(reason, f"{station} epoch {epoch} seq {msg.seq}: not confirmed yet")
+        # Confirmed: this epoch's stream from now on, its newest the run's top.
+        while hi - lo < self.REPLAY_WINDOW and (epoch, hi + 1) in held:
+            hi += 1
+        while hi - lo < self.REPLAY_WINDOW and (epoch, lo - 1) in held:
+            lo -= 1
+        window = (1 << (hi - lo + 1)) - 1  # the run's seqs, all received
+        if after is not None and hi - last[1] < self.REPLAY_WINDOW:
+            window |= last[2] << (hi - last[1])  # a jump within the epoch keeps what was accepted
+        self._last[station] = (epoch, hi, window & self._WINDOW_MASK)
+        top = held[(epoch, hi)][1]
+        for k in [k for k in held if k[0] < epoch or (k[0] == epoch and k[1] <= hi)]:
+            r, _ = held.pop(k)
+            if k[0] != epoch or k[1] < lo:
+                self._discard(r)  # passed by the confirmed stream: never executes
+            elif r is not None:  # a member of the confirming run: it was a genuine message after all
+                self._counts[r] -= 1
+                if lo == after and k[1] < hi:  # ... which a newer one overtook (a reordering link)
+                    self._counts["out_of_order"] += 1
+        return top
+
+    def _discard(self, reason: str | None) -> None:
+        """A held message leaves unconfirmed (pushed out, or its epoch or seq passed): it never executes."""
+        if reason is not None:
+            self._counts[reason] -= 1
+            self._counts[f"{reason}_discarded"] += 1
+
+    def counts(self) -> dict[str, int]:
+        """What this guard counts itself, by reason: messages never confirmed (`unconfirmed_epoch`,
+        `unconfirmed_jump`: those held now, which a run may still confirm and then no longer counts, and
+        those that left the held set unconfirmed), and the members of a run that a newer one overtook
+        (`out_of_order`, as a reordered message below the newest is)."""
+        c = self._counts
+        out = {r: c[r] + c[f"{r}_discarded"] for r in ("unconfirmed_epoch", "unconfirmed_jump")}
+        out["out_of_order"] = c["out_of_order"]
+        return {r: n for r, n in out.items() if n}
 
 
 def state_array(msg: MasterCommand | CopilotCommand):  # -> np.ndarray (3, 3)

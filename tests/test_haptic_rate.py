@@ -153,6 +153,9 @@ class _NoSession:
     def declare_token(self, key):
         return key
 
+    def declare_subscriber(self, key, handler):  # the t0 announcement's (no --t0-ns)
+        return key
+
 
 class _NoStation:
     role = "slave"
@@ -559,7 +562,7 @@ def _late_releases_ms(quiet: bool, delay_s: float = 0.5, n: int = 600) -> tuple[
     time passed to `receive` is the release time itself: the callback's arrival stamp plus the delay."""
     from common.inbox import Inbox, stamp_and_encode
     from common.link import LinkConfig
-    from common.messages import MasterCommand
+    from common.messages import MasterCommand, StreamGuard
     from common.runtime import LoopStats
 
     rt = _bare_runtime(60.0)
@@ -577,7 +580,10 @@ def _late_releases_ms(quiet: bool, delay_s: float = 0.5, n: int = 600) -> tuple[
                 stamped[msg.seq] = arrival_ns
             return msg
 
-    rt._inboxes = [StampedInbox("in", MasterCommand, LinkConfig(delay_s=delay_s), rt.signals, {"m"})]
+    # confirm_run 1: every message counts at once, so each one's release can be checked (test_messages
+    # covers the confirmation of a stream)
+    guard = StreamGuard({"m"}, confirm_run=1)
+    rt._inboxes = [StampedInbox("in", MasterCommand, LinkConfig(delay_s=delay_s), rt.signals, guard=guard)]
     rt._queued, rt._taken, rt._dropped = [0], [0], [0]
     callback = rt._make_callback(0, quiet=quiet)
     t0 = time.time_ns() + 400_000_000  # ~0.4 s of arrivals before t0: more than MAX_BACKLOG
@@ -654,7 +660,7 @@ def test_a_message_released_during_a_step_is_received_at_its_release_time(monkey
     import common.runtime as runtime
     from common.inbox import Inbox, stamp_and_encode
     from common.link import LinkConfig
-    from common.messages import MasterCommand
+    from common.messages import MasterCommand, StreamGuard
 
     clock = _SimulatedClock()
     monkeypatch.setattr(runtime, "time", clock)
@@ -663,7 +669,8 @@ def test_a_message_released_during_a_step_is_received_at_its_release_time(monkey
     rt.stop, rt.run_dir, rt._realtime = threading.Event(), None, False
     rt.signals, rt.stats, rt.station_id = SignalLog("slave"), LoopStats(), "s"
     rt.period_ns = 10_000_000
-    rt._inboxes = [Inbox("in", MasterCommand, LinkConfig(delay_s=0.025), rt.signals, {"m"})]
+    guard = StreamGuard({"m"}, confirm_run=1)  # this one message counts at once
+    rt._inboxes = [Inbox("in", MasterCommand, LinkConfig(delay_s=0.025), rt.signals, guard=guard)]
     rt._inboxes[0].set_t0_ns(t0)
     rt._queued, rt._taken, rt._dropped = [0], [0], [0]
     rt._wait_until = clock.wait_until
@@ -719,10 +726,15 @@ def test_segments_are_encoded_within_their_second_even_without_slack(tmp_path, s
     # and its steps may fall to every other tick: then a segment can take its whole second (1.04 s seen by
     # the watcher in a fresh clone, 1.80 s once in a full-suite run here); finishing at once is what
     # `segments_finished_at_once` catches. Without slack the bound is that the writer keeps up: each segment
-    # is on disk before the one after next is taken.
+    # is on disk before the one after next is taken. Both bounds count the loop's own steps (a second is
+    # 1000 at 1 kHz), not wall time: on a busy machine the loop runs fewer steps a second, and each step
+    # encodes for the same budget.
+    t_steps = rt.signals.signals["loop"].t_ns
     for index in (0, 1):
-        late_s = (written_ns[index] - (t0 + (index + 1) * 10**9)) * 1e-9
-        assert late_s < (0.9 if step_ms < 0.5 else 2.0), (index, late_s)
+        taken_ns = t0 + (index + 1) * 10**9
+        steps = int(((t_steps >= taken_ns) & (t_steps <= written_ns[index])).sum())
+        late_s = (written_ns[index] - taken_ns) * 1e-9
+        assert steps < (900 if step_ms < 0.5 else 2000), (index, steps, late_s)
     got = read_signals(tmp_path)["slave"]  # three whole segments (the last half second is in none)
     for name, sig in rt.signals.signals.items():
         t, v = got.get(name)

@@ -1,8 +1,10 @@
 """Wire messages: round trip, schema, and every rejection reason."""
 
 import math
+from collections import Counter
 
 import msgspec
+import numpy as np
 import pytest
 
 from common import keys
@@ -113,49 +115,159 @@ def test_wrong_type_on_a_stream():
     assert exc.value.reason == "wrong_type"
 
 
+def _reason(g: StreamGuard, msg) -> str:
+    with pytest.raises(Rejected) as exc:
+        g.check(msg)
+    return exc.value.reason
+
+
 def test_stream_guard_sequence_epoch_and_station():
+    """A stream is confirmed by three consecutive seqs; then each next seq is accepted at once; duplicates,
+    older epochs and unknown stations are rejected; a restart is confirmed the same way."""
     g = StreamGuard({"master"})
-    g.check(master(seq=0))
-    g.check(master(seq=1))
+    assert [_reason(g, master(seq=s)) for s in (0, 1)] == ["unconfirmed_epoch"] * 2
+    assert g.counts() == {"unconfirmed_epoch": 2}
+    g.check(master(seq=2))  # completes the run 0, 1, 2: its members are no longer counted
+    assert g.counts() == {}
+    g.check(master(seq=3))
     for bad, reason in [
-        (master(seq=1), "duplicate_or_replay"),
-        (master(seq=0), "duplicate_or_replay"),
+        (master(seq=3), "duplicate_or_replay"),
+        (master(seq=0), "duplicate_or_replay"),  # held, then part of the confirming run
         (master(seq=9, epoch=4), "old_epoch"),
         (master(station="mallory"), "unknown_station"),
     ]:
-        with pytest.raises(Rejected) as exc:
-            g.check(bad)
-        assert exc.value.reason == reason
-    g.check(master(seq=0, epoch=6))  # a restarted master: new epoch, fresh sequence numbers accepted
-    with pytest.raises(Rejected):
-        g.check(master(seq=5, epoch=5))
+        assert _reason(g, bad) == reason
+    # a restarted master: a new epoch, confirmed by its own run; the old boot's messages are then old
+    assert [_reason(g, master(seq=s, epoch=6)) for s in (0, 1)] == ["unconfirmed_epoch"] * 2
+    g.check(master(seq=4))  # until then the old stream still drives
+    g.check(master(seq=2, epoch=6))
+    g.check(master(seq=3, epoch=6))
+    assert _reason(g, master(seq=5, epoch=5)) == "old_epoch"
 
 
-def test_stream_guard_tells_a_reordered_seq_from_a_replayed_one():
-    """Inside the anti-replay window a seq never accepted is `out_of_order` (a udp link let a newer one
-    overtake it), one accepted before is `duplicate_or_replay`; past the window it cannot tell, and says
-    `duplicate_or_replay`. A new epoch starts a fresh window."""
+def test_stream_guard_confirms_a_gap_by_a_run_and_keeps_its_window():
+    """A lost message: the seqs after the gap are held as `unconfirmed_jump` until a run of three confirms
+    the jump. Below the newest, a seq accepted before is `duplicate_or_replay`, one never accepted
+    `out_of_order` (inside the window), and the window survives the jump."""
     g = StreamGuard({"master"})
-    W = StreamGuard.REPLAY_WINDOW
-    for seq in (10, 11, 13, 14):
-        g.check(master(seq=seq))
-
-    def reason(seq: int, epoch: int = 5) -> str:
-        with pytest.raises(Rejected) as exc:
-            g.check(master(seq=seq, epoch=epoch))
-        return exc.value.reason
-
+    for seq in (10, 11, 12, 13):
+        try:
+            g.check(master(seq=seq))
+        except Rejected:
+            pass
+    assert [_reason(g, master(seq=s)) for s in (15, 16)] == ["unconfirmed_jump"] * 2  # 14 was lost
+    g.check(master(seq=17))
     dup, late = "duplicate_or_replay", "out_of_order"
-    assert [reason(s) for s in (14, 13, 12, 11, 10, 9)] == [dup, dup, late, dup, dup, late]
-    g.check(master(seq=11 + W))  # 13 is now W − 2 behind, 12 is W − 1, 11 is W (past the window)
-    assert [reason(s) for s in (13, 12, 11, 10 + W)] == [dup, late, dup, late]
-    g.check(master(seq=12 + W))  # 13 is now W − 1 behind: the window's last bit, still remembered
-    assert reason(13) == dup and g._last["master"][2].bit_length() <= W
-    g.check(master(seq=2**62))  # a jump far past the window (any seq is valid): a fresh window, at once
-    assert [reason(s) for s in (2**62, 2**62 - 1, 12 + W)] == [dup, late, dup]
-    g.check(master(seq=2**62 + 1))  # consecutive accepts just before the sender restarts ...
-    g.check(master(seq=2**62 + 2, epoch=6))  # ... and nothing of epoch 5's window carries over
-    assert [reason(s, epoch=6) for s in (2**62 + 1, 2**62, 2**62 + 2)] == [late, late, dup]
+    assert [_reason(g, master(seq=s)) for s in (17, 16, 15, 14, 13, 12, 11, 9)] == [dup] * 3 + [late] + [
+        dup
+    ] * 3 + [late]
+    W = StreamGuard.REPLAY_WINDOW
+    for seq in range(18, 13 + W):  # 13 is now W − 1 behind: the window's last bit, still remembered
+        g.check(master(seq=seq))
+    assert _reason(g, master(seq=13)) == dup and g._last["master"][2].bit_length() <= W
+    assert _reason(g, master(seq=14)) == late
+    g.check(master(seq=13 + W))  # 13 is W behind, past the window: it cannot tell, and says replay
+    assert [_reason(g, master(seq=s)) for s in (13, 14)] == [dup, late]
+    g.check(master(seq=14 + W))
+    assert _reason(g, master(seq=14)) == dup
+
+
+def _confirmed_guard(**kw) -> StreamGuard:
+    g = StreamGuard({"master"}, **kw)
+    for seq in range(3):
+        try:
+            g.check(master(seq=seq))
+        except Rejected:
+            pass
+    return g
+
+
+def test_no_single_message_locks_a_stream():
+    """After one forged message of any epoch and seq (one or two ahead of the genuine stream, far ahead,
+    2**62, a newer or far newer epoch, a one-byte flip of the genuine epoch or seq), every genuine
+    in-sequence message is still accepted, and the forged one is not."""
+    rng = np.random.default_rng(7)
+    held = Counter()
+    for trial in range(3000):
+        g = _confirmed_guard()
+        flip = int(rng.integers(1, 256)) << (8 * int(rng.integers(0, 8)))
+        forged = [
+            master(seq=4),  # two ahead of the newest, one ahead of the genuine one about to arrive
+            master(seq=3 + int(rng.integers(2, 1 << 20))),
+            master(seq=2**62),
+            master(seq=3, epoch=5 + int(rng.integers(1, 2**40))),
+            master(seq=2 ^ flip),
+            master(seq=2, epoch=5 ^ flip),
+        ][trial % 6]
+        try:
+            g.check(forged)
+            pytest.fail(f"forged {forged.epoch}/{forged.seq} accepted")
+        except Rejected as exc:
+            held[exc.reason] += 1
+            reason = exc.reason
+        for seq in range(3, 20):
+            g.check(master(seq=seq))  # the genuine stream: raises if one is rejected
+        if reason.startswith("unconfirmed"):
+            assert g.counts() == {reason: 1}, (reason, g.counts())
+    assert held["unconfirmed_jump"] > 1000 and held["unconfirmed_epoch"] > 500, held
+
+
+def test_flipped_copies_of_the_genuine_stream_never_reject_a_genuine_message():
+    """A flood's 3-byte-flipped copies of each genuine message (after it, as a flooder must send them),
+    several per message: not one genuine message is rejected, and every flipped copy that executes is
+    one whose epoch and seq are the genuine next ones (which no receiver can tell from genuine)."""
+    rng = np.random.default_rng(11)
+    g = _confirmed_guard()
+    copies = Counter()
+    for seq in range(3, 3000):
+        genuine = master(seq=seq, send_ns=10**18 + seq)
+        g.check(genuine)
+        raw = bytearray(encode(genuine))
+        for _ in range(5):
+            bad = bytearray(raw)
+            for i in rng.integers(0, len(bad), 3):
+                bad[i] ^= int(rng.integers(1, 256))
+            try:
+                msg = g.check(decode(bytes(bad), MasterCommand))
+            except Rejected as exc:
+                copies[exc.reason] += 1
+                continue
+            assert (msg.epoch, msg.seq) == (5, seq + 1), (msg.epoch, msg.seq)
+            copies["executed"] += 1
+    assert copies["duplicate_or_replay"] > 1000, copies
+
+
+def test_a_flood_of_unconfirmed_messages_is_bounded_and_a_genuine_restart_still_confirms():
+    """Ten times MAX_HELD unconfirmed messages keep MAX_HELD of them; a genuine run still confirms."""
+    g = StreamGuard({"master"})
+    for k in range(10 * StreamGuard.MAX_HELD):
+        with pytest.raises(Rejected):
+            g.check(master(seq=k * 7, epoch=10 + k))
+    assert len(g._held["master"]) == StreamGuard.MAX_HELD
+    for seq in range(2):  # a genuine restart's first messages, after the flood
+        assert _reason(g, master(seq=seq, epoch=10**6)) == "unconfirmed_epoch"
+    g.check(master(seq=2, epoch=10**6))
+    assert g._last["master"][:2] == (10**6, 2)
+
+
+def test_a_fail_safe_message_is_accepted_unconfirmed_without_moving_the_stream():
+    """The emergency stop's guard (common.assembly): an engaging stop from an unconfirmed sender executes at
+    once; a reset needs its sender's stream confirmed by two in-sequence messages."""
+    from common.assembly import estop_engages
+
+    g = StreamGuard({"master"}, confirm_run=2, fail_safe=estop_engages)
+
+    def stop(seq: int, engaged: bool, epoch: int = 9) -> EmergencyStop:
+        return EmergencyStop(station="master", epoch=epoch, seq=seq, send_ns=1, engaged=engaged)
+
+    assert _reason(g, stop(0, False)) == "unconfirmed_epoch"  # a lone reset is not executed
+    g.check(stop(5, True))  # a stop always is, and moves nothing
+    assert "master" not in g._last
+    g.check(stop(6, False))  # stop, then its reset: two in sequence, confirmed
+    assert _reason(g, stop(10, False)) == "unconfirmed_jump"
+    g.check(stop(7, True))
+    g.check(stop(2**62, True))  # a forged stop far ahead stops the robot, but locks nothing
+    g.check(stop(8, False))
 
 
 def test_key_expressions_live_under_teleop_and_match():

@@ -212,14 +212,14 @@ def test_control_logic_cannot_see_the_configured_delay():
 def test_inbox_decodes_delays_orders_and_counts_rejections():
     sig = SignalLog("slave")
     inbox = Inbox("master", MasterCommand, LinkConfig(delay_s=0.5), sig, allowed_stations={"master"})
-    for seq in range(3):
+    for seq in range(5):
         inbox.push_payload(stamp_and_encode(command(seq, 0.5), T0 + seq * DT_NS), T0 + seq * DT_NS)
     inbox.push_payload(b"junk", T0)
     inbox.push_payload(encode(command(0, 0.5, station="mallory")), T0)
-    inbox.push_payload(encode(command(1, 0.5)), T0 + 3 * DT_NS)  # a replay of seq 1
+    inbox.push_payload(encode(command(1, 0.5)), T0 + 5 * DT_NS)  # a replay of seq 1
     assert inbox.pop_ready(T0 + 499_999_999) == []
     got = inbox.pop_ready(T0 + 600_000_000)
-    assert [m.seq for m in got] == [0, 1, 2]
+    assert [m.seq for m in got] == [2, 3, 4]  # 0, 1, 2 confirm the stream (StreamGuard.CONFIRM_RUN)
     assert dict(sig.rejected) == {"malformed": 1, "unknown_station": 1, "duplicate_or_replay": 1}
 
 
