@@ -46,10 +46,26 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import predict as _fp_predict
-from filterpy.kalman import update as _fp_update
 
 logger = logging.getLogger(__name__)
+
+
+@functools.cache
+def _filterpy():
+    """filterpy's (predict, update), imported on first use: its package import pulls in scipy.stats
+    (over a second), and the stations run the numpy path, which never needs it."""
+    from filterpy.kalman import predict, update
+
+    return predict, update
+
+
+def _fp_predict(x, P, F, Q):
+    return _filterpy()[0](x, P, F=F, Q=Q)
+
+
+def _fp_update(x, P, z, R, H):
+    return _filterpy()[1](x, P, z, R, H)
+
 
 DIM_X = 3
 """State size per axis: [x, ẋ, ẍ]."""

@@ -180,6 +180,21 @@ def clear_realtime_priority() -> bool:
 
 START_MARGIN_S = 1.0
 """When the master announces t0 itself (compose), the run starts this long after all stations are alive."""
+ANNOUNCE_BEFORE_T0_S = 0.1
+"""Until t0 the master repeats its announcement this often (then once a second), so a station whose start
+subscriber came up after the first one still starts on time."""
+
+
+def process_age_s() -> float | None:
+    """Seconds since this process was exec'd (the kernel's start time, /proc/self/stat field 22; 10 ms
+    resolution), or None where /proc is missing."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # the command name may hold spaces
+        start_s = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22 of the whole line
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_s
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
 
 
 @contextlib.contextmanager
@@ -308,7 +323,22 @@ class StationRuntime:
             )
             for ch, key in outputs.items()
         }
+        # A station that learns t0 from the master listens before it says it is alive: the master announces
+        # as soon as every required role's token is up (`_announce_t0`).
+        self._start_got: queue.SimpleQueue[int] = queue.SimpleQueue()
+        self._start_sub = None
+        if t0_ns is None and required_roles is None:
+            self._start_sub = session.declare_subscriber(keys.start(run_id), self._on_start)
         self._token = session.liveliness().declare_token(keys.alive(run_id, station.role, station_id))
+        self.ready_s = process_age_s()
+        """Seconds from this process's exec to its liveliness token (None where /proc is missing)."""
+        self.signals.meta["ready_after_exec_s"] = self.ready_s
+        log.info(
+            "ready %.2f s after exec: %s alive on %s; waiting for t0",
+            -1.0 if self.ready_s is None else self.ready_s,
+            station_id,
+            keys.alive(run_id, station.role, station_id),
+        )
         # Presence of the other stations (liveliness), handed to the station in the loop thread.
         self._presence_sub = None
         if hasattr(station, "presence"):
@@ -352,32 +382,31 @@ class StationRuntime:
     def _publish(self, channel: str, msg: Message) -> None:
         self._pubs[channel].put(stamp_and_encode(msg, time.time_ns()))
 
+    def _on_start(self, sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), StartAnnouncement)
+            if msg.run_id == self.run_id:
+                self._start_got.put(msg.t0_ns)
+        except Rejected as exc:
+            self.signals.reject(exc.reason)
+
     def _wait_for_t0(self) -> int | None:
         """t0 from the command line, else from the master's announcement (the master makes it)."""
         if self.t0_ns is not None:
             return self.t0_ns
         if self.required_roles is not None:
             return self._announce_t0()
-        got: queue.SimpleQueue[int] = queue.SimpleQueue()
-
-        def on_start(sample) -> None:
-            try:
-                msg = decode(sample.payload.to_bytes(), StartAnnouncement)
-                if msg.run_id == self.run_id:
-                    got.put(msg.t0_ns)
-            except Rejected as exc:
-                self.signals.reject(exc.reason)
-
-        sub = self.session.declare_subscriber(keys.start(self.run_id), on_start)
         log.info("waiting for the master to announce t0 on %s", keys.start(self.run_id))
         try:
             while not self.stop.is_set():
                 try:
-                    return got.get(timeout=0.1)
+                    return self._start_got.get(timeout=0.1)
                 except queue.Empty:
                     continue
         finally:
-            sub.undeclare()
+            if self._start_sub is not None:
+                self._start_sub.undeclare()
+                self._start_sub = None
         return None
 
     def _announce_t0(self) -> int | None:
@@ -526,7 +555,7 @@ class StationRuntime:
         self.signals.meta["t0_ns"] = t0
         end_ns = t0 + self.duration_ns
         log.info("t0 = %d; running %.1f s at %.0f Hz", t0, self.duration_ns * 1e-9, 1e9 / self.period_ns)
-        next_announce = t0
+        next_announce = min(time.time_ns() + int(ANNOUNCE_BEFORE_T0_S * 1e9), t0)
         next_segment = t0 + int(SEGMENT_S * 1e9)
         writer = None
         if self.run_dir is not None:
@@ -584,6 +613,9 @@ class StationRuntime:
             self._release()
             now = time.time_ns()
             if now < next_tick:
+                if now >= next_announce:  # before t0: the master repeats it (ANNOUNCE_BEFORE_T0_S)
+                    self._announce()
+                    next_announce = min(now + int(ANNOUNCE_BEFORE_T0_S * 1e9), t0)
                 continue
             step_start = now
             cpu_start = time.thread_time_ns()

@@ -54,6 +54,7 @@ class CopilotStation:
         """Liveliness of the other stations: no slave → stop commanding."""
         if role == "slave":
             self._slave_present = present
+            self.signals.record("slave_present", now_ns, float(present))
 
     def step(self, now_ns: int, publish: Publish) -> None:
         t_s = (now_ns - self.t0_ns) * 1e-9

@@ -94,8 +94,9 @@ class SlaveStation:
             self.signals.record("copilot_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
             if self.safety.accept(msg, now_ns):
                 self.latest_copilot = msg
-        else:
-            self.safety.accept(msg, now_ns)  # the emergency stop
+        else:  # the emergency stop: when it was consumed, and whether it engages (1) or resets (0)
+            self.signals.record("estop_received", now_ns, float(msg.engaged))
+            self.safety.accept(msg, now_ns)
 
     def presence(self, role: str, station_id: str, present: bool, now_ns: int) -> None:
         """Liveliness of the other stations (authority fail-over)."""

@@ -424,13 +424,15 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
     workers = {k.removesuffix("_rerun_worker"): v for k, v in cpu.items() if k.endswith("_rerun_worker")}
     cpu = {k: v for k, v in cpu.items() if not k.endswith("_rerun_worker")}
     res = {"loop": m["loop"], "cpu_percent": cpu, "cpu_percent_rerun_worker": workers, "delay": m["delay"]}
-    rss, rss_worker = {}, {}
+    rss, rss_worker, ready = {}, {}, {}
     for role in ("master", "copilot", "slave"):
         f = out / "signals" / f"{role}.json"
         if f.exists():
             meta = msgspec.json.decode(f.read_bytes())["meta"]
+            ready[role] = meta.get("ready_after_exec_s")  # exec → liveliness token, waiting for t0
             rss[role] = meta.get("peak_rss_mb")
             rss_worker[role] = meta.get("rerun_worker_peak_rss_mb")  # the station's Rerun worker process
+    res["ready_after_exec_s"] = ready
     res["rss_mb"] = rss
     res["rss_mb_rerun_worker"] = rss_worker
     rec = out / "recording.rrd"
@@ -449,6 +451,18 @@ def run_up(scenario: Path, out: Path, duration_s: float, bare_rate_hz: float | N
             "realtime_priority": int(b.get("realtime_priority") or 0),
         }
     return res
+
+
+def bench_exec_baseline(repeats: int = 5) -> dict:
+    """The baseline of a station's time to readiness: exec of this interpreter to the exit of a process
+    that imports what every station needs (numpy, zenoh, msgspec) and nothing else (seconds)."""
+    code = "import msgspec, numpy, zenoh"
+    walls = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO_ROOT)
+        walls.append(time.perf_counter() - t)
+    return pct(np.asarray(walls))
 
 
 def bench_steps_alone(scenario: Path, duration_s: float) -> dict:
@@ -560,6 +574,7 @@ def run_bench(
             "release_late_us": delayed.get("ours_release_late_us"),
         }
     res["delay_error_ms"] = res["delay_100hz"]["error_ms"]  # the contract's figure: the paper's rate
+    res["exec_baseline_s"] = bench_exec_baseline()
     log.info("bench: full runs at 100 Hz and 1 kHz")
     res["up_100hz"] = run_up(_scenario_file(tmp, 100.0), tmp / "up_100hz", max(10.0, loop_s / 3), 100.0)
     res["up_1khz"] = run_up(_scenario_file(tmp, 1000.0), tmp / "up_1khz", loop_s, 1000.0)
@@ -624,6 +639,7 @@ def contract_summary(res: dict) -> dict:
         v for v in s["rss_mb_rerun_worker"].values() if v
     )
     s["rerun_mb_per_min_100hz"] = k100["rerun_mb_per_min"]
+    s["ready_after_exec_s"] = k100.get("ready_after_exec_s", {})
     return s
 
 
@@ -635,6 +651,7 @@ TARGETS = {
     "transport added at p99 (µs)": ("<=", 300.0),
     "delay error p99 (ms)": ("<=", 1.0),
     "offline real-time factor": (">=", 50.0),
+    "exec to readiness (s, each station)": ("<=", 2.0),
 }
 
 
@@ -813,6 +830,7 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
         return "met" if ok else "**missed**"
 
     steps = [s[f"{r}_step_us"]["p99"] for r in ("master", "copilot", "slave")]
+    ready = s.get("ready_after_exec_s") or {}
     budget = all(r["steps"] == r["budget_steps"] for r in res["training"].values())
     rows = [
         (
@@ -891,6 +909,13 @@ def write_benchmarks_md(res: dict, out_dir: Path) -> Path:
             verdict(
                 station_rss("master") <= 300 and station_rss("copilot") <= 300 and station_rss("slave") <= 500
             ),
+        ),
+        (
+            "exec to readiness (s), `teleop up` at 100 Hz: master / copilot / slave vs bare imports",
+            " / ".join(f(ready.get(r), 2) for r in ("master", "copilot", "slave"))
+            + f" vs {f(res['exec_baseline_s']['p50'], 2)}",
+            "≤ 2",
+            verdict(all((ready.get(r) or 1e9) <= 2.0 for r in ("master", "copilot", "slave"))),
         ),
         (
             "Rerun recording at 100 Hz (MB per minute)",

@@ -1,7 +1,9 @@
 """`teleop up`: a Zenoh router and the three stations as separate OS processes on this machine.
 
 The stations are started with exactly the commands the compose file runs (`python -m <station> ...`),
-with a shared `t0` a moment in the future, their logs streamed with a station prefix.
+their logs streamed with a station prefix. None is given a t0: the master announces it once every station
+it needs is alive (common.runtime.START_MARGIN_S later), so a slow start delays the run instead of
+cutting its first seconds.
 """
 
 from __future__ import annotations
@@ -19,9 +21,8 @@ from common.zenoh_net import wait_for_port
 
 log = logging.getLogger(__name__)
 
-STARTUP_MARGIN_S = 4.0
-"""t0 lies this far in the future when the stations start (PyBullet's import takes a while, and with
-`--viewer` each station waits for its Rerun worker to import Rerun and start)."""
+STARTUP_TIMEOUT_S = 120.0
+"""The stations' start (exec to t0) may take this long before the launcher gives up on the run."""
 
 
 class LaunchError(RuntimeError):
@@ -130,15 +131,14 @@ def launch(
                     f"the Zenoh router exited with code {router_proc.returncode} "
                     "(port in use, or a broken secure profile; see its log above)"
                 )
-        t0_ns = time.time_ns() + int(STARTUP_MARGIN_S * 1e9)
         roles = ["slave", "copilot", "master"] if copilot_enabled else ["slave", "master"]
         for role in roles:
             procs[role] = _spawn(
                 role,
-                station_command(role, scenario_path, router, out, run_id, t0_ns, duration_s, secure_dir),
+                station_command(role, scenario_path, router, out, run_id, None, duration_s, secure_dir),
                 env,
             )
-        deadline = t0_ns * 1e-9 + duration_s + 60.0
+        deadline = time.time() + STARTUP_TIMEOUT_S + duration_s + 60.0
         while procs:
             for role, p in list(procs.items()):
                 code = p.poll()

@@ -226,3 +226,14 @@ def test_up_fails_with_one_line_when_the_run_cannot_be_measured(tmp_path, monkey
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("teleop:")]
     assert len(err) == 1 and err[0].startswith("teleop: cannot compute metrics for")
     assert "never executed a master command" in err[0] and "stale=" in err[0]
+
+
+def test_up_stations_report_their_time_to_readiness(up_run):
+    """Each station records how long it took from exec to its liveliness token (teleop bench reports it;
+    its 2 s goal is a bench figure, not a test bound)."""
+    import msgspec
+
+    for role in ("master", "copilot", "slave"):
+        meta = msgspec.json.decode((up_run / "signals" / f"{role}.json").read_bytes())["meta"]
+        ready_s = meta["ready_after_exec_s"]
+        assert isinstance(ready_s, float) and 0.0 < ready_s < 120.0, (role, ready_s)

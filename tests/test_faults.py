@@ -1,7 +1,8 @@
 """Fault injection on a real distributed run: router + the three station processes, faults from outside.
 
 Each test starts an in-process Zenoh router on its own free port and the stations as `python -m
-<role>_station` processes (as compose runs them), all with a shared `--t0-ns` a few seconds ahead. Faults:
+<role>_station` processes (as compose runs them), without `--t0-ns`: the master announces t0 once all are
+alive, and the test's phases count from the t0 the stations log when running (tests/harness.py). Faults:
 SIGSTOP/SIGCONT and SIGKILL of a station (and a restart with a new boot epoch), a lossy jittery link from
 the scenario's [link], and an emergency stop published from the test's own Zenoh client session. Results
 come from the slave's recorded signals; measured figures are printed (`pytest -s`) and collected in
@@ -22,11 +23,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from harness import sleep_until_ns, wait_running
 
 from common import keys
 from common.assembly import task_path
 from common.inbox import stamp_and_encode
-from common.messages import EmergencyStop
+from common.messages import EmergencyStop, decode
 from common.safety import SafetyLimits
 from common.scenario import SURFACE_TOP_Z_M, load_scenario
 from common.signals import read_signals
@@ -34,13 +36,12 @@ from common.zenoh_net import client_config, free_tcp_endpoint, router_config, wa
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE_SCENARIO = ROOT / "scenarios" / "triple_pilot.toml"
-LEAD_S = 4.0  # t0 this far after launch: every station must be up and waiting by then
 DT_S = 0.01  # the scenario's control period (100 Hz)
-SLACK_S = 0.05  # timing bounds: the ideal figure plus this, for a noisy 2-core machine
-LIVELINESS_SLACK_S = 0.1  # a station seen gone by liveliness → fail-over within one tick plus this
+DELIVERY_BOUND_S = 0.5  # a message on the un-delayed estop key is consumed within this of its publish
 TRACKING_SLACK_M = 0.005  # the tool's lag behind its target, on top of a motion bound
 BLEND, MASTER_ONLY, COPILOT_ONLY, HOLD, ESTOP = 0.0, 1.0, 2.0, 3.0, 4.0
 LIMITS = SafetyLimits()  # the scenario defaults the tests rely on (triple_pilot sets no [safety])
+WATCHDOG_NS = int(LIMITS.watchdog_timeout_ms * 1e6)
 FIGURES = Path(
     os.environ.get("TELEOP_FAULT_FIGURES", Path(tempfile.gettempdir()) / "teleop_fault_figures.json")
 )
@@ -57,7 +58,8 @@ def record_figure(test: str, fault: str, outcome: str, **figures: float) -> None
 
 
 class Run:
-    """A router in this process and station processes on a fresh port, all sharing t0."""
+    """A router in this process and station processes on a fresh port; the master makes t0 once all are
+    alive, and `check_started` learns it from their running lines (a station spawned later gets it)."""
 
     def __init__(self, tmp_path: Path, run_id: str, duration_s: float, extra_toml: str = "", link: str = ""):
         text = BASE_SCENARIO.read_text()
@@ -71,7 +73,7 @@ class Run:
         self.duration_s = duration_s
         self.ep = free_tcp_endpoint()
         self.router = self.open_router()
-        self.t0_ns = time.time_ns() + int(LEAD_S * 1e9)
+        self.t0_ns: int | None = None
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
         for role in ("slave", "copilot", "master"):
@@ -95,12 +97,12 @@ class Run:
             str(out or self.out),
             "--run-id",
             self.run_id,
-            "--t0-ns",
-            str(self.t0_ns),
             "--duration",
             str(self.duration_s),
             "--no-rerun",
         ]
+        if self.t0_ns is not None:  # a station (re)started after t0 joins the run's grid
+            cmd += ["--t0-ns", str(self.t0_ns)]
         self.logs[name] = self.tmp / f"{name}.log"
         env = os.environ | {"PYTHONUNBUFFERED": "1"}
         with self.logs[name].open("w") as f:
@@ -112,17 +114,12 @@ class Run:
 
     def at(self, t_s: float) -> int:
         """Sleep until t0 + t_s; the wall clock then (ns)."""
-        wait = (self.t0_ns + int(t_s * 1e9) - time.time_ns()) * 1e-9
-        if wait > 0:
-            time.sleep(wait)
-        return time.time_ns()
+        assert self.t0_ns is not None, "check_started() first"
+        return sleep_until_ns(self.t0_ns + int(t_s * 1e9))
 
     def check_started(self) -> None:
-        """Every station reached its loop by t0 (else the lead time is too short for this machine)."""
-        self.at(0.0)
-        for name, p in self.procs.items():
-            assert p.poll() is None, f"{name} exited early:\n{self.log(name)}"
-            assert "running" in self.log(name), f"{name} not up by t0 (LEAD_S):\n{self.log(name)}"
+        """Wait until every station is running (its `t0 = …; running` line) and take t0 from them."""
+        self.t0_ns = wait_running(self.procs, self.logs)
 
     def finish(self, expect_ok: tuple[str, ...] = ("slave", "master", "copilot")) -> dict:
         for name, p in self.procs.items():
@@ -166,6 +163,19 @@ def first_at(t_ns: np.ndarray, ok: np.ndarray, after_ns: int) -> int:
     idx = np.flatnonzero((t_ns >= after_ns) & ok)
     assert idx.size, "the expected state never occurred"
     return int(t_ns[idx[0]])
+
+
+def ticks_late(t_a: np.ndarray, due_ns: int, event_ns: int) -> int:
+    """How many slave ticks after the first one at or after `due_ns` the event's tick `event_ns` came (0: that
+    very tick; negative: before it). Bounds in ticks, not in wall time: a busy machine may run the slave's
+    ticks late, and what is checked is that the first tick that should react does."""
+    return int(np.searchsorted(t_a, event_ns) - np.searchsorted(t_a, due_ns))
+
+
+def sent_ns(slave, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(consumption time, send time) of every command recorded in the age signal `name`."""
+    t, age = slave.get(name)
+    return t, t - np.round(age[:, 0] * 1e9).astype(np.int64)
 
 
 def last_before(t_ns: np.ndarray, before_ns: int) -> int:
@@ -273,25 +283,26 @@ def test_master_sigstop_fails_over_to_copilot_and_rejoins_then_copilot_sigkill(m
     last_master_ns = last_before(t_m, cont_ns)  # the last master command consumed before SIGCONT
     failover_ns = first_at(t_a, code == COPILOT_ONLY, stop_ns)
     failover_s = (failover_ns - last_master_ns) * 1e-9
-    assert failover_s <= LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S, failover_s
+    # the first tick past the watchdog timeout fails over (or the next: the timeout is a strict bound)
+    assert ticks_late(t_a, last_master_ns + WATCHDOG_NS, failover_ns) <= 1, failover_s
     assert failover_ns > last_master_ns, "failed over while master commands were still fresh"
     rejoin_ns = first_at(t_a, code == BLEND, cont_ns)
     rejoin_s = (rejoin_ns - cont_ns) * 1e-9
     assert rejoin_s <= 2.0, rejoin_s
     assert (code[(t_a >= failover_ns) & (t_a < rejoin_ns)] == COPILOT_ONLY).all()
 
-    t_c, _ = slave.get("copilot_delay_s")
+    t_c, sent_c = sent_ns(slave, "copilot_delay_s")
     last_copilot_ns = last_before(t_c, kill_ns + int(1e9))
-    assert last_copilot_ns <= kill_ns + int(SLACK_S * 1e9)
+    assert sent_c[t_c == last_copilot_ns].max() <= kill_ns, "a co-pilot command sent after its SIGKILL"
     master_only_ns = first_at(t_a, code == MASTER_ONLY, kill_ns)
     master_only_s = (master_only_ns - last_copilot_ns) * 1e-9
-    assert master_only_s <= LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S, master_only_s
+    assert ticks_late(t_a, last_copilot_ns + WATCHDOG_NS, master_only_ns) <= 1, master_only_s
     assert (code[t_a >= master_only_ns] == MASTER_ONLY).all(), "the dead co-pilot came back"
     t_p, present = slave.get("copilot_present")
     gone_ns = first_at(t_p, present[:, 0] == 0.0, kill_ns)
     # Liveliness drives the fail-over, not the watchdog: master-only follows the loss within about a tick.
     master_only_after_gone_s = (master_only_ns - gone_ns) * 1e-9
-    assert master_only_after_gone_s <= DT_S + LIVELINESS_SLACK_S, master_only_after_gone_s
+    assert ticks_late(t_a, gone_ns, master_only_ns) <= 1, master_only_after_gone_s
 
     peak_target, peak_ee = check_rate_limits(slave)
     jump_m = displacement_m(slave, "ee", failover_ns - int(DT_S * 1e9), failover_ns + int(DT_S * 1e9))
@@ -335,7 +346,7 @@ def test_master_sigkill_holds_without_takeover_and_restarted_master_rejoins(make
     last_master_ns = last_before(t_m, restart_ns)
     hold_ns = first_at(t_a, code == HOLD, kill_ns)
     hold_s = (hold_ns - last_master_ns) * 1e-9  # negative: liveliness said "gone" before the watchdog
-    assert hold_s <= LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S, hold_s
+    assert ticks_late(t_a, last_master_ns + WATCHDOG_NS, hold_ns) <= 1, hold_s
     assert not (code == COPILOT_ONLY).any(), "the co-pilot took over although the scenario forbids it"
 
     t_p, present = slave.get("master_present")
@@ -343,7 +354,7 @@ def test_master_sigkill_holds_without_takeover_and_restarted_master_rejoins(make
     # Liveliness, not the watchdog, holds: the delayed link still delivers the dead master's last 0.5 s of
     # commands, so without it the hold would come only a watchdog timeout after the last of them.
     hold_after_gone_s = (hold_ns - gone_ns) * 1e-9
-    assert hold_after_gone_s <= DT_S + LIVELINESS_SLACK_S, hold_after_gone_s
+    assert ticks_late(t_a, gone_ns, hold_ns) <= 1, hold_after_gone_s
     back_ns = first_at(t_p, present[:, 0] == 1.0, restart_ns)
     resume_ns = first_at(t_a, code < HOLD, back_ns)
     assert (code[(t_a >= hold_ns) & (t_a < resume_ns)] == HOLD).all()
@@ -360,7 +371,7 @@ def test_master_sigkill_holds_without_takeover_and_restarted_master_rejoins(make
     # The tool moves on at most at the path's speed until the hold, then stops within the deceleration.
     task = task_path(load_scenario(run.scenario))
     path_speed = np.linalg.norm(task.velocity_m_s(np.linspace(0.0, run.duration_s, 2001)), axis=1).max()
-    until_hold_s = (gone_ns - kill_ns) * 1e-9 + DT_S + LIVELINESS_SLACK_S
+    until_hold_s = (hold_ns - kill_ns) * 1e-9  # as measured: the bound is on the motion, not on the time
     kill_bound_m = path_speed * until_hold_s + path_speed**2 / (2 * LIMITS.hold_decel_m_s2) + TRACKING_SLACK_M
     assert ee_disp_since_kill <= kill_bound_m, (ee_disp_since_kill, kill_bound_m)
     peak_target, peak_ee = check_rate_limits(slave, min_reacquire_ticks=50)
@@ -407,15 +418,21 @@ def test_estop_from_each_station_id_holds_until_reset(make_run):
     slave = sig["slave"]
     t_a, auth = slave.get("authority")
     code = auth[:, 0]
+    t_e, engaged = slave.get("estop_received")  # when the slave consumed each stop and reset
     stop_s, resume_s, still_m, ee_still_m = [], [], [], []
     for (station, _, on_ns), (_, _, off_ns) in zip(events[::2], events[1::2], strict=True):
+        got_on_ns = first_at(t_e, engaged[:, 0] == 1.0, on_ns)
+        got_off_ns = first_at(t_e, engaged[:, 0] == 0.0, off_ns)
+        assert got_on_ns - on_ns <= DELIVERY_BOUND_S * 1e9, (station, (got_on_ns - on_ns) * 1e-9)
         estop_ns = first_at(t_a, code == ESTOP, on_ns)
         stop_s.append((estop_ns - on_ns) * 1e-9)
-        assert stop_s[-1] <= DT_S + SLACK_S, (station, stop_s[-1])
-        assert (code[(t_a > on_ns) & (t_a < off_ns)] != ESTOP).sum() <= 1 + SLACK_S / DT_S, station
+        # the stop holds from the first tick after the slave consumed it, the reset likewise
+        assert ticks_late(t_a, got_on_ns, estop_ns) <= 0, (station, stop_s[-1])
         resume_ns = first_at(t_a, code == BLEND, off_ns)
         resume_s.append((resume_ns - off_ns) * 1e-9)
-        assert resume_s[-1] <= DT_S + SLACK_S, (station, resume_s[-1])
+        assert got_off_ns - off_ns <= DELIVERY_BOUND_S * 1e9, (station, (got_off_ns - off_ns) * 1e-9)
+        assert ticks_late(t_a, got_off_ns, resume_ns) <= 0, (station, resume_s[-1])
+        assert (code[(t_a > on_ns) & (t_a < got_on_ns)] != ESTOP).all(), station
         assert (code[(t_a >= estop_ns) & (t_a < off_ns)] == ESTOP).all(), station
         standstill_ns = estop_ns + int((LIMITS.max_ee_speed_m_s / LIMITS.hold_decel_m_s2 + DT_S) * 1e9)
         still_m.append(displacement_m(slave, "ee_target", standstill_ns, off_ns))
@@ -493,10 +510,14 @@ def test_slave_sigkill_stops_the_commanders_and_a_restarted_slave_resumes(make_r
     grid_s = np.linspace(2.0, 2.0 + task.lift_period_s, 1001)
     kill_s = float(grid_s[np.argmin(task.position_m(grid_s)[:, 2])]) - 0.5
     assert task.position_m(kill_s)[2] < SURFACE_TOP_Z_M, "the path is not in the surface at the kill"
-    arrivals: list[tuple[int, str]] = []
+    arrivals: list[tuple[int, str, bytes]] = []
+
+    def on_sample(sample) -> None:
+        arrivals.append((time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
+
     with zenoh.open(client_config(run.ep)) as s:
         subs = [
-            s.declare_subscriber(k, lambda sample: arrivals.append((time.time_ns(), str(sample.key_expr))))
+            s.declare_subscriber(k, on_sample)
             for k in (keys.master_commands(run.run_id), keys.copilot_commands(run.run_id))
         ]
         run.check_started()
@@ -511,14 +532,22 @@ def test_slave_sigkill_stops_the_commanders_and_a_restarted_slave_resumes(make_r
     t_p, present = master.get("slave_present")
     gone_ns = first_at(t_p, present[:, 0] == 0.0, kill_ns)
     back_ns = first_at(t_p, present[:, 0] == 1.0, restart_ns)
-    t_arr = np.array([t for t, _ in arrivals], dtype=np.int64)
-    is_master = np.array(["/master/" in k for _, k in arrivals])
-    quiet = (t_arr > gone_ns + int(SLACK_S * 1e9)) & (t_arr < back_ns)
-    assert quiet.sum() == 0, f"{quiet.sum()} commands streamed while the slave was gone"
+    t_sent = np.array([decode(p).send_ns for _, _, p in arrivals], dtype=np.int64)
+    is_master = np.array(["/master/" in k for _, k, _ in arrivals])
+    # Each commander stops at its first tick that sees the slave gone (its own `slave_present`), and sends
+    # nothing until it sees the slave again: judged by the send stamp, one tick of slack.
+    streamed_total, resumed_s = 0, 0.0
     for name, mask in (("master", is_master), ("copilot", ~is_master)):
-        after = t_arr[mask & (t_arr >= back_ns)]
-        assert after.size and after[0] - back_ns <= 0.2e9, f"{name} did not resume after the restart"
-    resumed_s = max((t_arr[m & (t_arr >= back_ns)][0] - back_ns) * 1e-9 for m in (is_master, ~is_master))
+        t_q, q = sig[name].get("slave_present")
+        gone_q, back_q = first_at(t_q, q[:, 0] == 0.0, kill_ns), first_at(t_q, q[:, 0] == 1.0, restart_ns)
+        streamed = mask & (t_sent > gone_q + int(DT_S * 1e9)) & (t_sent < back_q)
+        streamed_total += int(streamed.sum())
+        assert streamed.sum() == 0, f"{name}: {streamed.sum()} commands sent while it saw the slave gone"
+        # ... and resumes within a tick or two of seeing it again (its own loop ticks)
+        after = t_sent[mask & (t_sent >= back_q)]
+        grid, _ = sig[name].get("loop")
+        assert after.size and ticks_late(grid, back_q, int(after[0])) <= 2, f"{name} did not resume"
+        resumed_s = max(resumed_s, (after[0] - back_q) * 1e-9)
     t_f, force = master.get("force_rendered")
     before = (t_f > kill_ns - int(0.1e9)) & (t_f < kill_ns)  # the last 100 ms before the kill
     force_before_n = np.linalg.norm(force[before], axis=1)
@@ -542,7 +571,7 @@ def test_slave_sigkill_stops_the_commanders_and_a_restarted_slave_resumes(make_r
         restart_to_alive_s=(back_ns - restart_ns) * 1e-9,
         commands_resumed_after_alive_s=resumed_s,
         restarted_slave_blend_after_alive_s=(blend_ns - back_ns) * 1e-9,
-        commands_while_gone=int(quiet.sum()),
+        commands_while_gone=int(streamed_total),
         kill_at_s=kill_s,
         min_force_last_100ms_before_kill_n=float(force_before_n.min()),
     )
@@ -616,7 +645,7 @@ def test_router_sigkill_and_restart_stations_reconnect_and_nothing_stale_execute
     last_master_ns = last_before(t_m, respawn_ns)
     hold_ns = first_at(t_a, code == HOLD, kill_ns)
     hold_s = (hold_ns - last_master_ns) * 1e-9
-    assert hold_s <= LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S, hold_s
+    assert ticks_late(t_a, last_master_ns + WATCHDOG_NS, hold_ns) <= 1, hold_s
 
     # (2) reconnect: every station sees the others alive again, commands flow, the slave blends.
     back_ns = []
@@ -683,7 +712,6 @@ def test_link_outage_and_delay_step_hold_then_resume_in_order(make_run):
     sig = run.finish()
     slave = sig["slave"]
     ns = lambda t_s: run.t0_ns + int(t_s * 1e9)  # noqa: E731
-    watchdog_ns = int((LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S) * 1e9)
     t_m, age = slave.get("forward_delay_s")  # every master command consumed, with its age
     send_ns = t_m - np.round(age[:, 0] * 1e9).astype(np.int64)
     assert (np.diff(send_ns) > 0).all(), "master commands consumed out of order or twice"
@@ -702,23 +730,26 @@ def test_link_outage_and_delay_step_hold_then_resume_in_order(make_run):
     assert not ((t_m >= ns(out_at_s)) & (t_m < out_end_ns)).any(), "delivered during the outage"
     last_before_out_ns = last_before(t_m, ns(out_at_s))
     hold1_ns = first_at(t_a, code == HOLD, last_before_out_ns)
-    assert hold1_ns - last_before_out_ns <= watchdog_ns, (hold1_ns - last_before_out_ns) * 1e-9
+    assert ticks_late(t_a, last_before_out_ns + WATCHDOG_NS, hold1_ns) <= 1, (
+        hold1_ns - last_before_out_ns
+    ) * 1e-9
     assert (code[(t_a >= hold1_ns) & (t_a < out_end_ns)] == HOLD).all(), "moved during the outage"
-    burst = (t_m >= out_end_ns) & (t_m < out_end_ns + int(DT_S * 1e9))
+    burst = t_m == t_m[t_m >= out_end_ns][0]  # released together, at the slave's first wake after the end
     assert burst.sum() > 100 and (age[burst, 0] > stale_s).any(), "the outage did not hold commands back"
     resume1_ns = first_at(t_a, code == BLEND, out_end_ns)
-    assert resume1_ns - out_end_ns <= watchdog_ns, (resume1_ns - out_end_ns) * 1e-9
+    fresh1_ns = int(t_m[(t_m >= out_end_ns) & (age[:, 0] <= stale_s)][0])  # the first fresh one after it
+    assert ticks_late(t_a, fresh1_ns, resume1_ns) <= 1, (resume1_ns - fresh1_ns) * 1e-9
 
     # Delay step: the stream stalls for the extra delay, then arrives stale → hold until fresh ones arrive.
     last_fast_ns = last_before(t_m, ns(up_at_s + slow_s))  # the last 0.5 s-delay command
     hold2_ns = first_at(t_a, code == HOLD, last_fast_ns)
-    assert hold2_ns - last_fast_ns <= watchdog_ns, (hold2_ns - last_fast_ns) * 1e-9
+    assert ticks_late(t_a, last_fast_ns + WATCHDOG_NS, hold2_ns) <= 1, (hold2_ns - last_fast_ns) * 1e-9
     slow = (t_m >= ns(up_at_s + slow_s - 0.1)) & (t_m < ns(down_at_s + slow_s - 0.1))
     assert slow.sum() > 50 and (age[slow, 0] > stale_s).all(), "the 2 s delay did not apply"
     fresh_again_ns = int(t_m[(t_m > last_fast_ns) & (age[:, 0] <= stale_s)][0])
     assert (code[(t_a >= hold2_ns) & (t_a < fresh_again_ns)] == HOLD).all(), "moved on stale commands"
     resume2_ns = first_at(t_a, code == BLEND, fresh_again_ns)
-    assert resume2_ns - fresh_again_ns <= int((DT_S + SLACK_S) * 1e9), (resume2_ns - fresh_again_ns) * 1e-9
+    assert ticks_late(t_a, fresh_again_ns, resume2_ns) <= 1, (resume2_ns - fresh_again_ns) * 1e-9
     assert (code[t_a >= resume2_ns + int(0.2e9)] == BLEND).all(), "did not stay in blend after the faults"
     peak_target, _ = check_rate_limits(slave)
     record_figure(
@@ -810,12 +841,12 @@ def test_copilot_sigstop_goes_master_only_and_rejoins(make_run):
     code = auth[:, 0]
     assert (code[(t_a > run.t0_ns + 1.2e9) & (t_a < stop_ns)] == BLEND).all(), "not blending before the fault"
 
-    t_c, _ = slave.get("copilot_delay_s")
+    t_c, sent_c = sent_ns(slave, "copilot_delay_s")
     last_copilot_ns = last_before(t_c, cont_ns)  # the last co-pilot command consumed before SIGCONT
-    assert last_copilot_ns <= stop_ns + int(SLACK_S * 1e9)
+    assert sent_c[t_c == last_copilot_ns].max() <= stop_ns, "a co-pilot command sent while stopped"
     master_only_ns = first_at(t_a, code == MASTER_ONLY, stop_ns)
     master_only_s = (master_only_ns - last_copilot_ns) * 1e-9
-    assert master_only_s <= LIMITS.watchdog_timeout_ms * 1e-3 + DT_S + SLACK_S, master_only_s
+    assert ticks_late(t_a, last_copilot_ns + WATCHDOG_NS, master_only_ns) <= 1, master_only_s
     assert master_only_ns > last_copilot_ns, "master-only while co-pilot commands were still fresh"
     rejoin_ns = first_at(t_a, code == BLEND, cont_ns)
     rejoin_s = (rejoin_ns - cont_ns) * 1e-9

@@ -13,6 +13,7 @@ are printed (`pytest -s`).
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -20,8 +21,10 @@ import threading
 import time
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import zenoh
+from harness import sleep_until_ns, wait_running
 
 from common import keys
 from common.safety import SafetyLimits
@@ -30,11 +33,11 @@ from common.zenoh_net import client_config, free_tcp_endpoint, router_config
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE_SCENARIO = ROOT / "scenarios" / "triple_pilot.toml"
-LEAD_S = 4.0
 DURATION_S = 5.5
 DT_S = 0.01  # the scenario's control period (100 Hz)
 FORWARD_DELAY_S = 0.5  # triple_pilot's [link] forward_delay_s
 LIMITS = SafetyLimits()  # triple_pilot sets no [safety]
+BLEND = 0.0  # the slave's authority code
 PACED_RATE_HZ = 5000.0
 PHASES_S = {"paced": (1.0, 2.0), "full": (2.3, 3.3)}  # task time of each flood phase
 # Phase A (paced flood): the figure is what the issue asks to report; the bound only catches a collapse.
@@ -63,8 +66,10 @@ def flood(pub, replays: list[bytes], end_ns: int, rate_hz: float | None, counts:
     counts["sent"] += k
 
 
-def run_once(tmp_path: Path, name: str, with_flood: bool) -> tuple[dict, int, dict[str, dict[str, int]]]:
-    """One run; returns (signals, t0_ns, per phase: sent, replays, junk)."""
+def run_stations(tmp_path: Path, name: str, duration_s: float, during) -> tuple[dict, int, object]:
+    """One run of the scenario (router in this process, the three stations as processes, started without
+    `--t0-ns`: the master makes t0 once all are alive). `during(session, run_id, t0_ns)` runs on this
+    test's own client session once every station is running; returns (signals, t0_ns, what it returned)."""
     ep = free_tcp_endpoint()
     run_id = f"flood-{name}"
     out = tmp_path / name
@@ -72,54 +77,57 @@ def run_once(tmp_path: Path, name: str, with_flood: bool) -> tuple[dict, int, di
     scenario.write_text(BASE_SCENARIO.read_text())
     router = zenoh.open(router_config(ep))
     procs: dict[str, subprocess.Popen] = {}
-    counts = {phase: {"sent": 0, "replays": 0, "junk": 0} for phase in PHASES_S}
-    t0_ns = time.time_ns() + int(LEAD_S * 1e9)
+    logs = {role: tmp_path / f"{name}-{role}.log" for role in ("slave", "copilot", "master")}
     try:
         env = os.environ | {"PYTHONUNBUFFERED": "1"}
-        for role in ("slave", "copilot", "master"):
-            cmd = [sys.executable, "-m", f"{role}_station", "--scenario", str(scenario), "--router", ep]
-            cmd += ["--out", str(out), "--run-id", run_id, "--t0-ns", str(t0_ns)]
-            cmd += ["--duration", str(DURATION_S), "--no-rerun"]
-            with (tmp_path / f"{name}-{role}.log").open("w") as f:
-                procs[role] = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT)
         with zenoh.open(client_config(ep)) as s:
-            captured: list[bytes] = []
-            lock = threading.Lock()
-
-            def capture(sample) -> None:
-                with lock:
-                    if len(captured) < 50:
-                        captured.append(sample.payload.to_bytes())
-
-            sub = s.declare_subscriber(keys.master_commands(run_id), capture)
-            pub = s.declare_publisher(keys.master_command(run_id))
-
-            def at(t_s: float) -> int:
-                wait_s = (t0_ns + int(t_s * 1e9) - time.time_ns()) * 1e-9
-                if wait_s > 0:
-                    time.sleep(wait_s)
-                return t0_ns + int(t_s * 1e9)
-
-            at(PHASES_S["paced"][0])
-            sub.undeclare()
-            with lock:
-                replays = list(captured)
-            assert replays, "captured no master command to replay"
-            if with_flood:
-                for phase, rate_hz in (("paced", PACED_RATE_HZ), ("full", None)):
-                    at(PHASES_S[phase][0])
-                    flood(pub, replays, t0_ns + int(PHASES_S[phase][1] * 1e9), rate_hz, counts[phase])
+            for role in ("slave", "copilot", "master"):
+                cmd = [sys.executable, "-m", f"{role}_station", "--scenario", str(scenario), "--router", ep]
+                cmd += ["--out", str(out), "--run-id", run_id, "--duration", str(duration_s), "--no-rerun"]
+                with logs[role].open("w") as f:
+                    procs[role] = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT)
+            t0_ns = wait_running(procs, logs)
+            result = during(s, run_id, t0_ns)
             for role, p in procs.items():
-                p.wait(timeout=DURATION_S + LEAD_S + 30)
-                log = (tmp_path / f"{name}-{role}.log").read_text()
-                assert p.returncode == 0, f"{name}: {role} exited {p.returncode}:\n{log}"
+                p.wait(timeout=duration_s + 60)
+                assert p.returncode == 0, f"{name}: {role} exited {p.returncode}:\n{logs[role].read_text()}"
     finally:
         for p in procs.values():
             if p.poll() is None:
                 p.kill()
                 p.wait()
         router.close()
-    return read_signals(out), t0_ns, counts
+    return read_signals(out), t0_ns, result
+
+
+def run_once(tmp_path: Path, name: str, with_flood: bool) -> tuple[dict, int, dict[str, dict[str, int]]]:
+    """One run; returns (signals, t0_ns, per phase: sent, replays, junk)."""
+
+    def during(s, run_id: str, t0_ns: int) -> dict[str, dict[str, int]]:
+        counts = {phase: {"sent": 0, "replays": 0, "junk": 0} for phase in PHASES_S}
+        captured: list[bytes] = []
+        lock = threading.Lock()
+
+        def capture(sample) -> None:
+            with lock:
+                if len(captured) < 50:
+                    captured.append(sample.payload.to_bytes())
+
+        sub = s.declare_subscriber(keys.master_commands(run_id), capture)
+        pub = s.declare_publisher(keys.master_command(run_id))
+        at = lambda t_s: sleep_until_ns(t0_ns + int(t_s * 1e9))  # noqa: E731
+        at(PHASES_S["paced"][0])
+        sub.undeclare()
+        with lock:
+            replays = list(captured)
+        assert replays, "captured no master command to replay"
+        if with_flood:
+            for phase, rate_hz in (("paced", PACED_RATE_HZ), ("full", None)):
+                at(PHASES_S[phase][0])
+                flood(pub, replays, t0_ns + int(PHASES_S[phase][1] * 1e9), rate_hz, counts[phase])
+        return counts
+
+    return run_stations(tmp_path, name, DURATION_S, during)
 
 
 def extra_latency_s(slave, t0_ns: int, from_s: float, to_s: float, min_samples: int = 11) -> np.ndarray:
@@ -183,3 +191,142 @@ def test_flood_on_the_master_key_is_rejected_and_latency_reported(tmp_path):
     phase, _, p99_base, p99_flood, n_flood, n_base, blend = rows[0]
     assert p99_flood - p99_base <= EXTRA_P99_BOUND_S, (phase, p99_flood, p99_base)
     assert n_flood >= 0.95 * n_base and blend >= 0.95, (phase, n_flood, n_base, blend)
+
+
+# ---------------------------------------------------------------- forged copies on every key
+
+FORGE_RUN_S = 9.0
+FORGE_S = (1.5, 7.5)  # task time of the flood: 6 s
+FORGE_RATE_HZ = 4000.0  # payloads per second over all keys (the issue: about 3,500)
+FORGE_KINDS = ("noise", "empty", "truncated", "flipped", "replay", "nan", "inf", "huge", "unknown_field")
+ZEROS_EVERY = 400  # one payload in this many is 2 MB of zeros
+ZEROS_BYTES = 2_000_000
+
+
+def _every_number(obj, value: float):
+    """`obj` (decoded MessagePack) with every number, at any depth, replaced by `value`."""
+    if isinstance(obj, dict):
+        return {k: _every_number(v, value) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_every_number(v, value) for v in obj]
+    if isinstance(obj, (int, float)) and not isinstance(obj, bool):
+        return value
+    return obj
+
+
+def forge(rng: np.random.Generator, kind: str, genuine: bytes) -> bytes:
+    """One bad payload of `kind` made from a genuine one heard on the same key."""
+    if kind == "noise":
+        return rng.bytes(int(rng.integers(1, 300)))
+    if kind == "empty":
+        return b""
+    if kind == "truncated":
+        return genuine[: int(rng.integers(len(genuine)))]
+    if kind == "flipped":  # three bytes changed: a copy that may still decode, with another epoch or seq
+        b = bytearray(genuine)
+        for i in rng.choice(len(b), size=min(3, len(b)), replace=False):
+            b[i] ^= int(rng.integers(1, 256))
+        return bytes(b)
+    if kind == "replay":
+        return genuine
+    d = msgspec.msgpack.decode(genuine)
+    if kind == "unknown_field":
+        return msgspec.msgpack.encode(d | {"unknown_field": 1.0})
+    value = {"nan": math.nan, "inf": math.inf * float(rng.choice([-1, 1])), "huge": 1e308}[kind]
+    return msgspec.msgpack.encode(_every_number(d, value))
+
+
+def forged_flood(s, t0_ns: int) -> dict:
+    """From FORGE_S[0] to FORGE_S[1]: on every key heard under teleop/** (from the other sessions), bad
+    copies of what was last heard on it, FORGE_KINDS in turn and now and then 2 MB of zeros, paced to
+    FORGE_RATE_HZ. Returns what was sent, per key and per kind."""
+    heard: dict[str, list[bytes]] = {}
+    lock = threading.Lock()
+
+    def on_sample(sample) -> None:
+        with lock:
+            ring = heard.setdefault(str(sample.key_expr), [])
+            ring.append(sample.payload.to_bytes())
+            del ring[:-16]
+
+    sub = s.declare_subscriber("teleop/**", on_sample, allowed_origin=zenoh.Locality.REMOTE)
+    rng = np.random.default_rng(20261222)
+    per_key: dict[str, int] = {}
+    per_kind = dict.fromkeys((*FORGE_KINDS, "zeros_2mb"), 0)
+    start_ns = sleep_until_ns(t0_ns + int(FORGE_S[0] * 1e9))
+    end_ns = t0_ns + int(FORGE_S[1] * 1e9)
+    k = 0
+    while (now_ns := time.time_ns()) < end_ns:
+        if k >= (now_ns - start_ns) * 1e-9 * FORGE_RATE_HZ:
+            time.sleep(0.0005)
+            continue
+        with lock:
+            keys_heard = sorted(heard)
+            key = keys_heard[k % len(keys_heard)]
+            genuine = heard[key][int(rng.integers(len(heard[key])))]
+        if k % ZEROS_EVERY == ZEROS_EVERY - 1:
+            kind, payload = "zeros_2mb", bytes(ZEROS_BYTES)
+        else:
+            kind = FORGE_KINDS[(k // len(keys_heard)) % len(FORGE_KINDS)]
+            payload = forge(rng, kind, genuine)
+        s.put(key, payload)
+        per_key[key] = per_key.get(key, 0) + 1
+        per_kind[kind] += 1
+        k += 1
+    sub.undeclare()
+    return {
+        "sent": k,
+        "seconds": (time.time_ns() - start_ns) * 1e-9,
+        "per_key": per_key,
+        "per_kind": per_kind,
+    }
+
+
+def test_forged_copies_on_every_key_change_nothing(tmp_path):
+    """Issue 17: a client on the router floods every key it hears under teleop/** with random noise, empty,
+    truncated and 3-byte-changed copies of genuine messages, verbatim replays, copies with every number
+    NaN, ±Inf or 1e308, copies with an unknown field and now and then 2 MB of zeros, 4,000 payloads/s for
+    6 s. No single one may drive the slave: its final command stays within 1.2× the clean run's error +
+    2 mm, and it blends on every tick (its other modes are fail-overs and holds)."""
+    from common.metrics import compute_metrics
+
+    clean, clean_t0, _ = run_stations(tmp_path, "clean", FORGE_RUN_S, lambda s, run_id, t0: None)
+    flooded, t0_ns, sent = run_stations(
+        tmp_path, "forged", FORGE_RUN_S, lambda s, run_id, t0: forged_flood(s, t0)
+    )
+    rate = sent["sent"] / sent["seconds"]
+    assert rate >= 3500 and sent["seconds"] >= 5.9, sent
+    receivers = {  # each genuine stream's key, and the station that subscribes to it
+        keys.master_command("flood-forged"): "slave",
+        keys.copilot_command("flood-forged"): "slave",
+        keys.slave_state("flood-forged"): "master",
+    }
+    for key in receivers:
+        assert sent["per_key"].get(key, 0) > 0.2 * sent["sent"], (key, sent["per_key"])
+
+    err = {}
+    for name, sig in (("clean", clean), ("forged", flooded)):
+        err[name] = compute_metrics(sig)["rmse_x"]["final_vs_ref"]
+    slave = flooded["slave"]
+    t_a, auth = slave.get("authority")
+    code = auth[:, 0]
+    first_blend = int(np.flatnonzero(code == BLEND)[0])
+    # Up to 0.1 s before the end: every station stops at the run's end, and the slave's last ticks may
+    # already see the master's liveliness gone.
+    judged = code[first_blend : int(np.searchsorted(t_a, t0_ns + int((FORGE_RUN_S - 0.1) * 1e9)))]
+    flood_ticks = int(((t_a >= t0_ns + int(FORGE_S[0] * 1e9)) & (t_a < t0_ns + int(FORGE_S[1] * 1e9))).sum())
+    rejected = {role: dict(flooded[role].rejected) for role in ("master", "copilot", "slave")}
+    print(
+        f"\n[forged flood] {sent['sent']} payloads in {sent['seconds']:.2f} s ({rate:.0f}/s) on"
+        f" {len(sent['per_key'])} keys {sent['per_key']}, per kind {sent['per_kind']}; rejected {rejected};"
+        f" final_vs_ref x RMSE clean {err['clean'] * 1e3:.2f} mm, flooded {err['forged'] * 1e3:.2f} mm;"
+        f" slave ticks judged {judged.size} (during the flood {flood_ticks}), not in blend"
+        f" {int((judged != BLEND).sum())}"
+    )
+    assert flood_ticks >= 0.9 * (FORGE_S[1] - FORGE_S[0]) / DT_S, flood_ticks
+    assert (judged == BLEND).all(), f"left blend on {int((judged != BLEND).sum())} of {judged.size} ticks"
+    assert err["forged"] <= 1.2 * err["clean"] + 0.002, err
+    # the receivers counted the flood, by reason: at least everything undecodable or out of range
+    for role in ("slave", "master"):
+        to_it = sum(n for key, n in sent["per_key"].items() if receivers.get(key) == role)
+        assert sum(rejected[role].values()) >= 0.5 * to_it, (role, to_it, rejected[role])

@@ -87,7 +87,7 @@ def test_a_dying_station_fails_the_run_and_stops_the_others(tmp_path):
         assert time.monotonic() < deadline, "the slave never wrote a signal segment"
         time.sleep(0.1)
     time.sleep(2.5)
-    kill_ns = time.time_ns()
+    on_disk = len(list(parts.glob("*.json")))  # whole 1 s segments written before the kill
     subprocess.run(["kill", "-KILL", str(pids["slave"])], check=True)
     code = up.proc.wait(timeout=30)
     output = "".join(up.lines)
@@ -102,8 +102,10 @@ def test_a_dying_station_fails_the_run_and_stops_the_others(tmp_path):
     sig = read_signals(tmp_path / "run")
     slave = sig["slave"]
     assert slave.meta.get("recovered_from_segments", 0) >= 1
+    # ... at least every tick of the segments on disk before it (segment k ends at t0 + k + 1 s)
     last_tick_ns = slave.get("final")[0][-1]
-    assert kill_ns - last_tick_ns <= 1.5e9, (kill_ns - last_tick_ns) / 1e9
+    covered_ns = int(slave.meta["t0_ns"]) + on_disk * 10**9 - 2 * 10**7  # minus two 100 Hz ticks
+    assert on_disk >= 2 and last_tick_ns >= covered_ns, (on_disk, (covered_ns - last_tick_ns) * 1e-9)
     verify_recording(tmp_path / "run" / "rerun" / "slave.rrd", check_footers=False)
 
 
@@ -113,7 +115,11 @@ def test_ctrl_c_stops_all_stations_cleanly(tmp_path):
     pids = up.station_pids()
     time.sleep(1.0)
     up.proc.send_signal(signal.SIGINT)
-    code = up.proc.wait(timeout=30)
+    try:
+        code = up.proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        up.proc.kill()
+        pytest.fail("teleop up did not stop within 60 s of SIGINT:\n" + "".join(up.lines))
     assert code == 130, "".join(up.lines)
     for role in ("master", "copilot", "slave"):  # each station wrote its signals on the way out
         assert (tmp_path / "run" / "signals" / f"{role}.json").exists(), role

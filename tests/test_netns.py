@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from harness import sleep_until_ns, wait_running
 
 from common.safety import SafetyLimits
 from common.signals import read_signals
@@ -28,7 +29,6 @@ SUBNET = "10.199.0"
 ROUTER_IP = f"{SUBNET}.1"
 ROUTER_EP = f"tcp/{ROUTER_IP}:7447"
 ROLES = ("slave", "copilot", "master")
-LEAD_S = 5.0  # t0 this far after launch: router and stations up by then
 DT_S = 0.01
 BLEND, MASTER_ONLY, COPILOT_ONLY, HOLD = 0.0, 1.0, 2.0, 3.0
 LIMITS = SafetyLimits()
@@ -132,7 +132,6 @@ def test_partition_of_the_master_host_holds_then_recovers(hosts, tmp_path):
         procs["router"] = hosts.popen(
             "router", [sys.executable, "-m", "teleop.router", "--listen", ROUTER_EP], logs["router"]
         )
-        t0_ns = time.time_ns() + int(LEAD_S * 1e9)
         for role in ROLES:
             cmd = [
                 sys.executable,
@@ -143,21 +142,15 @@ def test_partition_of_the_master_host_holds_then_recovers(hosts, tmp_path):
                 "--router",
                 ROUTER_EP,
             ]
-            cmd += ["--out", str(tmp_path / "run"), "--run-id", "netns", "--t0-ns", str(t0_ns)]
+            cmd += ["--out", str(tmp_path / "run"), "--run-id", "netns"]
             cmd += ["--duration", str(duration_s), "--no-rerun"]
             procs[role] = hosts.popen(role, cmd, logs[role])
+        # the master makes t0 once all are alive; phases count from the t0 they log when running
+        t0_ns = wait_running({r: procs[r] for r in ROLES}, logs)
 
         def at(t_s: float) -> int:
-            wait_s = (t0_ns + int(t_s * 1e9) - time.time_ns()) * 1e-9
-            if wait_s > 0:
-                time.sleep(wait_s)
-            return time.time_ns()
+            return sleep_until_ns(t0_ns + int(t_s * 1e9))
 
-        at(0.0)
-        for name, p in procs.items():
-            assert p.poll() is None, f"{name} exited early:\n{logs[name].read_text()}"
-        for role in ROLES:
-            assert "running" in logs[role].read_text(), f"{role} not up by t0:\n{logs[role].read_text()}"
         at(2.0)
         down_ns = hosts.link("master", "down")
         at(2.0 + PARTITION_S)
