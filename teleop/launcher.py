@@ -113,6 +113,10 @@ def launch(
     authentication, usrpwd, ACL); `router` must then be a tls/ endpoint.
     """
     out.mkdir(parents=True, exist_ok=True)
+    if threading.current_thread() is threading.main_thread():
+        # A shell starts a background job with SIGINT ignored and Python keeps an inherited SIG_IGN:
+        # Ctrl-C or `kill -INT` must still stop the run (and the stations, below).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     env = os.environ | {"PYTHONUNBUFFERED": "1"} | (extra_env or {})
     procs: dict[str, subprocess.Popen] = {}
     router_proc = None
