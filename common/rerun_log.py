@@ -78,6 +78,7 @@ log = logging.getLogger(__name__)
 APPLICATION_ID = "teleop"
 ROBOT_ENTITY = "world/robot"
 JOINT_TRANSFORMS_ENTITY = "world/robot/joint_transforms"  # + "/<joint name>", one Transform3D each
+WORLD_FRAME_ENTITY = "frames/robot_base"  # the edge from `tf#/world` to the URDF's root link
 TIMELINE = "time"
 TASK_TIMELINE = "task_time"
 TEXT_LEVELS = ("CRITICAL", "ERROR", "WARN", "INFO", "DEBUG", "TRACE")
@@ -732,6 +733,7 @@ class _Back:
         self._joint_names: tuple[str, ...] | None = None
         self._synced_ns: tuple[int | None, int | None] = (None, None)  # time last given to rec.set_time
         self._warned_joints = False
+        self._styled: set[str] = set()  # entities whose static style was logged
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=cfg.run_id)
         rec.set_log_time_enabled(False)  # `time` already is the wall clock; saves 8 bytes a row
         sinks: list[Any] = []
@@ -757,7 +759,7 @@ class _Back:
         self._rec: Any = rec if sinks else None
         if not sinks:
             return
-        rec.set_sinks(*sinks)
+        rec.set_sinks(*sinks, default_blueprint=viewer_blueprint())
         if self.grpc_url is not None:
             try:
                 rr.serve_web_viewer(web_port=cfg.web_port, open_browser=False, connect_to=self.grpc_url)
@@ -782,24 +784,15 @@ class _Back:
             return
         import numpy as np
         import pyarrow as pa
-        import rerun as rr
 
         groups: dict[tuple[int, ...], list[tuple[str, Any, pa.Array]]] = {}
         for entity, kind, t_ns, values in batch.columns:
-            if kind == _SCALAR:
-                arr = _list_of_one(pa.array(np.asarray(values, dtype=np.float64)))
-                desc = rr.Scalars.descriptor_scalars()
-            elif kind == _POINT:
-                flat = pa.array(np.asarray(values, dtype=np.float32))
-                arr = _list_of_one(pa.FixedSizeListArray.from_arrays(flat, 3))
-                desc = rr.Points3D.descriptor_positions()
-            else:  # _STRIP: one (n, 3) float32 array per row
-                sizes = np.fromiter((len(v) for v in values), dtype=np.int32, count=len(values))
-                points = pa.FixedSizeListArray.from_arrays(pa.array(np.concatenate(values).ravel()), 3)
-                offsets = pa.array(np.concatenate(([0], np.cumsum(sizes))).astype(np.int32))
-                arr = _list_of_one(pa.ListArray.from_arrays(offsets, points))
-                desc = rr.LineStrips3D.descriptor_strips()
-            groups.setdefault(tuple(t_ns), []).append((entity, desc, arr))
+            if entity not in self._styled:  # once per entity: its name and colour (static)
+                self._styled.add(entity)
+                style = entity_style(entity, kind)
+                if style is not None:
+                    self._rec.log(entity, style, static=True)
+            groups.setdefault(tuple(t_ns), []).append((entity, *component_column(kind, values)))
         if batch.joint_t_ns:
             if self._urdf_tree is None:
                 if not self._warned_joints:  # the front checked the joints; only a model Rerun refused
@@ -848,6 +841,12 @@ class _Back:
             self._urdf_tree = self._joint_names = None
             return
         self._rec.log_file_from_path(urdf_path, entity_path_prefix=ROBOT_ENTITY, static=True)
+        # The importer places the links in frames named after them; the commands and the tool trail live in
+        # the implicit frames of their entity paths (`tf#/world/...`). The robot's base is the world origin:
+        # an identity edge joins the two trees, or a 3-D view shows either the robot or the points.
+        root = (tree.frame_prefix or "") + tree.root_link().name
+        edge = rr.Transform3D(parent_frame="tf#/world", child_frame=root)
+        self._rec.log(WORLD_FRAME_ENTITY, edge, static=True)
         self._urdf_tree = tree
         self._joint_names = joint_names
 
@@ -1317,6 +1316,110 @@ def _xyz(xyz_m: Sequence[float], name: str) -> tuple[float, float, float]:
     if len(xyz_m) != 3:
         raise ValueError(f"{name}: expected 3 coordinates, got {len(xyz_m)}")
     return float(xyz_m[0]), float(xyz_m[1]), float(xyz_m[2])
+
+
+def component_column(kind: str, values: Any) -> tuple[Any, Any]:
+    """(descriptor, Arrow array) of one column kind, one row per sample, with exactly the Arrow types the
+    SDK's own `rr.send_columns` writes (`Archetype.columns(...).partition(...)`): the viewer matches
+    components by physical type, and a nullable or float64 coordinate is not a Position3D to it."""
+    import numpy as np
+    import pyarrow as pa
+    import rerun as rr
+
+    vec3 = pa.list_(pa.field("item", pa.float32(), nullable=False), 3)
+    if kind == _SCALAR:
+        return rr.Scalars.descriptor_scalars(), _list_of_one(pa.array(np.asarray(values, dtype=np.float64)))
+    if kind == _POINT:
+        flat = pa.array(np.asarray(values, dtype=np.float32).ravel())
+        points = pa.FixedSizeListArray.from_arrays(flat, type=vec3)
+        return rr.Points3D.descriptor_positions(), _list_of_one(points)
+    if kind == _STRIP:  # one (n, 3) array per row
+        sizes = np.fromiter((len(v) for v in values), dtype=np.int32, count=len(values))
+        flat = pa.array(np.concatenate(values).astype(np.float32).ravel())
+        offsets = pa.array(np.concatenate(([0], np.cumsum(sizes))).astype(np.int32))
+        strip = pa.list_(pa.field("item", vec3, nullable=False))
+        points = pa.FixedSizeListArray.from_arrays(flat, type=vec3)
+        strips = pa.ListArray.from_arrays(offsets, points, type=strip)
+        return rr.LineStrips3D.descriptor_strips(), _list_of_one(strips)
+    raise ValueError(f"unknown column kind {kind!r}")
+
+
+HIDDEN_SERIES = ("copilot_filtered", *(f"copilot_{k}" for k in range(1, 9)))
+"""Positions the blueprint leaves out of the 3-D view and the position plots: the co-pilot's own X_cpf, nearly
+the slave's `copilot` (the LAN link has no delay), and its operators' raw commands (the figures show the
+masters' and the filtered co-pilot command). They stay in the recording."""
+
+
+def viewer_blueprint() -> Any:
+    """The viewer's layout, sent with every recording and live stream: the 3-D scene large (robot, tool
+    trail, target path, each command a labelled point), and beside it per axis one plot overlaying X_ref,
+    each master, X_mc, X_d, X_mf, X_cpf, X_sc and the tool (the paper's Figs. 4-6), then the co-pilot
+    weight W_m and the authority, the forces, and the measured delays and loop times."""
+    import rerun.blueprint as rrb
+
+    from common.scenario import DEFAULT_TASK_CENTER_M
+
+    def series(name: str, origin: str, **kw: Any) -> Any:
+        return rrb.TimeSeriesView(name=name, origin=origin, plot_legend=rrb.PlotLegend(visible=True), **kw)
+
+    shown = ["+ $origin/**", *(f"- $origin/{name}" for name in HIDDEN_SERIES)]
+    c = DEFAULT_TASK_CENTER_M  # the shipped scenarios' task: seen from the front right, above the surface
+    eye = rrb.EyeControls3D(
+        position=(c[0] + 0.38, c[1] - 0.46, c[2] + 0.30),
+        look_target=(c[0], c[1], c[2] + 0.05),
+        eye_up=(0, 0, 1),
+    )
+    axes = ("x", "y", "z")
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name="robot and commands", origin="world", contents=shown, eye_controls=eye),
+            rrb.Vertical(
+                rrb.Tabs(*(series(f"position {a} (m)", f"plots/position/{a}", contents=shown) for a in axes)),
+                rrb.Horizontal(
+                    series("co-pilot weight W_m", "weights/copilot"),
+                    series("authority", "authority"),
+                ),
+                rrb.Tabs(
+                    *(
+                        series(
+                            f"force {a} (N)",
+                            "force",
+                            contents=[f"force/{kind}/{a}" for kind in ("measured", "received", "rendered")],
+                        )
+                        for a in axes
+                    )
+                ),
+                rrb.Tabs(series("measured delays (s)", "delay"), series("loop step (µs)", "loop")),
+                row_shares=[3.4, 1.3, 1.5, 1.1],
+            ),
+            column_shares=[1.0, 1.15],
+        ),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=TASK_TIMELINE, state="collapsed"),
+    )
+
+
+def entity_style(entity: str, kind: str) -> Any | None:
+    """The static components that name and colour one entity as common.viz_style does (None: none)."""
+    import rerun as rr
+
+    from common.viz_style import SCALAR_STYLES, command_style
+
+    if kind == _POINT and entity.startswith("world/"):
+        st = command_style(entity.removeprefix("world/"))
+        return rr.Points3D.from_fields(labels=[st.label], colors=[st.rgb], radii=[0.006], show_labels=True)
+    if kind == _STRIP and entity.startswith("world/") and entity.endswith("_path"):
+        st = command_style(entity.removeprefix("world/").removesuffix("_path"))
+        return rr.LineStrips3D.from_fields(colors=[st.rgb], radii=[0.0015])
+    if kind == _SCALAR and entity.startswith("plots/position/"):
+        name = entity.rsplit("/", 1)[1]
+        st = command_style(name)
+        return rr.SeriesLines(colors=[st.rgb], names=[st.label], widths=[2.0 if name == "final" else 1.2])
+    st = SCALAR_STYLES.get(entity)
+    if st is not None:
+        return rr.SeriesLines(colors=[st.rgb], names=[st.label])
+    return None
 
 
 def _index_meta(timeline: str) -> dict[str, str]:

@@ -27,7 +27,7 @@ from common.safety import Authority
 from common.signals import SignalLog
 from common.task import TaskPath
 from slave_station.config import SlaveConfig
-from slave_station.safety_layer import SlaveSafety
+from slave_station.safety_layer import AUTHORITY_CODES, SlaveSafety
 
 Publish = Callable[[str, Message], None]
 
@@ -189,7 +189,14 @@ class SlaveStation:
             v = self.viz
             v.set_time_ns(now_ns)
             if self.task is not None:
-                v.log_position("target", self.task.position_m((now_ns - self.t0_ns) * 1e-9))
+                x_ref = self.task.position_m((now_ns - self.t0_ns) * 1e-9)
+                v.log_position("target", x_ref)
+                v.log_path_point("target", x_ref)
+            v.log_scalar("authority", AUTHORITY_CODES[self.safety.authority])
+            if self.latest_master is not None:  # the measured age of each command in use
+                v.log_scalar("delay/master_s", (now_ns - self.latest_master.send_ns) * 1e-9)
+            if self.latest_copilot is not None:
+                v.log_scalar("delay/copilot_s", (now_ns - self.latest_copilot.send_ns) * 1e-9)
             if self.latest_master is not None:
                 v.log_position("delayed", state_array(self.latest_master)[:, 0])
             if self._X_mf is not None:

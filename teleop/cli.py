@@ -248,6 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
     from teleop import certs  # security: certs
 
     certs.register(sub)
+
+    from teleop import snapshot  # inspection: the recording in Rerun's web viewer
+
+    snapshot.register(sub)
     return p
 
 

@@ -15,6 +15,7 @@ from common.metrics import positions
 from common.scenario import scenario_from_dict
 from common.signals import read_signals
 from common.task import TaskPath
+from common.viz_style import SCALAR_STYLES, command_style
 
 
 def plot_run(run_dir: str | Path) -> list[Path]:
@@ -58,25 +59,30 @@ def plot_run(run_dir: str | Path) -> list[Path]:
         out.append(path)
 
     ref = (tt, task.position_m(tt)[:, 0])
+
+    def color(name: str) -> str:  # the Rerun viewer's colour of that command (common.viz_style)
+        return command_style(name).color
+
     figure(
         "profile_arbitration.png",
         [
-            ("X_ref", ref, {"color": "k", "ls": "--", "lw": 1}),
-            ("master X_mc", series(master, "master_fused"), {"lw": 1}),
-            ("co-pilot X_cpf", series(slave, "copilot_received"), {"lw": 1}),
-            ("final X_sc", series(slave, "final"), {"lw": 1.6}),
+            ("X_ref", ref, {"color": color("target"), "ls": "--", "lw": 1}),
+            ("master X_mc", series(master, "master_fused"), {"color": color("master_fused"), "lw": 1}),
+            ("co-pilot X_cpf", series(slave, "copilot_received"), {"color": color("copilot"), "lw": 1}),
+            ("final X_sc", series(slave, "final"), {"color": color("final"), "lw": 1.6}),
         ],
         "x (m)",
     )
     figure(
         "profile_restoration.png",
         [
-            ("master X_mc", series(master, "master_fused"), {"color": "k", "lw": 1}),
-            ("delayed X_d", series(slave, "delayed"), {"lw": 1}),
-            ("restored X_mf", series(slave, "restored"), {"lw": 1.4}),
+            ("master X_mc", series(master, "master_fused"), {"color": color("master_fused"), "lw": 1}),
+            ("delayed X_d", series(slave, "delayed"), {"color": color("delayed"), "lw": 1}),
+            ("restored X_mf", series(slave, "restored"), {"color": color("restored"), "lw": 1.4}),
         ],
         "x (m)",
     )
     t, w = slave.get("weight")
-    figure("weight.png", [("co-pilot weight W_m (x)", ((t - t0) * 1e-9, w[:, 0]), {"lw": 1.4})], "weight")
+    style = {"color": SCALAR_STYLES["weights/copilot/x"].color, "lw": 1.4}
+    figure("weight.png", [("co-pilot weight W_m (x)", ((t - t0) * 1e-9, w[:, 0]), style)], "weight")
     return out

@@ -110,6 +110,8 @@ def _table(path: Path, entity: str):
 
     batches = [c.to_record_batch() for c in rr.chunk.RrdReader(path).stream() if c.entity_path == entity]
     assert batches, f"no chunk for {entity} in {path.name}"
+    # the entity's static style (name, colour: common.viz_style) is a chunk without timelines: not a row
+    batches = [b for b in batches if "time" in b.schema.names] or batches
     table = pa.Table.from_batches([b.select([f.name for f in batches[0].schema]) for b in batches])
     return table.sort_by("time") if "time" in table.column_names else table
 
@@ -911,3 +913,43 @@ def test_worker_peak_rss_is_read_while_it_runs(tmp_path: Path) -> None:
     assert viz.worker_peak_rss_mb() is None  # exited
     with RunLog(RUN_ID, "slave", tmp_path / "i.rrd") as viz:
         assert viz.worker_peak_rss_mb() is None  # in-process: no worker
+
+
+def test_batched_columns_have_the_arrow_types_of_the_sdk(tmp_path: Path) -> None:
+    """Issue 18: the viewer matches a component by its physical Arrow type, so each column the batching path
+    writes (scalars, points, line strips, joint transforms) has exactly the type `rr.send_columns` writes
+    for that archetype (a nullable or float64 coordinate made the viewer drop every Points3D)."""
+    from types import SimpleNamespace
+
+    import rerun as rr
+
+    from common.rerun_log import _POINT, _SCALAR, _STRIP, _Back, component_column
+
+    def sdk_types(columns) -> dict[str, object]:
+        return {str(c.component_descriptor()): c.as_arrow_array().type for c in columns.partition([1, 1])}
+
+    strips = [np.zeros((3, 3)), np.ones((2, 3))]
+    cases = (
+        (_SCALAR, [1.0, 2.0], rr.Scalars.columns(scalars=[1.0, 2.0])),
+        (_POINT, [(1.0, 2.0, 3.0), (4.0, 5.0, 6.0)], rr.Points3D.columns(positions=[[1, 2, 3], [4, 5, 6]])),
+        (_STRIP, strips, rr.LineStrips3D.columns(strips=strips)),
+    )
+    for kind, values, sdk in cases:
+        desc, arr = component_column(kind, values)
+        assert arr.type == sdk_types(sdk)[str(desc)], (kind, arr.type, sdk_types(sdk))
+        assert len(arr) == 2
+    urdf = tmp_path / "two_link.urdf"
+    urdf.write_text(URDF)
+    back = SimpleNamespace(_urdf_tree=rr.urdf.UrdfTree.from_file_path(urdf), _joint_names=JOINTS)
+    sdk = sdk_types(
+        rr.Transform3D.columns(
+            translation=np.zeros((2, 3)),
+            quaternion=np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)),
+            parent_frame=["a", "b"],
+            child_frame=["c", "d"],
+        )
+    )
+    columns = _Back._joint_columns(back, np.zeros((2, len(JOINTS))))
+    assert len(columns) == 4 * len(JOINTS)
+    for entity, desc, arr in columns:
+        assert arr.type == sdk[str(desc)], (entity, desc, arr.type, sdk[str(desc)])
