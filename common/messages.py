@@ -34,7 +34,7 @@ class Rejected(Exception):
 
 
 class Held(Rejected):
-    """Rejected for now: held unconfirmed by a StreamGuard, which counts it (`StreamGuard.unconfirmed`)."""
+    """Rejected for now: held unconfirmed by a StreamGuard, which counts it (`StreamGuard.counts`)."""
 
 
 REJECT_REASONS = (
@@ -209,20 +209,23 @@ class StreamGuard:
     Each sender has one *confirmed* stream (boot `epoch`, newest accepted `seq`). Only the next message of
     it, `seq = newest + 1`, is accepted at once; only the newest state is wanted, so nothing at or below the
     newest is ever accepted. Anything else newer (a sender's first messages, a new boot epoch, or a jump
-    ahead within the epoch, as after a lost message) is *held unconfirmed* (raises `Held`) until
-    `confirm_run` held messages of one epoch with consecutive seqs confirm it (a run that starts right
-    after the confirmed newest counts the newest): the run's newest message is accepted and its stream
-    becomes the confirmed one. So no single message, whatever its epoch
-    or seq (a forged one, or a bit flip that still decodes), can make the genuine messages after it look
-    old: the genuine stream keeps driving, and a genuine start, restart or gap costs `confirm_run − 1`
-    messages. Held messages that no run confirms are counted by reason, `unconfirmed_epoch` or
-    `unconfirmed_jump` (`counts()`); those of a confirming run are not, so a clean run counts none.
+    ahead within the epoch, as after a lost message) is *held unconfirmed* (raises `Held`) until it is the
+    newest of a run of held messages of one epoch with consecutive seqs, `confirm_run` long for a new epoch
+    and `confirm_jump` for a jump (a run that starts right after the confirmed newest counts the newest):
+    then that message is accepted and its stream becomes the confirmed one. The run ends at the arriving
+    message, so a held one above it is never what executes. No single message, whatever its epoch or seq (a
+    forged one, or a bit flip that still decodes), can therefore make the genuine messages after it look
+    old: the genuine stream keeps driving, and a genuine start or restart costs `confirm_run − 1` messages,
+    a gap `confirm_jump − 1`. Held messages that no run confirms are counted by reason, `unconfirmed_epoch`
+    or `unconfirmed_jump` (`counts()`); those of a confirming run are not, so a clean run counts none.
     At most `MAX_HELD` held messages per sender are remembered (the oldest arrival goes first): a flood of
     unconfirmed ones bounds memory, and can delay a confirmation only by pushing a genuine run's first
     member out before its last arrives.
 
-    `fail_safe(msg)` True: the message is accepted even unconfirmed, without moving the stream (an
-    emergency stop that engages: a stop is always safe to execute; its reset is not).
+    `fail_safe(msg)` True: the message is accepted before any ordering check, whatever its epoch or seq,
+    without moving the stream (an emergency stop that engages: a stop is always safe to execute, and no
+    stream state, forged or skewed by a sender's clock, may drop one); it is remembered as a run member, so
+    a stop and its reset form a run. A reset is not fail-safe: it needs its confirmed stream.
 
     Below the newest, a bitmap of which of the last `REPLAY_WINDOW` seqs were accepted (like IPsec's
     anti-replay window, RFC 4303 §3.4.3, though that one accepts unseen seqs inside the window, and these
@@ -233,7 +236,8 @@ class StreamGuard:
     """
 
     REPLAY_WINDOW = 1024
-    CONFIRM_RUN = 3
+    CONFIRM_RUN = 3  # a new epoch: restarts are rare, so the longer run costs little
+    CONFIRM_JUMP = 2  # a jump ahead: every lost message makes one, so the shorter run costs a lossy link less
     MAX_HELD = 256
     _WINDOW_MASK = (1 << REPLAY_WINDOW) - 1
 
@@ -242,12 +246,15 @@ class StreamGuard:
         allowed_stations: set[str] | None = None,
         *,
         confirm_run: int = CONFIRM_RUN,
+        confirm_jump: int | None = None,
         fail_safe: Callable[[Message], bool] | None = None,
     ) -> None:
-        if confirm_run < 1:
-            raise ValueError(f"confirm_run must be >= 1, got {confirm_run}")
+        confirm_jump = min(self.CONFIRM_JUMP, confirm_run) if confirm_jump is None else confirm_jump
+        if confirm_run < 1 or confirm_jump < 1:
+            raise ValueError(f"confirm_run and confirm_jump must be >= 1, got {confirm_run}, {confirm_jump}")
         self.allowed_stations = allowed_stations
         self.confirm_run = confirm_run
+        self.confirm_jump = confirm_jump
         self.fail_safe = fail_safe
         # station -> (epoch, newest accepted seq, bit i set = seq (newest − i) was accepted)
         self._last: dict[str, tuple[int, int, int]] = {}
@@ -256,10 +263,13 @@ class StreamGuard:
         self._counts: Counter[str] = Counter()
 
     def check(self, msg: Message) -> Message:
-        """`msg` if it may be executed; else raise Rejected with the reason."""
+        """`msg` if it may be executed; else raise Rejected with the reason (Held: held unconfirmed)."""
         station = msg.station
         if self.allowed_stations is not None and station not in self.allowed_stations:
             raise Rejected("unknown_station", f"station {station!r} is not a sender on this stream")
+        if self.fail_safe is not None and self.fail_safe(msg):
+            self._note_fail_safe(msg)  # executed whatever its epoch or seq; a member of its reset's run
+            return msg
         last = self._last.get(station)
         reason = "unconfirmed_epoch"
         if last is not None:
@@ -281,52 +291,61 @@ class StreamGuard:
                 reason = "unconfirmed_jump"
         return self._hold(msg, reason)
 
-    def _hold(self, msg: Message, reason: str) -> Message:
-        """Hold an unconfirmed message; if it completes a run of `confirm_run` consecutive seqs (counting
-        the confirmed newest when the run starts right after it), accept the run's newest message."""
-        station, epoch = msg.station, msg.epoch
-        held = self._held.setdefault(station, OrderedDict())
-        if (epoch, msg.seq) in held:
-            raise Rejected("duplicate_or_replay", f"{station} epoch {epoch} seq {msg.seq} is held")
-        executes = self.fail_safe is not None and self.fail_safe(msg)
-        held[(epoch, msg.seq)] = (None if executes else reason, msg)
-        if not executes:
-            self._counts[reason] += 1
-        if len(held) > self.MAX_HELD:
+    def _note_fail_safe(self, msg: Message) -> None:
+        """Remember an executed fail-safe message among the held ones (not counted) where it is newer than
+        the confirmed stream, so that it and its reset can form a run."""
+        last = self._last.get(msg.station)
+        if last is not None and (msg.epoch, msg.seq) <= last[:2]:
+            return
+        held = self._held.setdefault(msg.station, OrderedDict())
+        if (msg.epoch, msg.seq) not in held:
+            held[(msg.epoch, msg.seq)] = (None, msg)
+            self._evict(held)
+
+    def _evict(self, held: OrderedDict) -> None:
+        while len(held) > self.MAX_HELD:  # the oldest arrival goes first
             self._discard(held.popitem(last=False)[1][0])
+
+    def _hold(self, msg: Message, reason: str) -> Message:
+        """Hold an unconfirmed message. It is accepted only as the newest of a run of consecutive held seqs
+        of its epoch, `confirm_run` long for a new epoch and `confirm_jump` for a jump ahead (a run that
+        starts right after the confirmed newest counts the newest). The run ends at `msg`: a held message
+        above it, forged or not, is never what executes."""
+        station, epoch, seq = msg.station, msg.epoch, msg.seq
+        held = self._held.setdefault(station, OrderedDict())
+        fresh = (epoch, seq) not in held
+        if fresh:
+            held[(epoch, seq)] = (reason, msg)
+            self._counts[reason] += 1
+            self._evict(held)
         last = self._last.get(station)
         after = last[1] + 1 if last is not None and last[0] == epoch else None
-        need = self.confirm_run - 1
-        lo = hi = msg.seq
-        while lo > msg.seq - need and (epoch, lo - 1) in held:
+        need = (self.confirm_run if reason == "unconfirmed_epoch" else self.confirm_jump) - 1
+        lo = seq
+        while seq - lo < need and (epoch, lo - 1) in held:
             lo -= 1
-        if lo == after:
+        if lo == after:  # the run continues the confirmed stream: its newest is a member
             need -= 1
-        while hi - lo < need and (epoch, hi + 1) in held:
-            hi += 1
-        if hi - lo < need:
-            if executes:
-                return msg
-            raise Held(reason, f"{station} epoch {epoch} seq {msg.seq}: not confirmed yet")
-        # Confirmed: this epoch's stream from now on, its newest the run's top.
-        while hi - lo < self.REPLAY_WINDOW and (epoch, hi + 1) in held:
-            hi += 1
-        while hi - lo < self.REPLAY_WINDOW and (epoch, lo - 1) in held:
-            lo -= 1
-        window = (1 << (hi - lo + 1)) - 1  # the run's seqs, all received
-        if after is not None and hi - last[1] < self.REPLAY_WINDOW:
-            window |= last[2] << (hi - last[1])  # a jump within the epoch keeps what was accepted
-        self._last[station] = (epoch, hi, window & self._WINDOW_MASK)
-        top = held[(epoch, hi)][1]
-        for k in [k for k in held if k[0] < epoch or (k[0] == epoch and k[1] <= hi)]:
+        if seq - lo < need:
+            if not fresh:  # this seq is held already (a copy): one of the two is not genuine
+                raise Rejected("duplicate_or_replay", f"{station} epoch {epoch} seq {seq} is held")
+            raise Held(reason, f"{station} epoch {epoch} seq {seq}: not confirmed yet")
+        # Confirmed: this epoch's stream from now on, `msg` its newest.
+        while seq - lo < self.REPLAY_WINDOW - 1 and (epoch, lo - 1) in held:
+            lo -= 1  # held below the run and contiguous with it: received, and never to execute
+        window = (1 << (seq - lo + 1)) - 1
+        if after is not None and seq - last[1] < self.REPLAY_WINDOW:
+            window |= last[2] << (seq - last[1])  # a jump within the epoch keeps what was accepted
+        self._last[station] = (epoch, seq, window & self._WINDOW_MASK)
+        for k in [k for k in held if k[0] < epoch or (k[0] == epoch and k[1] <= seq)]:
             r, _ = held.pop(k)
             if k[0] != epoch or k[1] < lo:
                 self._discard(r)  # passed by the confirmed stream: never executes
             elif r is not None:  # a member of the confirming run: it was a genuine message after all
                 self._counts[r] -= 1
-                if lo == after and k[1] < hi:  # ... which a newer one overtook (a reordering link)
+                if lo == after and k[1] < seq:  # ... which a newer one overtook (a reordering link)
                     self._counts["out_of_order"] += 1
-        return top
+        return msg
 
     def _discard(self, reason: str | None) -> None:
         """A held message leaves unconfirmed (pushed out, or its epoch or seq passed): it never executes."""

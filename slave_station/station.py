@@ -94,7 +94,7 @@ class SlaveStation:
             self.signals.record("copilot_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
             if self.safety.accept(msg, now_ns):
                 self.latest_copilot = msg
-        else:  # the emergency stop: when it was consumed, and whether it engages (1) or resets (0)
+        else:  # the emergency stop: when it arrived (no link delay), and if it engages (1) or resets (0)
             self.signals.record("estop_received", now_ns, float(msg.engaged))
             self.safety.accept(msg, now_ns)
 

@@ -1104,6 +1104,7 @@ def cmd_bench(args) -> int:
         "delay_error_ms_p99_1khz",
         "offline_realtime_factor",
         "rss_mb",
+        "ready_after_exec_s",
     )
     print(json.dumps({k: res[k] for k in keys}, indent=1))
     return 0

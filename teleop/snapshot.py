@@ -18,6 +18,7 @@ import os
 import re
 import shutil
 import subprocess
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +55,7 @@ class ViewerReport:
     ignored: list[str] = field(default_factory=list)  # viewer-internal messages (IGNORED_CONSOLE)
     loaded: bool = False  # the viewer started and its picture settled within the timeout
     screenshot: Path | None = None
+    server_log: str = ""  # what `rerun --serve-web` printed
 
 
 def chromium_path() -> str | None:
@@ -101,11 +103,14 @@ def show_recording(
     browser_path = chromium_path()
     if browser_path is None:
         raise FileNotFoundError("no Chromium found (apt-get install chromium)")
-    grpc_port, web_port = _port(free_tcp_endpoint()), _port(free_tcp_endpoint())
+    grpc_port = web_port = _port(free_tcp_endpoint())
+    while web_port == grpc_port:
+        web_port = _port(free_tcp_endpoint())
     env = {**os.environ, "CI": "1", "RUST_LOG": "warn"}
     cmd = [*rerun_cli(), str(rrd), "--serve-web", "--port", str(grpc_port)]
     cmd += ["--web-viewer-port", str(web_port)]
-    server = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    server_log = tempfile.TemporaryFile(mode="w+")  # read back at the end: a pipe nobody reads could fill
+    server = subprocess.Popen(cmd, env=env, stdout=server_log, stderr=subprocess.STDOUT, text=True)
     report = ViewerReport()
     try:
         _wait_port(web_port, server, 30.0)
@@ -151,6 +156,9 @@ def show_recording(
         except subprocess.TimeoutExpired:
             server.kill()
             server.wait()
+        server_log.seek(0)
+        report.server_log = server_log.read()
+        server_log.close()
     return report
 
 

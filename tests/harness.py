@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 RUNNING_RE = re.compile(r"t0 = (\d+); running")
-READY_RE = re.compile(r"ready (\d+\.\d+) s after exec: .* alive on .*; waiting for t0")
+READY_RE = re.compile(r"ready (-?\d+\.\d+) s after exec: .* alive on .*; waiting for t0")
 STARTUP_TIMEOUT_S = 120.0
 """How long a test waits for every station to be running: a functional bound (a station that never
 starts), not a timing one."""

@@ -284,7 +284,8 @@ def test_master_sigstop_fails_over_to_copilot_and_rejoins_then_copilot_sigkill(m
     failover_ns = first_at(t_a, code == COPILOT_ONLY, stop_ns)
     failover_s = (failover_ns - last_master_ns) * 1e-9
     # the first tick past the watchdog timeout fails over (or the next: the timeout is a strict bound)
-    assert ticks_late(t_a, last_master_ns + WATCHDOG_NS, failover_ns) <= 1, failover_s
+    # (the master process is alive, only stopped: its liveliness stays, so the watchdog alone fails over)
+    assert 0 <= ticks_late(t_a, last_master_ns + WATCHDOG_NS, failover_ns) <= 1, failover_s
     assert failover_ns > last_master_ns, "failed over while master commands were still fresh"
     rejoin_ns = first_at(t_a, code == BLEND, cont_ns)
     rejoin_s = (rejoin_ns - cont_ns) * 1e-9
@@ -426,12 +427,13 @@ def test_estop_from_each_station_id_holds_until_reset(make_run):
         assert got_on_ns - on_ns <= DELIVERY_BOUND_S * 1e9, (station, (got_on_ns - on_ns) * 1e-9)
         estop_ns = first_at(t_a, code == ESTOP, on_ns)
         stop_s.append((estop_ns - on_ns) * 1e-9)
-        # the stop holds from the first tick after the slave consumed it, the reset likewise
-        assert ticks_late(t_a, got_on_ns, estop_ns) <= 0, (station, stop_s[-1])
+        # the stop holds from the first tick after it reached the slave (`estop_received` is its arrival
+        # time), or the next when it arrived as the loop went from its hand-over to its step; the reset too
+        assert ticks_late(t_a, got_on_ns, estop_ns) <= 1, (station, stop_s[-1])
         resume_ns = first_at(t_a, code == BLEND, off_ns)
         resume_s.append((resume_ns - off_ns) * 1e-9)
         assert got_off_ns - off_ns <= DELIVERY_BOUND_S * 1e9, (station, (got_off_ns - off_ns) * 1e-9)
-        assert ticks_late(t_a, got_off_ns, resume_ns) <= 0, (station, resume_s[-1])
+        assert ticks_late(t_a, got_off_ns, resume_ns) <= 1, (station, resume_s[-1])
         assert (code[(t_a > on_ns) & (t_a < got_on_ns)] != ESTOP).all(), station
         assert (code[(t_a >= estop_ns) & (t_a < off_ns)] == ESTOP).all(), station
         standstill_ns = estop_ns + int((LIMITS.max_ee_speed_m_s / LIMITS.hold_decel_m_s2 + DT_S) * 1e9)
@@ -730,7 +732,7 @@ def test_link_outage_and_delay_step_hold_then_resume_in_order(make_run):
     assert not ((t_m >= ns(out_at_s)) & (t_m < out_end_ns)).any(), "delivered during the outage"
     last_before_out_ns = last_before(t_m, ns(out_at_s))
     hold1_ns = first_at(t_a, code == HOLD, last_before_out_ns)
-    assert ticks_late(t_a, last_before_out_ns + WATCHDOG_NS, hold1_ns) <= 1, (
+    assert 0 <= ticks_late(t_a, last_before_out_ns + WATCHDOG_NS, hold1_ns) <= 1, (
         hold1_ns - last_before_out_ns
     ) * 1e-9
     assert (code[(t_a >= hold1_ns) & (t_a < out_end_ns)] == HOLD).all(), "moved during the outage"
@@ -743,7 +745,7 @@ def test_link_outage_and_delay_step_hold_then_resume_in_order(make_run):
     # Delay step: the stream stalls for the extra delay, then arrives stale → hold until fresh ones arrive.
     last_fast_ns = last_before(t_m, ns(up_at_s + slow_s))  # the last 0.5 s-delay command
     hold2_ns = first_at(t_a, code == HOLD, last_fast_ns)
-    assert ticks_late(t_a, last_fast_ns + WATCHDOG_NS, hold2_ns) <= 1, (hold2_ns - last_fast_ns) * 1e-9
+    assert 0 <= ticks_late(t_a, last_fast_ns + WATCHDOG_NS, hold2_ns) <= 1, (hold2_ns - last_fast_ns) * 1e-9
     slow = (t_m >= ns(up_at_s + slow_s - 0.1)) & (t_m < ns(down_at_s + slow_s - 0.1))
     assert slow.sum() > 50 and (age[slow, 0] > stale_s).all(), "the 2 s delay did not apply"
     fresh_again_ns = int(t_m[(t_m > last_fast_ns) & (age[:, 0] <= stale_s)][0])
@@ -846,7 +848,7 @@ def test_copilot_sigstop_goes_master_only_and_rejoins(make_run):
     assert sent_c[t_c == last_copilot_ns].max() <= stop_ns, "a co-pilot command sent while stopped"
     master_only_ns = first_at(t_a, code == MASTER_ONLY, stop_ns)
     master_only_s = (master_only_ns - last_copilot_ns) * 1e-9
-    assert ticks_late(t_a, last_copilot_ns + WATCHDOG_NS, master_only_ns) <= 1, master_only_s
+    assert 0 <= ticks_late(t_a, last_copilot_ns + WATCHDOG_NS, master_only_ns) <= 1, master_only_s
     assert master_only_ns > last_copilot_ns, "master-only while co-pilot commands were still fresh"
     rejoin_ns = first_at(t_a, code == BLEND, cont_ns)
     rejoin_s = (rejoin_ns - cont_ns) * 1e-9

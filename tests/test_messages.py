@@ -146,8 +146,8 @@ def test_stream_guard_sequence_epoch_and_station():
 
 
 def test_stream_guard_confirms_a_gap_by_a_run_and_keeps_its_window():
-    """A lost message: the seqs after the gap are held as `unconfirmed_jump` until a run of three confirms
-    the jump. Below the newest, a seq accepted before is `duplicate_or_replay`, one never accepted
+    """A lost message: the seq after the gap is held as `unconfirmed_jump` until a run of two (CONFIRM_JUMP)
+    confirms the jump. Below the newest, a seq accepted before is `duplicate_or_replay`, one never accepted
     `out_of_order` (inside the window), and the window survives the jump."""
     g = StreamGuard({"master"})
     for seq in (10, 11, 12, 13):
@@ -155,7 +155,8 @@ def test_stream_guard_confirms_a_gap_by_a_run_and_keeps_its_window():
             g.check(master(seq=seq))
         except Rejected:
             pass
-    assert [_reason(g, master(seq=s)) for s in (15, 16)] == ["unconfirmed_jump"] * 2  # 14 was lost
+    assert _reason(g, master(seq=15)) == "unconfirmed_jump"  # 14 was lost
+    assert g.check(master(seq=16)).seq == 16 and g.counts() == {}  # the run 15, 16 confirms the jump
     g.check(master(seq=17))
     dup, late = "duplicate_or_replay", "out_of_order"
     assert [_reason(g, master(seq=s)) for s in (17, 16, 15, 14, 13, 12, 11, 9)] == [dup] * 3 + [late] + [
@@ -268,6 +269,66 @@ def test_a_fail_safe_message_is_accepted_unconfirmed_without_moving_the_stream()
     g.check(stop(7, True))
     g.check(stop(2**62, True))  # a forged stop far ahead stops the robot, but locks nothing
     g.check(stop(8, False))
+    # No stream state drops a stop: forged resets confirming a far newer epoch (or a sender whose clock runs
+    # ahead), a replay of an accepted seq, a copy of a held one: every engaging stop still executes.
+    assert _reason(g, stop(0, False, epoch=2**62)) == "unconfirmed_epoch"
+    assert not g.check(stop(1, False, epoch=2**62)).engaged  # a run of two: that forged epoch is the stream
+    for late in (stop(9, True), stop(8, True), stop(1, True, epoch=2**62), stop(5, True, epoch=2**62)):
+        assert g.check(late).engaged, late
+
+
+def test_a_forged_message_above_a_confirming_run_never_executes():
+    """A run ends at the arriving message: a forged one held just above it, at a start, a restart or a gap,
+    is never what executes, and the genuine message of that seq executes in its place."""
+    forged = {"n_operators": 99}
+    for before, gap in (([], []), ([0, 1, 2], [5])):  # a sender's start; a gap (5 lost) in a confirmed stream
+        g = StreamGuard({"master"})
+        for seq in before:
+            try:
+                g.check(master(seq=seq))
+            except Rejected:
+                pass
+        first = before[-1] + 1 if before else 0
+        genuine = [q for q in range(first, first + 6) if q not in gap]
+        out = []
+        for k, seq in enumerate(genuine):
+            if k == 1:  # a forged copy two ahead arrives early
+                try:
+                    g.check(master(seq=genuine[k + 1], **forged))
+                except Rejected:
+                    pass
+            try:
+                out.append(g.check(master(seq=seq)))
+            except Rejected:
+                pass
+        assert out and all(m.n_operators == 2 for m in out), [(m.seq, m.n_operators) for m in out]
+        assert out[-1].seq == genuine[-1]
+
+
+def test_a_lossy_jittery_udp_link_keeps_the_stream_within_the_watchdog():
+    """Every lost or overtaken message makes a jump that a run of CONFIRM_JUMP confirms: with 20 % loss and
+    30 ms of jitter at 100 Hz for 30 s, commands still execute at least every 200 ms (the default watchdog),
+    and at least 70 % of the ones the confirm-at-once guard of before would have executed."""
+    from common.link import Link, LinkConfig
+
+    executed = {}
+    for confirm in (1, None):
+        link = Link(LinkConfig(delay_s=0.5, jitter_s=0.03, loss=0.2, mode="udp", seed=3))
+        g = StreamGuard({"master"}) if confirm is None else StreamGuard({"master"}, confirm_run=1)
+        t = []
+        for k in range(3000):
+            now_ns = k * 10_000_000
+            link.push(master(seq=k, epoch=1), now_ns)
+            for m in link.pop_ready(now_ns):
+                try:
+                    g.check(m)
+                    t.append(now_ns)
+                except Rejected:
+                    pass
+        executed[confirm] = np.asarray(t)
+    ours = executed[None]
+    assert np.diff(ours[ours > 1e9]).max() < 200e6, np.diff(ours).max() / 1e6
+    assert len(ours) >= 0.7 * len(executed[1]), (len(ours), len(executed[1]))
 
 
 def test_key_expressions_live_under_teleop_and_match():

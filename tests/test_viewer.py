@@ -9,6 +9,7 @@ welcome screen's example downloads, which need a network) are `teleop.snapshot.I
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -79,8 +80,17 @@ def test_the_recording_holds_every_entity_the_readme_lists(run_dir: Path) -> Non
     assert edges[f"/{WORLD_FRAME_ENTITY}"] == {("tf#/world", root) for root in urdf_parents}, edges
 
 
-@pytest.mark.skipif(chromium_path() is None, reason="needs Chromium (apt-get install chromium; .ci/run does)")
+# Read at collection: Rerun's analytics opt-out sets CI=1 inside this process once a recording starts.
+STRICT = os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+
 def test_the_web_viewer_shows_the_recording_without_a_warning(run_dir: Path) -> None:
+    """Skipped without Chromium, except under CI (`CI=true`), where .ci/run installs it: there it fails."""
+    if chromium_path() is None:
+        reason = "needs Chromium (apt-get install chromium; .ci/run installs it)"
+        if STRICT:
+            pytest.fail(f"CI: {reason}")
+        pytest.skip(reason)
     shot = run_dir / "viewer.png"
     report = show_recording(run_dir / "recording.rrd", shot)
     print("\n[viewer] ignored:", *report.ignored, sep="\n  ")
