@@ -16,11 +16,14 @@ from typing import ClassVar
 
 import msgspec
 
-SCHEMA_VERSION = 3  # 2: MasterCommand.sample_ns; 3: SlaveState.estop_engaged
+SCHEMA_VERSION = 4  # 2: MasterCommand.sample_ns; 3: SlaveState.estop_engaged; 4: below (docs/messages.md)
 MAX_PAYLOAD_BYTES = 16 * 1024
 MAX_PUBLISH_LAG_NS = 1_000_000_000
 """`send_ns − sample_ns` above this is not a late publish but a wrong clock: rejected."""
 MAX_ABS_POSITION_M = 10.0
+MAX_OPERATORS = 16  # master operators one MasterCommand may describe
+AUTHORITIES = ("blend", "master_only", "copilot_only", "hold", "estop")  # common.safety.Authority values
+MAX_ENGAGED = 32  # pilots one SlaveState may name as engaged, each name at most 32 characters
 """Anything farther than this from the robot base is not a command, it is a fault."""
 
 
@@ -77,6 +80,10 @@ class MasterCommand(_Msg, tag="master_command", kw_only=True):
     state_m: list[list[float]]
     n_operators: int  # operators that contributed to this fusion step
     sample_ns: int = 0
+    # v4: each master operator's own command this tick (n × [x, y, z] m) and whether it is engaged (its
+    # deadman), so the slave sees every opinion, not only their fusion
+    operators_m: list[list[float]] = msgspec.field(default_factory=list)
+    operators_engaged: list[bool] = msgspec.field(default_factory=list)
 
     SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {"state_m": (3, 3)}
 
@@ -97,6 +104,12 @@ class SlaveState(_Msg, tag="slave_state", kw_only=True):
     force_n: list[float]  # force the environment exerts on the tool, world frame, flange F/T sensor
     joint_pos_rad: list[float]
     estop_engaged: bool | None = None  # the slave's latched e-stop, for a stop button (None: not reported)
+    # v4: when the state was sampled (the sender's clock; 0 = not given), the command it executed (X_sc,
+    # position), who drives (AUTHORITIES; "" = not given) and the pilots it counts as engaged
+    sample_ns: int = 0
+    final_m: list[float] = msgspec.field(default_factory=list)
+    authority: str = ""
+    engaged: list[str] = msgspec.field(default_factory=list)
 
     SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {
         "ee_pos_m": (3,),
@@ -155,6 +168,36 @@ def _flat_if_shaped(value: list, shape: tuple[int, ...]) -> list[float] | None:
     return [x for row in value for x in row]
 
 
+def _validate_operators(msg: MasterCommand) -> None:
+    """MasterCommand.operators_m / operators_engaged (v4): n × 3 positions and n flags, n ≤ MAX_OPERATORS."""
+    n = len(msg.operators_m)
+    if n > MAX_OPERATORS or len(msg.operators_engaged) != n or any(len(p) != 3 for p in msg.operators_m):
+        shape = (n, *sorted({len(p) for p in msg.operators_m}))
+        raise Rejected("bad_shape", f"operators_m {shape} with {len(msg.operators_engaged)} engaged flags")
+    flat = [x for p in msg.operators_m for x in p]
+    if not all(map(math.isfinite, flat)):
+        raise Rejected("non_finite", "operators_m holds NaN or Inf")
+    if flat and max(map(abs, flat)) > MAX_ABS_POSITION_M:
+        raise Rejected("out_of_range", f"operator position beyond {MAX_ABS_POSITION_M} m")
+
+
+def _validate_slave_v4(msg: SlaveState) -> None:
+    """SlaveState.sample_ns / final_m / authority / engaged (v4)."""
+    if msg.final_m:
+        if len(msg.final_m) != 3:
+            raise Rejected("bad_shape", f"final_m has shape ({len(msg.final_m)},), expected (3,)")
+        if not all(map(math.isfinite, msg.final_m)):
+            raise Rejected("non_finite", "final_m holds NaN or Inf")
+        if max(map(abs, msg.final_m)) > MAX_ABS_POSITION_M:
+            raise Rejected("out_of_range", f"final_m beyond {MAX_ABS_POSITION_M} m")
+    if msg.authority and msg.authority not in AUTHORITIES:
+        raise Rejected("out_of_range", f"authority {msg.authority[:32]!r} is not one of {AUTHORITIES}")
+    if len(msg.engaged) > MAX_ENGAGED or any(len(name) > 32 for name in msg.engaged):
+        raise Rejected("out_of_range", "engaged names more than 32 pilots, or a name longer than 32")
+    if msg.sample_ns < 0 or (msg.sample_ns and abs(msg.send_ns - msg.sample_ns) > MAX_PUBLISH_LAG_NS):
+        raise Rejected("out_of_range", "sample_ns negative or more than 1 s from send_ns")
+
+
 def validate(msg: Message) -> Message:
     """Check version, shapes and values of a decoded message; raise Rejected."""
     if msg.v != SCHEMA_VERSION:
@@ -175,6 +218,10 @@ def validate(msg: Message) -> Message:
     for p in positions:
         if max(map(abs, p)) > MAX_ABS_POSITION_M:
             raise Rejected("out_of_range", f"position beyond {MAX_ABS_POSITION_M} m")
+    if isinstance(msg, MasterCommand):
+        _validate_operators(msg)
+    if isinstance(msg, SlaveState):
+        _validate_slave_v4(msg)
     if isinstance(msg, EmergencyStop) and len(msg.reason) > 200:
         raise Rejected("out_of_range", "estop reason longer than 200 characters")
     if msg.seq < 0 or msg.send_ns <= 0:

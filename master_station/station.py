@@ -151,6 +151,8 @@ class MasterStation:
                     state_m=X_mc.tolist(),
                     n_operators=n_engaged,
                     sample_ns=now_ns,  # the tick the state belongs to (history restoration indexes by it)
+                    operators_m=z.tolist(),  # each operator's own command beside their fusion (v4)
+                    operators_engaged=[bool(e) for e in engaged],
                 ),
             )
             self.seq += 1

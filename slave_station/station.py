@@ -98,6 +98,18 @@ class SlaveStation:
             self.signals.record("estop_received", now_ns, float(msg.engaged))
             self.safety.accept(msg, now_ns)
 
+    def _engaged_pilots(self, now_ns: int) -> list[str]:
+        """The pilots whose commands are fresh now: each engaged master operator (`master/<k>`, from the
+        latest master command) and the co-pilot station."""
+        out = []
+        m = self.latest_master
+        if m is not None and self.safety.master.fresh(now_ns):
+            out += [f"{m.station}/{k}" for k, e in enumerate(m.operators_engaged, start=1) if e]
+        c = self.latest_copilot
+        if c is not None and self.safety.copilot.fresh(now_ns):
+            out.append(c.station)
+        return out
+
     def presence(self, role: str, station_id: str, present: bool, now_ns: int) -> None:
         """Liveliness of the other stations (authority fail-over)."""
         self.safety.presence(role, present)
@@ -171,6 +183,10 @@ class SlaveStation:
                 force_n=np.asarray(st.force_n).tolist(),
                 joint_pos_rad=np.asarray(st.joint_pos_rad).tolist(),
                 estop_engaged=self.safety.estop.engaged,
+                sample_ns=now_ns + int(round(dt * 1e9)),  # the state is read after this tick's physics
+                final_m=X_sc[:, 0].tolist(),
+                authority=self.safety.authority.value,
+                engaged=self._engaged_pilots(now_ns),
             ),
         )
         self.seq += 1

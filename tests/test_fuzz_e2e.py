@@ -51,7 +51,7 @@ BATCH = 50  # payloads per pacing slot
 FUZZ_FROM_S, RUN_S = 0.5, 13.5  # task time the fuzzing starts; run duration (fuzzing ends ≈ 10.5 s)
 FUZZ_SEND_NS = 1  # fuzzed messages claim 1970: had one executed, its recorded age would be ≈ 56 years
 OUTSIDE_M = 9.9  # positions inside MAX_ABS_POSITION_M but far outside the workspace
-EXCLUDED_BIT_FLIPS = {3000: 19, N_PAYLOADS: 692}  # bit flips valid by chance, for SEED and that count
+EXCLUDED_BIT_FLIPS = {3000: 23, N_PAYLOADS: 653}  # bit flips valid by chance, for SEED and that count
 
 # mutation → the reason every receiver must reject it with (docs/messages.md), independent of `decode`
 MUTATION_REASONS = {
@@ -71,7 +71,9 @@ MUTATION_REASONS = {
     "bit_flips": None,  # no oracle: `decode` decides, the valid ones are excluded (pinned count)
 }
 RANGE_CHECKED = {"state_m", "ee_pos_m"}  # state magnitude and positions; velocities, forces, joints are not
-OPTIONAL_FIELDS = {"v", "sample_ns", "estop_engaged", "reason"}  # have defaults: dropping one stays valid
+# have defaults: dropping one stays valid (the v4 fields among them)
+OPTIONAL_FIELDS = {"v", "sample_ns", "estop_engaged", "reason", "operators_m", "operators_engaged"}
+OPTIONAL_FIELDS |= {"final_m", "authority", "engaged"}
 
 
 def _base_messages() -> dict[str, object]:
@@ -79,7 +81,14 @@ def _base_messages() -> dict[str, object]:
     state_m = [[OUTSIDE_M, 0.0, 0.0] for _ in range(3)]
     head = {"epoch": 1, "seq": 10**9, "send_ns": FUZZ_SEND_NS}
     return {
-        "master": MasterCommand(station="master", state_m=state_m, n_operators=2, **head),
+        "master": MasterCommand(
+            station="master",
+            state_m=state_m,
+            n_operators=2,
+            operators_m=[[OUTSIDE_M, 0.0, 0.0]] * 2,
+            operators_engaged=[True, True],
+            **head,
+        ),
         "copilot": CopilotCommand(station="copilot", state_m=state_m, **head),
         "slave_state": SlaveState(
             station="slave",
@@ -87,6 +96,10 @@ def _base_messages() -> dict[str, object]:
             ee_vel_m_s=[0.0] * 3,
             force_n=[0.0] * 3,
             joint_pos_rad=[0.0] * 7,
+            sample_ns=FUZZ_SEND_NS,
+            final_m=[OUTSIDE_M] * 3,
+            authority="blend",
+            engaged=["master/1", "copilot"],
             **head,
         ),
         "estop": EmergencyStop(station="master", engaged=True, reason="fuzz", **head),
@@ -111,11 +124,17 @@ def _pack(d: dict) -> bytes:
     return msgspec.msgpack.encode(d)
 
 
+def _float_leaves(v: list) -> bool:
+    """A (nested) list of floats: the fields NaN, Inf and shape mutations apply to (not bools, not names)."""
+    leaves = [x for row in v for x in (row if isinstance(row, list) else [row])]
+    return bool(leaves) and all(isinstance(x, float) for x in leaves)
+
+
 def _mutate(rng: np.random.Generator, stream: str, base, others: list) -> tuple[bytes, str]:
     """One mutation of a valid encoded message of `stream`: the payload and the mutation's name."""
     raw = encode(base)
     d = _fields(base)
-    floats = [k for k, v in d.items() if isinstance(v, list)]
+    floats = [k for k, v in d.items() if isinstance(v, list) and _float_leaves(v)]
     ranged = [k for k in floats if k in RANGE_CHECKED]
     kind = int(rng.integers(14))
     if kind == 0:

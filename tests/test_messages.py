@@ -65,8 +65,42 @@ def test_round_trip_every_type():
 
 def test_encoding_is_a_plain_msgpack_map_with_type_and_version():
     raw = msgspec.msgpack.decode(encode(master()))
-    assert raw["type"] == "master_command" and raw["v"] == SCHEMA_VERSION == 3
+    assert raw["type"] == "master_command" and raw["v"] == SCHEMA_VERSION == 4
     assert {"station", "epoch", "seq", "send_ns", "state_m", "n_operators", "sample_ns"} <= set(raw)
+    assert {"operators_m", "operators_engaged"} <= set(raw)
+    raw = msgspec.msgpack.decode(encode(slave_state()))
+    assert {"sample_ns", "final_m", "authority", "engaged", "estop_engaged"} <= set(raw)
+
+
+def test_v4_fields_round_trip_and_are_validated():
+    """v4: each master operator's own command beside X_mc; the slave's sample time, executed command X_sc,
+    authority and engaged pilots. Each is checked like the rest: shape, finite, range."""
+    from common.messages import AUTHORITIES
+    from common.safety import Authority
+
+    assert AUTHORITIES == tuple(a.value for a in Authority)
+    m = master(operators_m=[[0.5, 0.0, 0.2], [0.51, 0.01, 0.2]], operators_engaged=[True, False])
+    st = slave_state(sample_ns=20, final_m=[0.5, 0.0, 0.2], authority="blend", engaged=["master/1"])
+    assert decode(encode(m)) == m and decode(encode(st)) == st
+    bad = [
+        (master(operators_m=[[0.5, 0.0]], operators_engaged=[True]), "bad_shape"),
+        (master(operators_m=[[0.5, 0.0, 0.2]], operators_engaged=[]), "bad_shape"),
+        (master(operators_m=[[0.5, 0.0, 0.2]] * 17, operators_engaged=[True] * 17), "bad_shape"),
+        (master(operators_m=[[math.nan, 0.0, 0.2]], operators_engaged=[True]), "non_finite"),
+        (master(operators_m=[[20.0, 0.0, 0.2]], operators_engaged=[True]), "out_of_range"),
+        (slave_state(final_m=[0.5, 0.0]), "bad_shape"),
+        (slave_state(final_m=[math.inf, 0.0, 0.0]), "non_finite"),
+        (slave_state(final_m=[11.0, 0.0, 0.0]), "out_of_range"),
+        (slave_state(authority="pilot_x"), "out_of_range"),
+        (slave_state(engaged=["x" * 33]), "out_of_range"),
+        (slave_state(engaged=["m"] * 33), "out_of_range"),
+        (slave_state(sample_ns=-1), "out_of_range"),
+        (slave_state(send_ns=10, sample_ns=3_000_000_000), "out_of_range"),
+    ]
+    for msg, reason in bad:
+        with pytest.raises(Rejected) as exc:
+            decode(encode(msg))
+        assert exc.value.reason == reason, (msg, exc.value.reason)
 
 
 def tamper(msg, **changes):
@@ -235,7 +269,9 @@ def test_flipped_copies_of_the_genuine_stream_never_reject_a_genuine_message():
                 continue
             assert (msg.epoch, msg.seq) == (5, seq + 1), (msg.epoch, msg.seq)
             copies["executed"] += 1
-    assert copies["duplicate_or_replay"] > 1000, copies
+    # enough copies decode to test the guard (the rest fail decoding: v4's longer messages make it ~95 %)
+    reached = ("duplicate_or_replay", "out_of_order", "old_epoch", "unconfirmed_epoch", "unconfirmed_jump")
+    assert sum(copies[r] for r in reached) > 500, copies
 
 
 def test_a_flood_of_unconfirmed_messages_is_bounded_and_a_genuine_restart_still_confirms():
