@@ -44,6 +44,12 @@ IGNORED_CONSOLE = (
 """The viewer-internal console messages that say nothing about the recording."""
 
 VIEWPORT = {"width": 1600, "height": 1000}
+ERROR_RGB = (236, 0, 79)
+"""The viewer's error red: the "!" it draws on a view's tab when that view cannot show something (a "no
+transform path", a visualizer error). Those errors are drawn on the canvas and never reach the console, so
+the screenshot is searched for this exact colour (measured from rerun-sdk 0.41's web viewer; no colour of
+common.viz_style is it)."""
+ERROR_ICON_MIN_PX = 30  # the icon is ~118 px of it at this viewport
 STABLE_FRAMES = 2  # consecutive identical screenshots, `settle_s` apart, that make the viewer ready
 
 
@@ -56,6 +62,7 @@ class ViewerReport:
     loaded: bool = False  # the viewer started and its picture settled within the timeout
     screenshot: Path | None = None
     server_log: str = ""  # what `rerun --serve-web` printed
+    error_px: int = 0  # pixels of the viewer's error red (ERROR_RGB) in the final screenshot
 
 
 def chromium_path() -> str | None:
@@ -142,6 +149,12 @@ def show_recording(
                     screenshot.parent.mkdir(parents=True, exist_ok=True)
                     screenshot.write_bytes(last)
                     report.screenshot = screenshot
+                report.error_px = _count_rgb(last, ERROR_RGB)
+                if report.error_px >= ERROR_ICON_MIN_PX:
+                    report.problems.append(
+                        f"error: a view shows the viewer's error icon ({report.error_px} px of {ERROR_RGB}):"
+                        ' open its "!" in the viewer for the message'
+                    )
                 for kind, text in messages:
                     if kind not in ("warning", "error"):
                         continue
@@ -160,6 +173,17 @@ def show_recording(
         report.server_log = server_log.read()
         server_log.close()
     return report
+
+
+def _count_rgb(png: bytes, rgb: tuple[int, int, int]) -> int:
+    """How many pixels of a PNG have exactly this colour."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    a = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+    return int(np.all(a == np.asarray(rgb, dtype=a.dtype), axis=2).sum())
 
 
 def register(subparsers) -> None:

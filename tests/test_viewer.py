@@ -9,6 +9,7 @@ welcome screen's example downloads, which need a network) are `teleop.snapshot.I
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -86,17 +87,57 @@ STRICT = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
 def test_the_web_viewer_shows_the_recording_without_a_warning(run_dir: Path) -> None:
     """Skipped without Chromium, except under CI (`CI=true`), where .ci/run installs it: there it fails."""
-    if chromium_path() is None:
-        reason = "needs Chromium (apt-get install chromium; .ci/run installs it)"
-        if STRICT:
-            pytest.fail(f"CI: {reason}")
-        pytest.skip(reason)
+    _need_chromium()
     shot = run_dir / "viewer.png"
     report = show_recording(run_dir / "recording.rrd", shot)
     print("\n[viewer] ignored:", *report.ignored, sep="\n  ")
     assert report.loaded, "the viewer's picture never settled"
     assert not report.problems, "\n".join(report.problems)
     assert shot.stat().st_size > 50_000, "the screenshot is (nearly) empty"
+
+
+def _need_chromium() -> None:
+    if chromium_path() is None:
+        reason = "needs Chromium (apt-get install chromium; .ci/run installs it)"
+        if STRICT:
+            pytest.fail(f"CI: {reason}")
+        pytest.skip(reason)
+
+
+def test_the_check_sees_an_error_the_viewer_draws_only_on_its_canvas(tmp_path: Path, monkeypatch) -> None:
+    """Negative control: a recording without the frame edge makes the 3-D view report "no transform path"
+    for every point, on the canvas only (its red "!"), never in the console; the check reports it."""
+    _need_chromium()
+    import common.rerun_log as rl
+    from common.viz_style import COMMANDS, SCALAR_STYLES
+    from slave_station.robot import IiwaSim
+    from teleop.snapshot import ERROR_RGB
+
+    assert all(st.rgb != ERROR_RGB for st in (*COMMANDS.values(), *SCALAR_STYLES.values()))
+    log_urdf = rl._Back._log_urdf
+
+    def without_edge(self, urdf_path, joint_names):
+        log = self._rec.log
+        self._rec.log = lambda entity, *a, **k: (
+            None if entity == rl.WORLD_FRAME_ENTITY else log(entity, *a, **k)
+        )
+        try:
+            log_urdf(self, urdf_path, joint_names)
+        finally:
+            self._rec.log = log
+
+    monkeypatch.setattr(rl._Back, "_log_urdf", without_edge)
+    rrd = tmp_path / "no_edge.rrd"
+    t0 = 1_800_000_000_000_000_000
+    with rl.RunLog("no-edge", "slave", rrd, worker=False) as v:
+        v.log_robot_urdf(IiwaSim.URDF_PATH, IiwaSim.JOINT_NAMES)
+        v.set_t0_ns(t0)
+        for k in range(200):
+            v.set_time_ns(t0 + k * 10_000_000)
+            v.log_joint_positions([0.3] * 7)
+            v.log_position("final", [0.55, 0.05 * math.sin(k / 20), 0.1])
+    report = show_recording(rrd)
+    assert any("error icon" in p for p in report.problems), (report.error_px, report.problems)
 
 
 def test_every_station_file_carries_the_blueprint(run_dir: Path) -> None:
