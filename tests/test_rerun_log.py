@@ -506,6 +506,7 @@ for i in range(450):
     v.log_joint_positions([0.01 * i, 0.0])
 v.log_text("log", "end")
 pid = v._worker.pid
+v.flush()  # waits for the worker (nice 10), which a busy machine may keep past close's 8 s deadline
 v.close()
 gone = not os.path.exists(f"/proc/{{pid}}") or open(f"/proc/{{pid}}/stat").read().split()[2] == "Z"
 print("rerun" in sys.modules, "pyarrow" in sys.modules, v.dropped_batches, gone)
