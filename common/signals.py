@@ -15,6 +15,7 @@ complete file is written and the segments removed; `read_signals` reads either f
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -23,6 +24,9 @@ from typing import NamedTuple
 
 import msgspec
 import numpy as np
+
+IOV_MAX = 1024
+"""Buffers per `os.writev` call (Linux's limit)."""
 
 BLOCK_ROWS = 1024
 """Samples per storage block of a signal: appending never moves what is stored, and a segment or the
@@ -210,13 +214,26 @@ def segment_pieces(segment: dict, rows_per_piece: int = SEGMENT_PIECE_ROWS) -> I
 
 def write_segment_bytes(pieces: list[bytes], run_dir: str | Path, station: str, index: int) -> Path:
     """Write one encoded segment, its pieces in order, as `signals/<station>.parts/<index>.json` (write,
-    then rename)."""
+    then rename).
+
+    The pieces go out with `os.writev`, a few system calls that each release the GIL for the whole write. A
+    buffered `writelines` flushed every 8 KB and took the GIL back after each flush: beside a 1 kHz loop that
+    holds the GIL most of each tick, a 1.6 MB segment waited for ~200 hand-overs (2.5 s on a busy CI run)."""
     folder = Path(run_dir) / "signals" / f"{station}.parts"
     folder.mkdir(parents=True, exist_ok=True)
     out = folder / f"{index:06d}.json"
     tmp = out.with_suffix(".tmp")
-    with open(tmp, "wb") as f:
-        f.writelines(pieces)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        for start in range(0, len(pieces), IOV_MAX):
+            chunk = pieces[start : start + IOV_MAX]
+            written = os.writev(fd, chunk)
+            if written < sum(map(len, chunk)):  # a short write (rare on a regular file): the rest at once
+                rest = memoryview(b"".join(chunk))[written:]
+                while rest:
+                    rest = rest[os.write(fd, rest) :]
+    finally:
+        os.close(fd)
     tmp.replace(out)
     return out
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -15,6 +16,7 @@ import pytest
 
 from common.rerun_log import RunLog
 from common.runtime import (
+    GIL_SWITCH_INTERVAL_S,
     MAX_BACKLOG,
     REALTIME_FROM_HZ,
     REALTIME_OVERLOAD_S,
@@ -712,7 +714,12 @@ def test_segments_are_encoded_within_their_second_even_without_slack(tmp_path, s
     writer = threading.Thread(target=rt._write_segments)
     writer.start()
     t0 = time.time_ns()
-    rt._loop(t0, t0 + int(3.5e9), writer, t0 + 10**12, t0 + int(1e9))  # joins the writer
+    switch_interval_s = sys.getswitchinterval()
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as `run` sets it around the loop
+    try:
+        rt._loop(t0, t0 + int(3.5e9), writer, t0 + 10**12, t0 + int(1e9))  # joins the writer
+    finally:
+        sys.setswitchinterval(switch_interval_s)
     # When each file was written: its mtime. A watcher thread polling for the files competed for the GIL
     # with the busy loop, so it could see a file late (a fresh clone failed at 1.50 s against 1.5).
     parts = tmp_path / "signals" / "slave.parts"

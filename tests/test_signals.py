@@ -4,12 +4,15 @@ import msgspec
 import numpy as np
 import pytest
 
+import common.signals as signals
 from common.signals import (
     BLOCK_ROWS,
+    IOV_MAX,
     SignalLog,
     read_signals,
     segment_pieces,
     write_segment,
+    write_segment_bytes,
     write_signals,
 )
 
@@ -71,3 +74,19 @@ def test_segments_are_the_same_json_and_read_back_whole(tmp_path) -> None:
     whole = read_signals(tmp_path)["slave"]
     assert "recovered_from_segments" not in whole.meta
     assert np.array_equal(whole.get("pos")[1], log.signals["pos"].values)
+
+
+def test_a_segment_of_many_pieces_is_written_whole_despite_short_writes(tmp_path, monkeypatch) -> None:
+    """More pieces than one `writev` takes, and a `writev` that writes only part of what it was given: the
+    file is still every piece, in order."""
+    pieces = [bytes([65 + k % 26]) * (1 + k % 5) for k in range(2 * IOV_MAX + 7)]
+    real_writev, calls = signals.os.writev, []
+
+    def short_writev(fd, buffers):
+        calls.append(len(buffers))
+        return real_writev(fd, buffers[: len(buffers) // 2]) if len(calls) == 2 else real_writev(fd, buffers)
+
+    monkeypatch.setattr(signals.os, "writev", short_writev)
+    path = write_segment_bytes(pieces, tmp_path, "slave", 3)
+    assert path.name == "000003.json" and path.read_bytes() == b"".join(pieces)
+    assert calls == [IOV_MAX, IOV_MAX, 7]
