@@ -28,10 +28,34 @@ def _errors(cfg: OperatorConfig) -> tuple[SubjectiveError, ...]:
     )
 
 
+def live_operator(cfg: OperatorConfig, s: Scenario, name: str) -> Operator:
+    """A live pilot: position control inside the safety workspace, starting on the task path's start."""
+    from teleoperators.live import LiveOperator, MappingConfig
+
+    mapping = MappingConfig(
+        scale=cfg.scale,
+        workspace_min_m=s.safety.workspace_min_m,
+        workspace_max_m=s.safety.workspace_max_m,
+        max_speed_m_s=s.safety.max_ee_speed_m_s,
+        control_dt_s=s.control_dt_s,
+    )
+    return LiveOperator(name, mapping, start_m=task_path(s).position_m(0.0))
+
+
 def make_operator(
-    cfg: OperatorConfig, task: TaskPath, seed: int, attentive_to: tuple[SubjectiveError, ...] = ()
+    cfg: OperatorConfig,
+    task: TaskPath,
+    seed: int,
+    attentive_to: tuple[SubjectiveError, ...] = (),
+    *,
+    scenario: Scenario | None = None,
+    name: str = "",
 ) -> Operator:
-    """A synthetic operator, or a replayed recording when `replay_csv` is set."""
+    """The operator `cfg.kind` names: synthetic, a replayed recording, or a live pilot (needs `scenario`)."""
+    if cfg.live:
+        if scenario is None:
+            raise ValueError("a live pilot needs the scenario (its safety workspace and rate)")
+        return live_operator(cfg, scenario, name)
     if cfg.replay_csv:  # relative to the repo root, as the models are
         return ReplayOperator.from_csv(repo_path(cfg.replay_csv))
     spec = OperatorSpec(
@@ -50,7 +74,10 @@ def master_deadmen(s: Scenario) -> list[Deadman]:
 
 def master_operators(s: Scenario) -> list[Operator]:
     task = task_path(s)
-    return [make_operator(m, task, s.master_seed(k)) for k, m in enumerate(s.masters)]
+    return [
+        make_operator(m, task, s.master_seed(k), scenario=s, name=f"master_{k + 1}")
+        for k, m in enumerate(s.masters)
+    ]
 
 
 def copilot_operator(s: Scenario, k: int = 0) -> Operator:
@@ -61,7 +88,9 @@ def copilot_operator(s: Scenario, k: int = 0) -> Operator:
     watch: tuple[SubjectiveError, ...] = ()
     if s.copilot.attentive:
         watch = tuple(e for m in s.masters for e in _errors(m))
-    return make_operator(s.copilot, task_path(s), s.copilot_seed() + k, attentive_to=watch)
+    return make_operator(
+        s.copilot, task_path(s), s.copilot_seed() + k, attentive_to=watch, scenario=s, name=f"copilot_{k + 1}"
+    )
 
 
 def copilot_deadmen(s: Scenario) -> list[Deadman]:

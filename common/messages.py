@@ -23,6 +23,7 @@ MAX_PUBLISH_LAG_NS = 1_000_000_000
 MAX_ABS_POSITION_M = 10.0
 MAX_OPERATORS = 16  # master operators one MasterCommand may describe
 AUTHORITIES = ("blend", "master_only", "copilot_only", "hold", "estop")  # common.safety.Authority values
+MAX_DELAY_REPORT_S = 60.0  # a reported link delay beyond this is not a delay but a wrong clock
 MAX_ENGAGED = 32  # pilots one SlaveState may name as engaged, each name at most 32 characters
 """Anything farther than this from the robot base is not a command, it is a fault."""
 
@@ -110,6 +111,9 @@ class SlaveState(_Msg, tag="slave_state", kw_only=True):
     final_m: list[float] = msgspec.field(default_factory=list)
     authority: str = ""
     engaged: list[str] = msgspec.field(default_factory=list)
+    # v4: the measured delay of the master command in use (its release at the slave − its send_ns; None:
+    # none yet), so a remote pilot sees the delay each way
+    forward_delay_s: float | None = None
 
     SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {
         "ee_pos_m": (3,),
@@ -196,6 +200,9 @@ def _validate_slave_v4(msg: SlaveState) -> None:
         raise Rejected("out_of_range", "engaged names more than 32 pilots, or a name longer than 32")
     if msg.sample_ns < 0 or (msg.sample_ns and abs(msg.send_ns - msg.sample_ns) > MAX_PUBLISH_LAG_NS):
         raise Rejected("out_of_range", "sample_ns negative or more than 1 s from send_ns")
+    d = msg.forward_delay_s
+    if d is not None and not (math.isfinite(d) and 0.0 <= d <= MAX_DELAY_REPORT_S):
+        raise Rejected("out_of_range", f"forward_delay_s not a number in [0, {MAX_DELAY_REPORT_S}] s")
 
 
 def validate(msg: Message) -> Message:

@@ -128,12 +128,17 @@ class Deadman:
         return not any(start <= t_s < start + duration for start, duration in self.released)
 
 
-def deadmen_for(n_operators: int, deadmen: Sequence[Deadman] | None) -> list[Deadman]:
-    """One deadman switch per operator (always held when none are given)."""
+def deadmen_for(
+    n_operators: int, deadmen: Sequence[Deadman] | None, operators: Sequence[Operator] = ()
+) -> list[Deadman]:
+    """One deadman switch per operator (always held when none are given). An operator that carries its own
+    enable switch (a live pilot: `teleoperators.live.LiveOperator`) is its own deadman."""
     out = list(deadmen) if deadmen is not None else [Deadman()] * n_operators
     if len(out) != n_operators:
         raise ValueError(f"{len(out)} deadman switches for {n_operators} operators")
-    return out
+    return [
+        op if callable(getattr(op, "engaged", None)) else d for op, d in zip(operators, out, strict=False)
+    ] + out[len(operators) :]
 
 
 def sample_operators(

@@ -267,9 +267,12 @@ class StationRuntime:
         run_dir: Path | None = None,
         low_latency_idle: bool | None = None,
         realtime_priority: int | None = None,
+        feed=None,
     ) -> None:
         self.session = session
         self.station = station
+        self.feed = feed
+        """Live pilots' hand-over around each step (`teleoperators.console.driver.LiveFeed`), or None."""
         self.run_id = run_id
         self.station_id = station_id
         self.signals = signals
@@ -592,6 +595,7 @@ class StationRuntime:
         """The wall-clock loop of `run` (and its end: loop stats, peak RSS, the last signal segment)."""
         next_tick = t0
         rec = self.signals.record
+        feed = getattr(self, "feed", None)
         viz = getattr(self.station, "viz", None)
         meta = self.signals.meta
         window_ns = int(REALTIME_OVERLOAD_S * 1e9)
@@ -619,9 +623,13 @@ class StationRuntime:
                 continue
             step_start = now
             cpu_start = time.thread_time_ns()
+            if feed is not None:  # each live pilot's latest sample, handed over for this tick
+                feed.before_step(step_start)
             self.station.step(step_start, self._publish)
             step_end = time.time_ns()
             step_cpu = time.thread_time_ns() - cpu_start  # compute alone: wall minus preemption and GIL waits
+            if feed is not None:  # the pilots' views, from what this tick consumed (off the step's time)
+                feed.after_step(step_start)
             overrun = step_end > next_tick + self.period_ns
             self.stats.ticks += 1
             self.stats.overruns += overrun

@@ -56,8 +56,12 @@ class WindowConfig(_Base):
 
 
 class OperatorConfig(_Base):
-    """One synthetic human operator (a master, or the co-pilot)."""
+    """One operator (a master, or the co-pilot): synthetic, a replayed recording, or a live pilot."""
 
+    # "synthetic" (a simulated human on the task path), "replay" (`replay_csv`), "console" (a person at the
+    # browser console, teleoperators/console); unset: "replay" when replay_csv is given, else "synthetic"
+    source: Literal["synthetic", "replay", "console"] | None = None
+    scale: PosFloat = 1.0  # live sources: robot metres per device metre (workspace scaling)
     seed: int | None = None  # None: derived from the scenario seed
     tremor_m: NonNegFloat = 1e-4  # physiological tremor amplitude, 8–12 Hz
     lag_s: NonNegFloat = 0.0  # reaction lag
@@ -65,6 +69,15 @@ class OperatorConfig(_Base):
     errors: tuple[SubjectiveErrorConfig, ...] = ()
     replay_csv: str | None = None  # a recorded trajectory (t_s,x_m,y_m,z_m; relative to the repo root)
     disengaged: tuple[WindowConfig, ...] = ()  # windows with the enable (deadman) switch released
+
+    @property
+    def kind(self) -> str:
+        """The source, resolved: `source`, else "replay" with a `replay_csv`, else "synthetic"."""
+        return self.source or ("replay" if self.replay_csv else "synthetic")
+
+    @property
+    def live(self) -> bool:
+        return self.kind == "console"
 
 
 class CopilotConfig(OperatorConfig, frozen=True, kw_only=True):
@@ -119,6 +132,15 @@ class LinkSettings(_Base):
     mode: Literal["tcp", "udp"] = "tcp"
     seed: int | None = None
     events: tuple[LinkEventSettings, ...] = ()  # scheduled outages and delay steps
+
+
+class ConsoleSettings(_Base):
+    """Where a station serves its live pilots' browser consoles (teleoperators/console)."""
+
+    host: str = "127.0.0.1"  # beyond loopback only with the secure profile
+    port: Annotated[int, Meta(ge=0, le=65535)] = (
+        8780  # the master station's; the co-pilot station's is +1; 0: any
+    )
 
 
 class KalmanConfig(_Base):
@@ -180,6 +202,7 @@ class Scenario(_Base):
     restoration: RestorationConfig = msgspec.field(default_factory=RestorationConfig)
     arbitration: ArbitrationConfig = msgspec.field(default_factory=ArbitrationConfig)
     safety: SafetyConfig = msgspec.field(default_factory=SafetyConfig)
+    console: ConsoleSettings = msgspec.field(default_factory=ConsoleSettings)
 
     @property
     def control_dt_s(self) -> float:
@@ -216,6 +239,12 @@ def _check_values(s: Scenario) -> None:
             raise ScenarioError(f"$.safety.workspace_min_m[{axis}]: {a} is not below workspace_max_m {b}")
     for k, m in enumerate((*s.masters, s.copilot)):
         where = f"$.masters[{k}]" if k < len(s.masters) else "$.copilot"
+        if m.source == "replay" and not m.replay_csv:
+            raise ScenarioError(f'{where}.source: "replay" needs replay_csv (a t_s,x_m,y_m,z_m file)')
+        if m.replay_csv and m.source not in (None, "replay"):
+            raise ScenarioError(f'{where}.replay_csv: only a "replay" source takes it, not {m.source!r}')
+        if m.live and (m.errors or m.disengaged):
+            raise ScenarioError(f"{where}: a live pilot makes its own errors and holds its own enable switch")
         for j, e in enumerate(m.errors):
             if abs(e.amplitude_m) > 1.0:
                 raise ScenarioError(f"{where}.errors[{j}].amplitude_m: |{e.amplitude_m}| exceeds 1 m")

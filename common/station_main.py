@@ -135,8 +135,9 @@ class StationProcess:
             msg = f"{self.role}: cannot reach the router {self.args.router} ({how}): {exc}"
             raise SystemExit(msg) from None
 
-    def run(self, session, station, required_roles: set[str] | None = None) -> int:
-        """Run the station's loop on an open session; write signals and close the recording."""
+    def run(self, session, station, required_roles: set[str] | None = None, feed=None) -> int:
+        """Run the station's loop on an open session; write signals and close the recording. `feed`: the
+        live pilots' hand-over around each step (`teleoperators.console.driver.LiveFeed`)."""
         stop = threading.Event()
         install_stop_handlers(stop)
         s = self.scenario
@@ -155,6 +156,7 @@ class StationProcess:
             stop=stop,
             on_start=self.viz.set_t0_ns,
             run_dir=self.run_dir,
+            feed=feed,
         )
         try:
             stats = rt.run()
@@ -163,6 +165,8 @@ class StationProcess:
             # Beside the station's own peak_rss_mb (teleop.bench reports both); read before the close,
             # while the worker still runs, and before the signals are written.
             self.signals.meta["rerun_worker_peak_rss_mb"] = self.viz.worker_peak_rss_mb()
+            if feed is not None:  # live pilots: the console stops, its counts go with the signals
+                self.signals.meta.update(feed.close())
             out = write_signals(self.signals, self.run_dir)
             remove_segments(self.run_dir, self.station_id)  # the complete file supersedes them
             try:

@@ -43,7 +43,7 @@ class CopilotStation:
         preset = make_preset(cfg.kalman_preset, cfg.control_dt_s)
         self.kf = FusionKalman(preset, len(self.operators), cfg.control_dt_s)
         self.seq = 0
-        self.deadmen = deadmen_for(len(self.operators), deadmen)
+        self.deadmen = deadmen_for(len(self.operators), deadmen, self.operators)
         self._operator_signals = [f"copilot_{k}" for k in range(1, len(self.operators) + 1)]
         self._slave_present = True  # until liveliness says otherwise
 

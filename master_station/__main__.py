@@ -8,6 +8,7 @@ from common.assembly import master_deadmen, master_operators
 from common.station_main import StationProcess
 from master_station.config import MasterConfig
 from master_station.station import MasterStation
+from teleoperators.console.driver import start_console
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,8 +25,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     # Without --t0-ns the master announces t0 once these stations are alive (DESIGN.md §1).
     required = {"slave", "copilot"} if s.copilot.enabled else {"slave"}
-    with proc.open_session() as session:
-        return proc.run(session, station, required_roles=required)
+    console, feed = start_console(station, s, proc.run_dir)  # live master pilots: their browser consoles
+    try:
+        with proc.open_session() as session:
+            return proc.run(session, station, required_roles=required, feed=feed)
+    finally:
+        if console is not None:
+            console.close()  # already closed by the run (its counts are in the signals); not if it failed
 
 
 if __name__ == "__main__":

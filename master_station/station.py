@@ -26,7 +26,7 @@ import numpy as np
 
 from common.force_estimator import MATERIAL_CODES, load_estimator, material_one_hot, state_features_one
 from common.kalman import FusionKalman, make_preset
-from common.messages import MasterCommand, Message, SlaveState
+from common.messages import EmergencyStop, MasterCommand, Message, SlaveState
 from common.operators import Deadman, Operator, deadmen_for, sample_operators
 from common.provenance import sha256_file
 from common.rerun_log import RunLog
@@ -38,6 +38,9 @@ log = logging.getLogger(__name__)
 
 COMMAND_HISTORY_TICKS = 2000
 """Own commands kept for the δ look-up (20 s at 100 Hz): a buffer size, not knowledge of the delay."""
+ESTOP_REPEATS = 3
+"""A pilot's stop or reset goes out on this many ticks in a row (a reset needs its sender's stream
+confirmed: two in-sequence messages, `StreamGuard`)."""
 
 
 class MasterStation:
@@ -88,8 +91,18 @@ class MasterStation:
         self.slave_kf = FusionKalman(slave_preset, n_obs=1, control_dt_s=cfg.control_dt_s)
         self.signals.meta["force_source"] = self.force_source
         self.seq = 0
-        self.deadmen = deadmen_for(len(self.operators), deadmen)
+        self.deadmen = deadmen_for(len(self.operators), deadmen, self.operators)
         self._operator_signals = [f"master_{k}" for k in range(1, len(self.operators) + 1)]
+        # Live pilots (teleoperators.live.LiveOperator): each tick's consumed sample is recorded for replay.
+        self._live = [
+            (f"{name}_sample", op)
+            for name, op in zip(self._operator_signals, self.operators, strict=False)
+            if hasattr(op, "last_row")
+        ]
+        self._estop_pending: list[EmergencyStop] = []
+        self._estop_seq = 0
+        self._X_mc: np.ndarray | None = None  # the last tick's fusion and rendered force, for a pilot's view
+        self._force_n = np.zeros(3)
         self._slave_present = True  # until liveliness says otherwise (offline runs have no liveliness)
         self._last_slave_ns: int | None = None
         self.latest_slave: SlaveState | None = None
@@ -135,7 +148,57 @@ class MasterStation:
             self._slave_present = present
             self.signals.record("slave_present", now_ns, float(present))
 
+    def request_estop(self, engaged: bool, reason: str) -> None:
+        """A pilot pressed stop (or reset) on its console: sent from the next tick on, ESTOP_REPEATS times.
+        The slave's confirmation comes back as `SlaveState.estop_engaged`."""
+        self._estop_pending = [
+            EmergencyStop(
+                station=self.cfg.station_id,
+                epoch=self.epoch,
+                seq=0,
+                send_ns=0,
+                engaged=engaged,
+                reason=reason,
+            )
+            for _ in range(ESTOP_REPEATS)
+        ]
+
+    def pilot_view(self, op, now_ns: int) -> dict:
+        """What a live master pilot's console shows: only what this station consumed. The remote side is the
+        latest `SlaveState` its backward link released, so the pilot sees it as delayed as it is."""
+        st = self.latest_slave
+        slave = None
+        if st is not None:
+            slave = {
+                "sample_ns": st.sample_ns,
+                "received_ns": self._last_slave_ns,
+                "backward_delay_s": (self._last_slave_ns - st.send_ns) * 1e-9,
+                "forward_delay_s": st.forward_delay_s,
+                "ee_m": st.ee_pos_m,
+                "final_m": st.final_m,
+                "authority": st.authority,
+                "engaged": st.engaged,
+                "estop": bool(st.estop_engaged),
+            }
+        received = self._received_force_n
+        return {
+            "type": "view",
+            "t_ns": now_ns,
+            "own_m": op.position_m(0.0).tolist(),
+            "engaged": bool(op.engaged(0.0)),
+            "fused_m": None if self._X_mc is None else self._X_mc[:, 0].tolist(),
+            "force_estimated_n": float(self._force_n[2]),
+            "force_measured_n": None if received is None else float(received[2]),
+            "slave_age_ms": None if self._last_slave_ns is None else (now_ns - self._last_slave_ns) * 1e-6,
+            "slave": slave,
+        }
+
     def step(self, now_ns: int, publish: Publish) -> None:
+        if self._estop_pending:
+            msg = self._estop_pending.pop()
+            msg.seq = self._estop_seq
+            self._estop_seq += 1
+            publish("estop", msg)
         t_s = (now_ns - self.t0_ns) * 1e-9
         z, engaged, z_used = sample_operators(self.operators, self.deadmen, t_s)  # (n_masters, 3)
         X_mc = self.fusion.step(z_used)  # Eq. 3–6, sequential scalar updates
@@ -188,6 +251,9 @@ class MasterStation:
         ):
             force_n = np.zeros(3)  # the force stream stopped: render nothing, never the last value
         self.signals.record("force_rendered", now_ns, force_n)
+        self._X_mc, self._force_n = X_mc, force_n
+        for name, op in self._live:
+            self.signals.record(name, now_ns, op.last_row)
 
         for name, zk in zip(self._operator_signals, z, strict=True):
             self.signals.record(name, now_ns, zk)

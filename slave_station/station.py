@@ -71,6 +71,7 @@ class SlaveStation:
         self._held = True  # holding (before the first command, or after a fault): the PID restarts after
         self._X_mf: np.ndarray | None = None  # last restored master state, for logging
         self._X_cpf: np.ndarray | None = None
+        self._forward_delay_s: float | None = None  # of the master command in use, reported in SlaveState
         urdf = Path(robot.urdf_path)
         signals.meta["models"] = {urdf.name: sha256_file(urdf)}
         for strategy in (restoration, arbitration):  # learned strategies: the model file they loaded
@@ -86,9 +87,11 @@ class SlaveStation:
         Delays are recorded for every command consumed; only fresh ones (by their own timestamp) are used.
         """
         if isinstance(msg, MasterCommand):
-            self.signals.record("forward_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
+            delay_s = (now_ns - msg.send_ns) * 1e-9
+            self.signals.record("forward_delay_s", now_ns, delay_s)
             if self.safety.accept(msg, now_ns):
                 self.latest_master = msg
+                self._forward_delay_s = delay_s
                 self.restoration.observe(msg)  # history strategies keep it
         elif isinstance(msg, CopilotCommand):
             self.signals.record("copilot_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
@@ -187,6 +190,7 @@ class SlaveStation:
                 final_m=X_sc[:, 0].tolist(),
                 authority=self.safety.authority.value,
                 engaged=self._engaged_pilots(now_ns),
+                forward_delay_s=self._forward_delay_s,
             ),
         )
         self.seq += 1

@@ -148,13 +148,23 @@ def cmd_up(args) -> int:
 def cmd_experiment(args) -> int:
     import msgspec
 
-    from common.scenario import ScenarioError
-    from teleop.offline import run_offline
+    from common.scenario import ScenarioError, scenario_from_dict
+    from teleop.offline import LiveRecordingError, run_offline
 
+    live_recording = None
     try:
-        s = _load(args.scenario)
+        if Path(args.scenario).is_dir():  # a live run's folder: replay it with the samples it recorded
+            from common.signals import read_signals
+
+            live_recording = Path(args.scenario)
+            meta = read_signals(live_recording)["master"].meta
+            s = scenario_from_dict(meta["scenario"], name=meta["scenario"]["name"])
+        else:
+            s = _load(args.scenario)
     except ScenarioError as exc:
         return _fail(str(exc))
+    except (OSError, KeyError, ValueError) as exc:
+        return _fail(f"{args.scenario}: not a run folder with the master's signals ({exc})")
     try:
         if args.seed is not None:
             s = msgspec.structs.replace(s, seed=args.seed)
@@ -165,7 +175,10 @@ def cmd_experiment(args) -> int:
     if s.duration_s <= s.warmup_s:
         return _fail(f"duration {s.duration_s} must exceed the scenario's warmup_s {s.warmup_s}")
     out = Path(args.out)
-    facts = run_offline(s, out, rerun=not args.no_rerun)
+    try:
+        facts = run_offline(s, out, rerun=not args.no_rerun, live_recording=live_recording)
+    except LiveRecordingError as exc:
+        return _fail(str(exc))
     rec = finish_recording(out) if not args.no_rerun else None
     m = _metrics_or_fail(out, 1)
     if isinstance(m, int):
@@ -217,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.set_defaults(func=cmd_up)
 
     ex = sub.add_parser("experiment", help="offline run: one process, simulated time, deterministic")
-    ex.add_argument("scenario")
+    ex.add_argument("scenario", help="a scenario file, or a live run's folder to replay its pilots' samples")
     ex.add_argument("--out", required=True)
     ex.add_argument("--seed", type=int, default=None)
     ex.add_argument("--duration", type=float, default=None)

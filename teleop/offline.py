@@ -40,11 +40,47 @@ OFFLINE_T0_NS = 1_800_000_000_000_000_000
 """A fixed task-clock origin, so offline runs are bit-for-bit repeatable."""
 
 
-def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", rerun: bool = True) -> dict:
-    """Run the scenario offline into `out_dir` (signals, recordings); return timing facts."""
+class LiveRecordingError(ValueError):
+    """A scenario with live pilots needs their recording to run offline."""
+
+
+def _live_replay(s: Scenario, live_recording: str | Path | None):
+    """(t0, tick times, the master's recorded signals) of a live run to replay, or None for a scenario
+    without live pilots."""
+    from common.signals import read_signals
+
+    live = [m for m in (*s.masters, s.copilot) if m.live]
+    if not live:
+        return None
+    if live_recording is None:
+        raise LiveRecordingError(
+            f"scenario {s.name!r} has live pilots: run it with `teleop up`, or replay a live run's folder "
+            "with `teleop experiment RUN_DIR`"
+        )
+    if s.copilot.enabled and s.copilot.live:
+        raise LiveRecordingError("replaying a live co-pilot is not supported yet; only live masters")
+    master = read_signals(live_recording)["master"]
+    t_ns, _ = master.get("master_fused")
+    return int(master.meta["t0_ns"]), [int(t) for t in t_ns.tolist()], master
+
+
+def run_offline(
+    s: Scenario,
+    out_dir: str | Path,
+    *,
+    run_id: str = "offline",
+    rerun: bool = True,
+    live_recording: str | Path | None = None,
+) -> dict:
+    """Run the scenario offline into `out_dir` (signals, recordings); return timing facts.
+
+    A scenario with live pilots replays the run in `live_recording` (its folder): every station steps at the
+    master's recorded tick times from its t0, and each live pilot gets the sample its tick consumed, through
+    the same mapping, so X_mc is that run's bit for bit."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    t0 = OFFLINE_T0_NS
+    replay = _live_replay(s, live_recording)
+    t0 = OFFLINE_T0_NS if replay is None else replay[0]
     roles = ["master", "copilot", "slave"] if s.copilot.enabled else ["master", "slave"]
     signals = {}
     viz = {}
@@ -94,15 +130,26 @@ def run_offline(s: Scenario, out_dir: str | Path, *, run_id: str = "offline", re
 
     period_ns = int(round(s.control_dt_s * 1e9))
     n_ticks = int(round(s.duration_s / s.control_dt_s))
+    ticks = [t0 + k * period_ns for k in range(n_ticks)]
+    feeds = {}
+    if replay is not None:
+        from teleoperators.console.driver import RecordedFeed
+        from teleoperators.live import LiveOperator
+
+        ticks, recorded = replay[1], replay[2]
+        n_ticks = len(ticks)
+        pilots = [op for op in stations["master"].operators if isinstance(op, LiveOperator)]
+        feeds["master"] = RecordedFeed(pilots, {op.name: recorded.get(f"{op.name}_sample") for op in pilots})
     wall0 = time.perf_counter()
-    for k in range(n_ticks):
-        t = t0 + k * period_ns
+    for t in ticks:
         for role in roles:  # deliver what the links released before this tick, at its release time
             for _, inbox in inboxes[role]:
                 for release_ns, msg in inbox.pop_ready_timed(t - 1):
                     stations[role].receive(msg, release_ns)
         for role in roles:
             c0, cpu0 = time.perf_counter_ns(), time.thread_time_ns()
+            if role in feeds:
+                feeds[role].before_step(t)
             stations[role].step(t, publisher(role, t))
             step_ns = time.perf_counter_ns() - c0
             signals[role].record("loop", t, (0, step_ns, 0, time.thread_time_ns() - cpu0))
