@@ -168,10 +168,11 @@ class MasterStation:
         latest `SlaveState` its backward link released, so the pilot sees it as delayed as it is."""
         st = self.latest_slave
         slave = None
+        t0 = self.t0_ns  # times go out as task seconds: a page's JSON numbers cannot hold ns since 1970
         if st is not None:
             slave = {
-                "sample_ns": st.sample_ns,
-                "received_ns": self._last_slave_ns,
+                "sample_t_s": (st.sample_ns - t0) * 1e-9,
+                "received_t_s": (self._last_slave_ns - t0) * 1e-9,
                 "backward_delay_s": (self._last_slave_ns - st.send_ns) * 1e-9,
                 "forward_delay_s": st.forward_delay_s,
                 "ee_m": st.ee_pos_m,
@@ -183,7 +184,8 @@ class MasterStation:
         received = self._received_force_n
         return {
             "type": "view",
-            "t_ns": now_ns,
+            "t_s": (now_ns - t0) * 1e-9,
+            "t0_ms": t0 * 1e-6,
             "own_m": op.position_m(0.0).tolist(),
             "engaged": bool(op.engaged(0.0)),
             "fused_m": None if self._X_mc is None else self._X_mc[:, 0].tolist(),

@@ -265,6 +265,10 @@ def build_parser() -> argparse.ArgumentParser:
     from teleop import snapshot  # inspection: the recording in Rerun's web viewer
 
     snapshot.register(sub)
+
+    from teleop import console_snapshot  # inspection: the live console, driven by a script
+
+    console_snapshot.register(sub)
     return p
 
 

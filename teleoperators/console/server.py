@@ -136,6 +136,7 @@ def build_app(pilots: dict[str, Pilot], origins: set[str], limits: dict):
             except Exception:  # the old tab may be gone already
                 pass
         p.active = ws
+        p.last_seq = -1  # each tab counts its own messages
         p.counts["connections"] += 1
         p.log_event(event="connected")
         await ws.send_text(json.dumps({"type": "hello", **p.hello}))
@@ -242,12 +243,17 @@ def main(argv: list[str] | None = None) -> int:
     server = uvicorn.Server(config)
     parent = os.getppid()
 
-    async def serve() -> None:
-        task = asyncio.create_task(_housekeeping(server, pilots, parent))
-        await server.serve(sockets=[sock])
-        task.cancel()
+    async def announce() -> None:  # readiness: printed once the server accepts connections
+        while not server.started:
+            await asyncio.sleep(0.01)
+        print(f"console listening on {scheme}://{cfg['host']}:{port}", flush=True)
 
-    print(f"console listening on {scheme}://{cfg['host']}:{port}", flush=True)
+    async def serve() -> None:
+        tasks = [asyncio.create_task(_housekeeping(server, pilots, parent)), asyncio.create_task(announce())]
+        await server.serve(sockets=[sock])
+        for task in tasks:
+            task.cancel()
+
     try:
         asyncio.run(serve())
     finally:
