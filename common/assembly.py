@@ -116,6 +116,11 @@ def lan_link(s: Scenario) -> LinkConfig:
     return LinkConfig(delay_s=0.0, seed=s.link_seed() + 3)
 
 
+def slave_lan_link(s: Scenario) -> LinkConfig:
+    """Slave → co-pilot (its console's view of the robot beside it): LAN, no injected delay."""
+    return LinkConfig(delay_s=0.0, seed=s.link_seed() + 4)
+
+
 def _link(s: Scenario, delay_s: float, salt: int, direction: str) -> LinkConfig:
     events = tuple(
         LinkEvent(at_s=e.at_s, kind=e.kind, duration_s=e.duration_s, delay_s=e.delay_s or 0.0)
@@ -180,6 +185,9 @@ def station_inputs(role: str, s: Scenario, run_id: str, signals) -> list[tuple[s
             )
         return [*inputs, estop]
     if role == "copilot":
+        if s.copilot.live:  # a live co-pilot's console shows the slave, over the LAN
+            state = Inbox("slave_state", SlaveState, slave_lan_link(s), signals, {"slave"})
+            return [(keys.slave_states(run_id), state), estop]
         return [estop]
     raise ValueError(f"unknown role {role!r}; expected one of {ROLES}")
 

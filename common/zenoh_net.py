@@ -222,7 +222,8 @@ def acl_table() -> dict[str, dict[str, list[str]]]:
         },
         "copilot": {
             "publish": [_any_run(keys.copilot_commands), estop],
-            "subscribe": [_any_run(keys.start), estop],
+            # slave states: a live co-pilot's console shows the robot beside it (LAN, undelayed)
+            "subscribe": [_any_run(keys.slave_states), _any_run(keys.start), estop],
             "token": [_any_run(keys.alive, "copilot", "**")],
             "watch": [alive_all],
         },

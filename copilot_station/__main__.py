@@ -5,11 +5,13 @@
 from __future__ import annotations
 
 import logging
+import os
 
 from common.assembly import copilot_deadmen, copilot_operators
 from common.station_main import StationProcess
 from copilot_station.config import CopilotConfig
 from copilot_station.station import CopilotStation
+from teleoperators.console.driver import start_console
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,8 +29,16 @@ def main(argv: list[str] | None = None) -> int:
         viz=proc.viz,
         deadmen=copilot_deadmen(s),
     )
-    with proc.open_session() as session:
-        return proc.run(session, station)
+    port = os.environ.get("TELEOP_CONSOLE_PORT")  # overrides [console] port (0: any free one)
+    console, feed = start_console(
+        station, s, proc.run_dir, port_offset=1, port=None if port is None else int(port)
+    )  # a live co-pilot: its browser console, beside the robot
+    try:
+        with proc.open_session() as session:
+            return proc.run(session, station, feed=feed)
+    finally:
+        if console is not None:
+            console.close()
 
 
 if __name__ == "__main__":

@@ -26,8 +26,9 @@ import numpy as np
 
 from common.force_estimator import MATERIAL_CODES, load_estimator, material_one_hot, state_features_one
 from common.kalman import FusionKalman, make_preset
-from common.messages import EmergencyStop, MasterCommand, Message, SlaveState
+from common.messages import MasterCommand, Message, SlaveState
 from common.operators import Deadman, Operator, deadmen_for, sample_operators
+from common.pilot_view import EstopButton, pilot_view
 from common.provenance import sha256_file
 from common.rerun_log import RunLog
 from common.signals import SignalLog
@@ -38,9 +39,6 @@ log = logging.getLogger(__name__)
 
 COMMAND_HISTORY_TICKS = 2000
 """Own commands kept for the δ look-up (20 s at 100 Hz): a buffer size, not knowledge of the delay."""
-ESTOP_REPEATS = 3
-"""A pilot's stop or reset goes out on this many ticks in a row (a reset needs its sender's stream
-confirmed: two in-sequence messages, `StreamGuard`)."""
 
 
 class MasterStation:
@@ -99,8 +97,7 @@ class MasterStation:
             for name, op in zip(self._operator_signals, self.operators, strict=False)
             if hasattr(op, "last_row")
         ]
-        self._estop_pending: list[EmergencyStop] = []
-        self._estop_seq = 0
+        self.estop_button = EstopButton(cfg.station_id, epoch)  # a live pilot's stop and reset
         self._X_mc: np.ndarray | None = None  # the last tick's fusion and rendered force, for a pilot's view
         self._force_n = np.zeros(3)
         self._slave_present = True  # until liveliness says otherwise (offline runs have no liveliness)
@@ -149,58 +146,25 @@ class MasterStation:
             self.signals.record("slave_present", now_ns, float(present))
 
     def request_estop(self, engaged: bool, reason: str) -> None:
-        """A pilot pressed stop (or reset) on its console: sent from the next tick on, ESTOP_REPEATS times.
-        The slave's confirmation comes back as `SlaveState.estop_engaged`."""
-        self._estop_pending = [
-            EmergencyStop(
-                station=self.cfg.station_id,
-                epoch=self.epoch,
-                seq=0,
-                send_ns=0,
-                engaged=engaged,
-                reason=reason,
-            )
-            for _ in range(ESTOP_REPEATS)
-        ]
+        """A pilot pressed stop (or reset) on its console; `SlaveState.estop_engaged` confirms it."""
+        self.estop_button.press(engaged, reason)
 
     def pilot_view(self, op, now_ns: int) -> dict:
-        """What a live master pilot's console shows: only what this station consumed. The remote side is the
-        latest `SlaveState` its backward link released, so the pilot sees it as delayed as it is."""
-        st = self.latest_slave
-        slave = None
-        t0 = self.t0_ns  # times go out as task seconds: a page's JSON numbers cannot hold ns since 1970
-        if st is not None:
-            slave = {
-                "sample_t_s": (st.sample_ns - t0) * 1e-9,
-                "received_t_s": (self._last_slave_ns - t0) * 1e-9,
-                "backward_delay_s": (self._last_slave_ns - st.send_ns) * 1e-9,
-                "forward_delay_s": st.forward_delay_s,
-                "ee_m": st.ee_pos_m,
-                "final_m": st.final_m,
-                "authority": st.authority,
-                "engaged": st.engaged,
-                "estop": bool(st.estop_engaged),
-            }
-        received = self._received_force_n
-        return {
-            "type": "view",
-            "t_s": (now_ns - t0) * 1e-9,
-            "t0_ms": t0 * 1e-6,
-            "own_m": op.position_m(0.0).tolist(),
-            "engaged": bool(op.engaged(0.0)),
-            "fused_m": None if self._X_mc is None else self._X_mc[:, 0].tolist(),
-            "force_estimated_n": float(self._force_n[2]),
-            "force_measured_n": None if received is None else float(received[2]),
-            "slave_age_ms": None if self._last_slave_ns is None else (now_ns - self._last_slave_ns) * 1e-6,
-            "slave": slave,
-        }
+        """What a live master pilot's console shows (`common.pilot_view`): the remote side only as the
+        latest `SlaveState` this station's backward link released, so the pilot sees it as late as it is."""
+        return pilot_view(
+            op,
+            now_ns,
+            self.t0_ns,
+            self.latest_slave,
+            self._last_slave_ns,
+            self._X_mc,
+            self._force_n,
+            self._received_force_n,
+        )
 
     def step(self, now_ns: int, publish: Publish) -> None:
-        if self._estop_pending:
-            msg = self._estop_pending.pop()
-            msg.seq = self._estop_seq
-            self._estop_seq += 1
-            publish("estop", msg)
+        self.estop_button.send_due(publish)
         t_s = (now_ns - self.t0_ns) * 1e-9
         z, engaged, z_used = sample_operators(self.operators, self.deadmen, t_s)  # (n_masters, 3)
         X_mc = self.fusion.step(z_used)  # Eq. 3–6, sequential scalar updates

@@ -67,7 +67,8 @@ def send_estop(
 
     with zenoh.open(conf) as session:
         pub = session.declare_publisher(keys.estop(run_id), congestion_control=zenoh.CongestionControl.BLOCK)
-        # Under the secure profile only the master role may read slave states: others stay unconfirmed.
+        # Under the secure profile only the master and co-pilot roles may read slave states: the slave's own
+        # stop stays unconfirmed.
         states = session.declare_subscriber(keys.slave_states(run_id), on_state)
         deadline = time.monotonic() + match_timeout_s
         while not pub.matching_status.matching and time.monotonic() < deadline:
@@ -118,7 +119,7 @@ def cmd_estop(args) -> int:
         print(
             f"teleop: {what} sent on {keys.estop(args.run_id)}, but no slave confirmed it within "
             f"{CONFIRM_TIMEOUT_S:g} s "
-            "(is the slave running? under --secure only --as master may read the slave's state)",
+            "(is the slave running? under --secure only --as master or copilot may read the slave's state)",
             file=sys.stderr,
         )
         return 1

@@ -8,6 +8,7 @@ delays the start of a run, never its phases relative to t0.
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import time
@@ -15,6 +16,9 @@ from pathlib import Path
 
 RUNNING_RE = re.compile(r"t0 = (\d+); running")
 READY_RE = re.compile(r"ready (-?\d+\.\d+) s after exec: .* alive on .*; waiting for t0")
+# Read at import (collection): Rerun's analytics opt-out sets CI=1 in this process once a recording starts.
+STRICT = os.environ.get("CI", "").lower() in ("1", "true", "yes")
+"""Under CI (.ci/run installs Chromium) a browser test that cannot run fails instead of skipping."""
 STARTUP_TIMEOUT_S = 120.0
 """How long a test waits for every station to be running: a functional bound (a station that never
 starts), not a timing one."""
@@ -61,3 +65,16 @@ def sleep_until_ns(t_ns: int) -> int:
     if wait_s > 0:
         time.sleep(wait_s)
     return time.time_ns()
+
+
+def need_chromium() -> None:
+    """Skip without the system's Chromium, except under CI (`STRICT`), where that fails the test."""
+    import pytest
+
+    from teleop.snapshot import chromium_path
+
+    if chromium_path() is None:
+        reason = "needs Chromium (apt-get install chromium; .ci/run installs it)"
+        if STRICT:
+            pytest.fail(f"CI: {reason}")
+        pytest.skip(reason)

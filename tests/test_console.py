@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from harness import need_chromium
 
 from common.signals import read_signals
 from common.zenoh_net import free_tcp_endpoint
@@ -33,7 +34,6 @@ ROOT = Path(__file__).resolve().parent.parent
 DURATION_S = 45.0
 DELAY_S = 0.5
 DT_NS = 10_000_000
-STRICT = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 RUNNING_RE = re.compile(r"\[(\w+)\].*t0 = (\d+); running")
 
 SCENARIO = f"""
@@ -58,14 +58,6 @@ mode = "history_lstsq"
 [console]
 port = 0
 """
-
-
-def _need_chromium() -> None:
-    if chromium_path() is None:
-        reason = "needs Chromium (apt-get install chromium; .ci/run installs it)"
-        if STRICT:
-            pytest.fail(f"CI: {reason}")
-        pytest.skip(reason)
 
 
 def _wait(predicate, timeout_s: float, what: str) -> None:
@@ -106,7 +98,7 @@ def _security_checks(url: str) -> dict:
 @pytest.fixture(scope="module")
 def driven(tmp_path_factory) -> dict:
     """Run, drive and record; what the page saw and did comes back with the run folder."""
-    _need_chromium()
+    need_chromium()
     from playwright.sync_api import sync_playwright
 
     tmp = tmp_path_factory.mktemp("console")
@@ -298,3 +290,62 @@ def test_the_recorded_session_replays_to_the_same_fused_command_bit_for_bit(driv
     for name in ("master_fused", "master_1", "engaged"):
         (ta, va), (tb, vb) = live.get(name), replay.get(name)
         assert np.array_equal(ta, tb) and np.array_equal(va, vb), name
+
+
+COPILOT_SCENARIO = """
+name = "console_copilot_test"
+duration_s = 30.0
+[[masters]]
+tremor_m = 1e-4
+[copilot]
+enabled = true
+source = "console"
+[restoration]
+mode = "history_lstsq"
+[arbitration]
+mode = "unknown_target"
+[console]
+port = 0
+"""
+
+
+def test_a_live_copilot_sees_the_slave_undelayed_and_is_counted_engaged(tmp_path) -> None:
+    """The co-pilot station hosts its live pilot's console; beside the robot, it hears the slave over the LAN:
+    each view's state was received within a tick of its sample time, and the slave names the co-pilot
+    among the engaged pilots while Space is held."""
+    need_chromium()
+    from playwright.sync_api import sync_playwright
+
+    scenario, out, log = tmp_path / "copilot.toml", tmp_path / "run", tmp_path / "up.log"
+    scenario.write_text(COPILOT_SCENARIO)
+    cmd = [sys.executable, "-m", "teleop.cli", "up", str(scenario), "--out", str(out), "--run-id", "cp"]
+    cmd += ["--router", free_tcp_endpoint()]
+    with log.open("w") as f:
+        up = subprocess.Popen(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
+    try:
+        urls = out / "live" / "urls.json"
+        _wait(lambda: urls.exists() or up.poll() is not None, 120, "the console's URL")
+        url = json.loads(urls.read_text())["copilot_1"]
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=chromium_path(), args=["--no-sandbox"])
+            page = browser.new_page()
+            page.goto(url)
+            page.wait_for_function("window.teleopConsole.view?.slave", timeout=120_000)
+            page.keyboard.down("Space")
+            page.wait_for_function(
+                "window.teleopConsole.view.slave.engaged.includes('copilot')", timeout=20_000
+            )
+            time.sleep(1.0)
+            views = page.evaluate("window.teleopConsole.views")
+            browser.close()
+        up.terminate()  # the rest of the run is not needed
+        up.wait(timeout=60)
+    finally:
+        if up.poll() is None:
+            up.kill()
+    lags = [
+        v["view"]["slave"]["received_t_s"] - v["view"]["slave"]["sample_t_s"]
+        for v in views
+        if v["view"]["slave"]
+    ]
+    assert len(lags) > 10 and max(abs(x) for x in lags) <= 0.01 + 0.002, max(lags, key=abs)

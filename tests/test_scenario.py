@@ -109,6 +109,8 @@ def check_defaults(rows, tmp_path: Path, strict: bool) -> int:
             "enabled": s.copilot.enabled,
             "enabled, no errors": s.copilot.enabled and not s.copilot.errors,
         },
+        ("masters", "source"): {"unset": s.masters[0].source is None and s.masters[0].kind == "synthetic"},
+        ("copilot", "source"): {"unset": s.copilot.source is None and s.copilot.kind == "synthetic"},
         ("restoration", "model"): {"shipped": s.restoration.model is None},
         ("arbitration", "model"): {"shipped": s.arbitration.model is None},
         ("safety", "workspace_min_m"): {"box around the task": in_box},

@@ -350,8 +350,9 @@ def test_station_with_a_broken_secure_profile_exits_with_the_reason(tmp_path):
 
 
 def test_estop_is_confirmed_for_the_master_role_and_unconfirmed_for_others(profile, router):
-    """Under the ACL only the master role may read slave states: `teleop estop --as master --secure` is
-    confirmed by the slave's state, `--as copilot` is heard (it may publish the stop) but cannot confirm."""
+    """Under the ACL the master and the co-pilot (for a live co-pilot's console) may read slave states:
+    `teleop estop --as master --secure` and `--as copilot` are confirmed by the slave's state, `--as slave`
+    is heard (it may publish the stop) but cannot confirm."""
     from test_zenoh import stand_in_slave
 
     from teleop.estop import Outcome, send_estop
@@ -361,6 +362,7 @@ def test_estop_is_confirmed_for_the_master_role_and_unconfirmed_for_others(profi
     with zenoh.open(station(good, "slave", ep)) as slave, stand_in_slave(slave, RUN) as (got, _):
         master = send_estop(ep, RUN, engaged=True, role="master", secure_dir=str(good))
         copilot = send_estop(ep, RUN, engaged=True, role="copilot", secure_dir=str(good))
-    assert master == (Outcome.CONFIRMED, "slave")
-    assert copilot == (Outcome.UNCONFIRMED, None)
-    assert [m.station for m in got] == ["master"] * 3 + ["copilot"] * 3
+        as_slave = send_estop(ep, RUN, engaged=True, role="slave", secure_dir=str(good))
+    assert master == (Outcome.CONFIRMED, "slave") and copilot == (Outcome.CONFIRMED, "slave")
+    assert as_slave == (Outcome.UNCONFIRMED, None)
+    assert [m.station for m in got] == ["master"] * 3 + ["copilot"] * 3 + ["slave"] * 3

@@ -10,15 +10,15 @@ welcome screen's example downloads, which need a network) are `teleop.snapshot.I
 from __future__ import annotations
 
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from harness import need_chromium
 
 from common.rerun_log import describe_recording
-from teleop.snapshot import chromium_path, show_recording
+from teleop.snapshot import show_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -81,13 +81,9 @@ def test_the_recording_holds_every_entity_the_readme_lists(run_dir: Path) -> Non
     assert edges[f"/{WORLD_FRAME_ENTITY}"] == {("tf#/world", root) for root in urdf_parents}, edges
 
 
-# Read at collection: Rerun's analytics opt-out sets CI=1 inside this process once a recording starts.
-STRICT = os.environ.get("CI", "").lower() in ("1", "true", "yes")
-
-
 def test_the_web_viewer_shows_the_recording_without_a_warning(run_dir: Path) -> None:
     """Skipped without Chromium, except under CI (`CI=true`), where .ci/run installs it: there it fails."""
-    _need_chromium()
+    need_chromium()
     shot = run_dir / "viewer.png"
     report = show_recording(run_dir / "recording.rrd", shot)
     print("\n[viewer] ignored:", *report.ignored, sep="\n  ")
@@ -96,18 +92,10 @@ def test_the_web_viewer_shows_the_recording_without_a_warning(run_dir: Path) -> 
     assert shot.stat().st_size > 50_000, "the screenshot is (nearly) empty"
 
 
-def _need_chromium() -> None:
-    if chromium_path() is None:
-        reason = "needs Chromium (apt-get install chromium; .ci/run installs it)"
-        if STRICT:
-            pytest.fail(f"CI: {reason}")
-        pytest.skip(reason)
-
-
 def test_the_check_sees_an_error_the_viewer_draws_only_on_its_canvas(tmp_path: Path, monkeypatch) -> None:
     """Negative control: a recording without the frame edge makes the 3-D view report "no transform path"
     for every point, on the canvas only (its red "!"), never in the console; the check reports it."""
-    _need_chromium()
+    need_chromium()
     import common.rerun_log as rl
     from common.viz_style import COMMANDS, SCALAR_STYLES
     from slave_station.robot import IiwaSim

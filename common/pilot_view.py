@@ -1,0 +1,85 @@
+"""What a live pilot's console shows, built from what the pilot's station consumed (pure).
+
+A master's view takes the remote side only from the latest `SlaveState` its backward link released, so a
+remote pilot sees the robot as late as it is; a co-pilot's view takes it from its LAN input. Times are
+task seconds (since t0): a page's JSON numbers are doubles and cannot hold ns since 1970.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.messages import EmergencyStop, SlaveState
+
+ESTOP_REPEATS = 3
+"""A pilot's stop or reset goes out on this many ticks in a row (a reset needs its sender's stream
+confirmed: two in-sequence messages, `StreamGuard`)."""
+
+
+def pilot_view(
+    op,
+    now_ns: int,
+    t0_ns: int,
+    slave: SlaveState | None,
+    slave_received_ns: int | None,
+    fused: np.ndarray | None,
+    force_estimated_n: np.ndarray | None,
+    force_measured_n: np.ndarray | None,
+) -> dict:
+    """The view of live pilot `op` at `now_ns`: its own command and enable, its station's fused command
+    (X_mc or X_cpf), the force (estimated and measured, z) and the slave as received, with its ages."""
+    remote = None
+    if slave is not None and slave_received_ns is not None:
+        remote = {
+            "sample_t_s": (slave.sample_ns - t0_ns) * 1e-9,
+            "received_t_s": (slave_received_ns - t0_ns) * 1e-9,
+            "backward_delay_s": (slave_received_ns - slave.send_ns) * 1e-9,
+            "forward_delay_s": slave.forward_delay_s,
+            "ee_m": slave.ee_pos_m,
+            "final_m": slave.final_m,
+            "authority": slave.authority,
+            "engaged": slave.engaged,
+            "estop": bool(slave.estop_engaged),
+        }
+    if force_measured_n is None and slave is not None:
+        force_measured_n = slave.force_n
+    return {
+        "type": "view",
+        "t_s": (now_ns - t0_ns) * 1e-9,
+        "t0_ms": t0_ns * 1e-6,
+        "own_m": op.position_m(0.0).tolist(),
+        "engaged": bool(op.engaged(0.0)),
+        "fused_m": None if fused is None else fused[:, 0].tolist(),
+        "force_estimated_n": None if force_estimated_n is None else float(force_estimated_n[2]),
+        "force_measured_n": None if force_measured_n is None else float(force_measured_n[2]),
+        "slave_age_ms": None if slave_received_ns is None else (now_ns - slave_received_ns) * 1e-6,
+        "slave": remote,
+    }
+
+
+class EstopButton:
+    """A live pilot's stop and reset, as its station sends them: each press goes out on ESTOP_REPEATS ticks
+    in a row, in sequence on the station's estop stream (station id and boot epoch)."""
+
+    def __init__(self, station_id: str, epoch: int) -> None:
+        self.station_id, self.epoch = station_id, epoch
+        self._pending: list[bool] = []
+        self._seq = 0
+
+    def press(self, engaged: bool, reason: str) -> None:
+        self._pending, self._reason = [engaged] * ESTOP_REPEATS, reason
+
+    def send_due(self, publish) -> None:
+        """Called at the start of each step: publish one pending repeat, if any."""
+        if self._pending:
+            engaged = self._pending.pop()
+            msg = EmergencyStop(
+                station=self.station_id,
+                epoch=self.epoch,
+                seq=self._seq,
+                send_ns=0,
+                engaged=engaged,
+                reason=self._reason,
+            )
+            self._seq += 1
+            publish("estop", msg)
