@@ -31,7 +31,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     port = os.environ.get("TELEOP_CONSOLE_PORT")  # overrides [console] port (0: any free one)
     console, feed = start_console(
-        station, s, proc.run_dir, port_offset=1, port=None if port is None else int(port)
+        station,
+        s,
+        proc.run_dir,
+        port_offset=1,
+        port=None if port is None else int(port),
+        secure_dir=proc.args.secure,
     )  # a live co-pilot: its browser console, beside the robot
     try:
         with proc.open_session() as session:

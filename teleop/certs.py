@@ -7,6 +7,9 @@ Layout (`common.zenoh_net.SecureFiles`; one folder per identity, so compose moun
     DIR/<name>/key.pem       its private key (mode 0600)
     DIR/<role>/credentials   `user:password` of a station for Zenoh's usrpwd authentication (mode 0600)
     DIR/router/usrpwd.txt    the router's dictionary of every station's `user:password` (mode 0600)
+    DIR/console/…            the live console's TLS certificate and key, and `pilots`: each pilot's
+                             `pilot:password`, the credential its browser gives (`--console-pilot`,
+                             `--console-host`)
 
 The CA's private key is never written: nothing can mint a further certificate of this CA, and re-running the
 command makes a new CA (every identity must then take the new files). Certificates come from `cryptography`.
@@ -35,6 +38,9 @@ ROUTER = "router"
 ROUTER_HOSTS = ("router", "localhost", "127.0.0.1")
 """Names the router's certificate is valid for: the compose service name and this machine."""
 VALIDITY_DAYS = 825
+CONSOLE = "console"
+CONSOLE_PILOTS = ("master_1", "master_2", "copilot_1")
+"""Pilots given a console credential unless `--console-pilot` names others."""
 
 
 def _key() -> ec.EllipticCurvePrivateKey:
@@ -172,12 +178,19 @@ def is_complete(out: Path) -> bool:
     return all(p.is_file() for p in need)
 
 
-def generate(out: Path, router_hosts: tuple[str, ...] = ROUTER_HOSTS) -> dict[str, SecureFiles]:
-    """A fresh CA, the router's and each station's certificate and key, and the usrpwd credentials."""
+def generate(
+    out: Path,
+    router_hosts: tuple[str, ...] = ROUTER_HOSTS,
+    console_hosts: tuple[str, ...] = ("localhost", "127.0.0.1"),
+    console_pilots: tuple[str, ...] = CONSOLE_PILOTS,
+) -> dict[str, SecureFiles]:
+    """A fresh CA, the router's and each station's certificate and key, the usrpwd credentials, and the
+    live console's certificate and per-pilot credentials (`console_files`)."""
     if not router_hosts:
         raise ValueError("the router certificate needs at least one host name")
     ca_cert, ca_key = make_ca()
     ids = {ROUTER: write_identity(out, ROUTER, tuple(router_hosts), ca_cert, ca_key)}
+    write_console(out, tuple(console_hosts), tuple(console_pilots), ca_cert, ca_key)
     dictionary = []
     for role in STATION_ROLES:
         ids[role] = write_identity(out, role, (role,), ca_cert, ca_key)
@@ -186,6 +199,37 @@ def generate(out: Path, router_hosts: tuple[str, ...] = ROUTER_HOSTS) -> dict[st
         dictionary.append(f"{role}:{password}\n")
     _write(ids[ROUTER].dictionary, "".join(dictionary).encode(), private=True)
     return ids
+
+
+def console_files(root: Path) -> dict[str, Path]:
+    """The live console's secure files: its TLS identity (`DIR/console/{ca,cert,key}.pem`) and `pilots`,
+    one `pilot:password` line per pilot (mode 0600), the credential a pilot's browser gives (HTTP Basic)."""
+    ident = SecureFiles(root, CONSOLE)
+    return {"ca": ident.ca, "cert": ident.cert, "key": ident.key, "pilots": ident.cert.parent / "pilots"}
+
+
+def read_console_pilots(path: Path) -> dict[str, str]:
+    pilots = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            name, _, password = line.partition(":")
+            pilots[name] = password
+    return pilots
+
+
+def write_console(
+    root: Path,
+    hosts: tuple[str, ...],
+    pilots: tuple[str, ...],
+    ca_cert: x509.Certificate,
+    ca_key: ec.EllipticCurvePrivateKey,
+) -> dict[str, Path]:
+    """The console's certificate (valid for `hosts`) and one credential per pilot."""
+    write_identity(root, CONSOLE, hosts, ca_cert, ca_key)
+    files = console_files(root)
+    lines = "".join(f"{p}:{secrets.token_urlsafe(18)}\n" for p in pilots)
+    _write(files["pilots"], lines.encode(), private=True)
+    return files
 
 
 def cmd_certs(args) -> int:
@@ -200,8 +244,9 @@ def cmd_certs(args) -> int:
             )
             return 2
     hosts = tuple(dict.fromkeys([*ROUTER_HOSTS, *(args.router_host or [])]))
+    console_hosts = tuple(dict.fromkeys(["localhost", "127.0.0.1", *(args.console_host or [])]))
     try:
-        ids = generate(out, hosts)
+        ids = generate(out, hosts, console_hosts, tuple(args.console_pilot or CONSOLE_PILOTS))
     except (OSError, ValueError) as exc:
         print(f"teleop certs: cannot write {out}: {exc}", file=sys.stderr)
         return 1
@@ -222,6 +267,16 @@ def register(subparsers) -> None:
         "--router-host",
         action="append",
         help="another name or IP the router's certificate must be valid for (repeatable)",
+    )
+    p.add_argument(
+        "--console-host",
+        action="append",
+        help="a name or IP the live console is served on beyond this machine (repeatable)",
+    )
+    p.add_argument(
+        "--console-pilot",
+        action="append",
+        help=f"a live pilot to give a console credential (repeatable; default {', '.join(CONSOLE_PILOTS)})",
     )
     p.add_argument("--if-missing", action="store_true", help="keep an existing complete profile, exit 0")
     p.add_argument("--force", action="store_true", help="replace an existing profile")

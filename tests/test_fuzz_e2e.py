@@ -51,7 +51,7 @@ BATCH = 50  # payloads per pacing slot
 FUZZ_FROM_S, RUN_S = 0.5, 13.5  # task time the fuzzing starts; run duration (fuzzing ends ≈ 10.5 s)
 FUZZ_SEND_NS = 1  # fuzzed messages claim 1970: had one executed, its recorded age would be ≈ 56 years
 OUTSIDE_M = 9.9  # positions inside MAX_ABS_POSITION_M but far outside the workspace
-EXCLUDED_BIT_FLIPS = {3000: 23, N_PAYLOADS: 653}  # bit flips valid by chance, for SEED and that count
+EXCLUDED_BIT_FLIPS = {3000: 22, N_PAYLOADS: 638}  # bit flips valid by chance, for SEED and that count
 
 # mutation → the reason every receiver must reject it with (docs/messages.md), independent of `decode`
 MUTATION_REASONS = {
@@ -73,7 +73,7 @@ MUTATION_REASONS = {
 RANGE_CHECKED = {"state_m", "ee_pos_m"}  # state magnitude and positions; velocities, forces, joints are not
 # have defaults: dropping one stays valid (the v4 fields among them)
 OPTIONAL_FIELDS = {"v", "sample_ns", "estop_engaged", "reason", "operators_m", "operators_engaged"}
-OPTIONAL_FIELDS |= {"final_m", "authority", "engaged"}
+OPTIONAL_FIELDS |= {"final_m", "authority", "engaged", "forward_delay_s"}
 
 
 def _base_messages() -> dict[str, object]:
@@ -185,10 +185,12 @@ def _mutate(rng: np.random.Generator, stream: str, base, others: list) -> tuple[
             rng.integers(MAX_PAYLOAD_BYTES + 1, MAX_MESSAGE_BYTES - 4096)
         )
         return _pack(d), "oversized"
-    # a value of a type the field does not accept (to msgspec a bool is no int; estop_engaged: bool | None)
+    # a value of a type the field does not accept (to msgspec a bool is no int; estop_engaged: bool | None,
+    # forward_delay_s: float | None, which takes an int too)
     k = [k for k in d if k != "type"]
     name = k[int(rng.integers(len(k)))]
-    accepted = {type(d[name])} | ({bool, type(None)} if name == "estop_engaged" else set())
+    optional = {"estop_engaged": {bool, type(None)}, "forward_delay_s": {float, int, type(None)}}
+    accepted = {type(d[name])} | optional.get(name, set())
     wrong = [v for v in ("abc", None, True, {"a": 1}) if type(v) not in accepted]
     d[name] = wrong[int(rng.integers(len(wrong)))]
     return _pack(d), "wrong_field_type"

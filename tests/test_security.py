@@ -103,9 +103,13 @@ def _wait(pred, timeout_s: float) -> bool:
 
 def check_secret_modes(root: Path) -> None:
     """Every file `teleop certs` wrote is a known one, and each key and credential is mode 0600."""
+    from teleop.certs import console_files
+
     ids = [SecureFiles(root, n) for n in ("master", "copilot", "slave", "router")]
-    public = {p for f in ids for p in (f.ca, f.cert)}
+    console = console_files(root)  # the live console's identity and its pilots' credentials
+    public = {p for f in ids for p in (f.ca, f.cert)} | {console["ca"], console["cert"]}
     secret = {f.key for f in ids} | {f.credentials for f in ids[:3]} | {ids[3].dictionary}
+    secret |= {console["key"], console["pilots"]}
     assert {p for p in root.rglob("*") if p.is_file()} == public | secret
     loose = {str(p.relative_to(root)): oct(stat.S_IMODE(p.stat().st_mode)) for p in secret}
     assert {k: v for k, v in loose.items() if v != "0o600"} == {}

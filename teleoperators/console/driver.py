@@ -46,7 +46,11 @@ class ConsoleDriver:
         run_dir: Path,
         hello: dict[str, dict],
         tls: dict | None = None,
+        passwords: dict[str, str] | None = None,
+        tls_names: tuple[str, ...] = (),
     ) -> None:
+        """`tls` ({"cert", "key"} paths) and `passwords` (pilot → credential) come from the secure profile
+        (`teleop certs`, `DIR/console/`); `tls_names`: the hosts its certificate is valid for."""
         if not cfg.loopback and tls is None:
             raise ConsoleError(
                 f"console host {cfg.host!r} is not loopback: serving it beyond this machine needs the "
@@ -64,7 +68,14 @@ class ConsoleDriver:
         self.slots = {n: SampleSlot(self._tmp / f"{n}.sample", create=True) for n in self.names}
         self.views = {n: BlobSlot(self._tmp / f"{n}.view", create=True) for n in self.names}
         self._config_path = self._tmp / "server.json"
+        missing = sorted(set(self.names) - set(passwords or {})) if tls else []
+        if missing:
+            raise ConsoleError(
+                f"the secure profile has no console credential for {', '.join(missing)} "
+                "(teleop certs --console-pilot NAME)"
+            )
         body = {
+            "names": list(tls_names),
             "host": cfg.host,
             "port": cfg.port,
             "max_rate_hz": cfg.max_rate_hz,
@@ -81,6 +92,7 @@ class ConsoleDriver:
                     "events": str(live / f"{n}.events.jsonl"),
                     "counts": str(live / f"{n}.counts.json"),
                     "hello": {"pilot": n, **hello[n]},
+                    "password": (passwords or {}).get(n) if tls else None,
                 }
                 for n in self.names
             ],
@@ -174,9 +186,18 @@ def pilot_hello(scenario, op: LiveOperator) -> dict:
     }
 
 
-def start_console(station, scenario, run_dir: Path, *, port_offset: int = 0, port: int | None = None):
+def start_console(
+    station,
+    scenario,
+    run_dir: Path,
+    *,
+    port_offset: int = 0,
+    port: int | None = None,
+    secure_dir: str | Path | None = None,
+):
     """The console of a station's live pilots (its `operators` that are `LiveOperator`s): started, with the
-    feed its loop calls; (None, None) when it hosts none."""
+    feed its loop calls; (None, None) when it hosts none. With the secure profile (`secure_dir`) it serves
+    HTTPS with `DIR/console/`'s certificate and asks each pilot for its credential."""
     from common.assembly import task_path
 
     pilots = [op for op in station.operators if isinstance(op, LiveOperator)]
@@ -185,7 +206,25 @@ def start_console(station, scenario, run_dir: Path, *, port_offset: int = 0, por
     c = scenario.console
     chosen = port if port is not None else (c.port + port_offset if c.port else 0)
     cfg = ConsoleConfig(host=c.host, port=chosen)
-    driver = ConsoleDriver(pilots, cfg, run_dir, {op.name: pilot_hello(scenario, op) for op in pilots})
+    tls = passwords = None
+    tls_names: tuple[str, ...] = ()
+    if secure_dir is not None:
+        from cryptography import x509
+
+        from teleop.certs import console_files, read_console_pilots
+
+        files = console_files(Path(secure_dir))
+        if not files["pilots"].is_file():
+            raise ConsoleError(
+                f"{secure_dir} holds no console files: re-run `teleop certs --out {secure_dir}`"
+            )
+        tls = {"cert": str(files["cert"]), "key": str(files["key"])}
+        passwords = read_console_pilots(files["pilots"])
+        cert = x509.load_pem_x509_certificate(files["cert"].read_bytes())
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        tls_names = tuple(str(n.value) for n in san)
+    hello = {op.name: pilot_hello(scenario, op) for op in pilots}
+    driver = ConsoleDriver(pilots, cfg, run_dir, hello, tls=tls, passwords=passwords, tls_names=tls_names)
     driver.start()
     task = task_path(scenario)
     feed = LiveFeed(station, pilots, driver, cfg.view_rate_hz, target=task.position_m)

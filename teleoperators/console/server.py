@@ -13,6 +13,7 @@ asks to take over, and the first tab is told. Every message and connection is lo
 from __future__ import annotations
 
 import asyncio
+import base64
 import json
 import logging
 import os
@@ -53,6 +54,7 @@ class Pilot:
     estop_engage: bool = False
     last: tuple = ((0.0, 0.0, 0.0), False, False)  # device, enable, drag of the latest sample
     last_recv_ns: int = 0  # when it arrived: its age is the heartbeat (an e-stop press is none)
+    password: str | None = None  # the secure profile: the pilot's credential (HTTP Basic, over TLS)
 
     def log_event(self, **what) -> None:
         self.events.write(json.dumps({"recv_ns": time.time_ns(), **what}) + "\n")
@@ -92,10 +94,31 @@ def build_app(pilots: dict[str, Pilot], origins: set[str], limits: dict):
             return None
         return p
 
+    def authenticated(p: Pilot, headers) -> bool:
+        """Without the secure profile, the token is the credential; with it, also the pilot's password."""
+        if p.password is None:
+            return True
+        scheme, _, value = headers.get("authorization", "").partition(" ")
+        if scheme.lower() != "basic":
+            return False
+        try:
+            user, _, password = base64.b64decode(value, validate=True).decode().partition(":")
+        except (ValueError, UnicodeDecodeError):
+            return False
+        return user == p.name and secrets.compare_digest(password.encode(), p.password.encode())
+
+    def challenge(p: Pilot) -> Response:
+        realm = {"WWW-Authenticate": f'Basic realm="teleop console {p.name}", charset="UTF-8"'}
+        return PlainTextResponse("unauthorized: this pilot's credential is needed\n", 401, headers=realm)
+
     async def page(request):
         p = pilot_for(request.path_params["name"], request.query_params.get("token"))
         if p is None:
             return PlainTextResponse("unauthorized: this console needs the URL its station printed\n", 401)
+        if not authenticated(p, request.headers):
+            p.counts["refused_unauthenticated"] += 1
+            p.log_event(event="refused_unauthenticated", what="page")
+            return challenge(p)
         return HTMLResponse(
             page_html, headers={"Cache-Control": "no-store", "Referrer-Policy": "no-referrer"}
         )
@@ -118,6 +141,11 @@ def build_app(pilots: dict[str, Pilot], origins: set[str], limits: dict):
                 pilots[name].counts["refused_unauthorized"] += 1
                 pilots[name].log_event(event="refused", origin=origin, token_ok=p is not None)
             await ws.close(code=1008)  # before accept: the handshake gets HTTP 403
+            return
+        if not authenticated(p, ws.headers):
+            p.counts["refused_unauthenticated"] += 1
+            p.log_event(event="refused_unauthenticated", what="websocket")
+            await ws.send_denial_response(challenge(p))  # the handshake gets HTTP 401
             return
         await ws.accept()
         if p.active is not None:
@@ -181,20 +209,38 @@ def build_app(pilots: dict[str, Pilot], origins: set[str], limits: dict):
                 p.write_slot(p.last_seq, False)
                 p.log_event(event="closed")
 
+    async def echo_endpoint(ws: WebSocket):
+        """A bare echo for `teleop bench`: what a WebSocket round trip from the same page costs, beside the
+        console's path. Needs a pilot's token and the console's Origin, as the console does."""
+        token = ws.query_params.get("token") or ""
+        known = any(secrets.compare_digest(token.encode(), p.token.encode()) for p in pilots.values())
+        if not known or ws.headers.get("origin") not in origins:
+            await ws.close(code=1008)
+            return
+        await ws.accept()
+        try:
+            while True:
+                await ws.send_text(await ws.receive_text())
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+
     async def no_icon(request):
         return Response(status_code=204)
 
     routes = [
         Route("/pilot/{name}", page),
         WebSocketRoute("/ws/{name}", socket_endpoint),
+        WebSocketRoute("/echo", echo_endpoint),
         Route("/favicon.ico", no_icon),
     ]
     return Starlette(routes=routes)
 
 
-def _origins(host: str, port: int, scheme: str) -> set[str]:
-    names = {host, "127.0.0.1", "localhost"} if host in ("127.0.0.1", "localhost") else {host}
-    return {f"{scheme}://{n}:{port}" for n in names}
+def _origins(host: str, port: int, scheme: str, names: list[str]) -> set[str]:
+    """The console's own origins: the pages it serves, on the names it is reached by (and, under the secure
+    profile, those its certificate is valid for)."""
+    all_names = {host, "127.0.0.1", "localhost", *names}
+    return {f"{scheme}://{n}:{port}" for n in all_names}
 
 
 async def _housekeeping(server, pilots: dict[str, Pilot], parent_pid: int) -> None:
@@ -224,6 +270,7 @@ def main(argv: list[str] | None = None) -> int:
             hello=p["hello"],
             events=open(p["events"], "a", buffering=1 << 16),  # noqa: SIM115 (closed at exit)
             counts_path=Path(p["counts"]),
+            password=p.get("password"),
             max_rate_hz=cfg["max_rate_hz"],
             max_burst=cfg["max_burst"],
         )
@@ -233,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.bind((cfg["host"], cfg["port"]))
     port = sock.getsockname()[1]
-    app = build_app(pilots, _origins(cfg["host"], port, scheme), cfg)
+    app = build_app(pilots, _origins(cfg["host"], port, scheme, cfg.get("names", [])), cfg)
     kwargs = {}
     if tls:
         kwargs = {"ssl_certfile": tls["cert"], "ssl_keyfile": tls["key"]}
