@@ -62,6 +62,10 @@ def station_command(
     return cmd
 
 
+def _terminate(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def _stream(prefix: str, pipe) -> None:
     for line in iter(pipe.readline, ""):
         sys.stderr.write(f"{prefix} {line}" if not line.startswith("[") else line)
@@ -117,6 +121,9 @@ def launch(
         # A shell starts a background job with SIGINT ignored and Python keeps an inherited SIG_IGN:
         # Ctrl-C or `kill -INT` must still stop the run (and the stations, below).
         signal.signal(signal.SIGINT, signal.default_int_handler)
+        # SIGTERM (a supervisor, `Popen.terminate`) stops the run the same way: without this the launcher
+        # died at once and left its router (and the stations until their end) running.
+        signal.signal(signal.SIGTERM, _terminate)
     env = os.environ | {"PYTHONUNBUFFERED": "1"} | (extra_env or {})
     procs: dict[str, subprocess.Popen] = {}
     router_proc = None

@@ -20,6 +20,7 @@ class Up:
 
     def __init__(self, out: Path, run_id: str) -> None:
         self.run_id = run_id
+        self.router = free_tcp_endpoint()
         self.proc = subprocess.Popen(
             [
                 sys.executable,
@@ -32,7 +33,7 @@ class Up:
                 "--duration",
                 "60",
                 "--router",
-                free_tcp_endpoint(),
+                self.router,
                 "--run-id",
                 run_id,
             ],
@@ -54,6 +55,10 @@ class Up:
             if time.monotonic() > deadline or self.proc.poll() is not None:
                 pytest.fail(f"never saw {text!r} x{count}:\n" + "".join(self.lines))
             time.sleep(0.1)
+
+    def router_pids(self) -> list[int]:
+        out = subprocess.run(["pgrep", "-f", f"teleop.router --listen {self.router}"], capture_output=True)
+        return [int(p) for p in out.stdout.split()]
 
     def station_pids(self) -> dict[str, int]:
         out = subprocess.run(
@@ -109,12 +114,16 @@ def test_a_dying_station_fails_the_run_and_stops_the_others(tmp_path):
     verify_recording(tmp_path / "run" / "rerun" / "slave.rrd", check_footers=False)
 
 
-def test_ctrl_c_stops_all_stations_cleanly(tmp_path):
-    up = Up(tmp_path / "run", "ctrlc")
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_stops_all_stations_cleanly(tmp_path, sig):
+    """Ctrl-C, or SIGTERM from a supervisor (`Popen.terminate`): every station and the router stop."""
+    up = Up(tmp_path / "run", f"stop{int(sig)}")
     up.wait_for("running 60.0 s", count=3)
     pids = up.station_pids()
+    router = up.router_pids()
+    assert len(router) == 1, router
     time.sleep(1.0)
-    up.proc.send_signal(signal.SIGINT)
+    up.proc.send_signal(sig)
     try:
         code = up.proc.wait(timeout=60)
     except subprocess.TimeoutExpired:
@@ -124,3 +133,4 @@ def test_ctrl_c_stops_all_stations_cleanly(tmp_path):
     for role in ("master", "copilot", "slave"):  # each station wrote its signals on the way out
         assert (tmp_path / "run" / "signals" / f"{role}.json").exists(), role
     assert not any(alive(p) for p in pids.values())
+    assert not alive(router[0]), "the router was left running"
