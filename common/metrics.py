@@ -188,6 +188,25 @@ def longest_run(flags: np.ndarray) -> int:
     return best
 
 
+def _arbitration_baselines(at, sig: dict, ref: np.ndarray, lo: float, hi: float) -> dict:
+    """final_vs_ref_x of the fixed, single-source and oracle blends from the same signals, over the ticks
+    where both commands exist (a co-pilot that starts late has none before)."""
+    arb: dict[str, float | None] = {}
+    m_x, r_x = sig["restored"][:, 0], ref[:, 0]
+    c_x = sig["copilot"][:, 0] if sig["copilot"] is not None else None
+    ok = np.isfinite(m_x) & (np.isfinite(c_x) if c_x is not None else True)
+    m_o, r_o = m_x[ok], r_x[ok]
+    arb["master_only"] = _rms(m_o - r_o)
+    if c_x is not None:
+        c_o = c_x[ok]
+        if ok.any():
+            arb["fixed_half"] = _rms(0.5 * c_o + 0.5 * m_o - r_o)
+            arb["copilot_only"] = _rms(c_o - r_o)
+            arb["oracle"] = _rms(oracle_blend(at[ok], m_o, c_o, r_o, lo, hi, ORACLE_WINDOW_S) - r_o)
+            arb["oracle_per_step"] = _rms(oracle_blend(at[ok], m_o, c_o, r_o, lo, hi, None) - r_o)
+    return arb
+
+
 def compute_metrics(stations: dict[str, StationSignals]) -> dict:
     """The metrics.json contents for one run."""
     for role in ("master", "slave"):
@@ -214,7 +233,7 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
         raise ValueError("no slave ticks after the warm-up; the run is too short")
 
     task = TaskPath.from_config(s.task)
-    ref = task.position_m((at - t0) * 1e-9)
+    ref = task.position_m((at - t0) * 1e-9) if s.task.target else None  # a free task: nothing to compare
 
     def sampled(st: StationSignals | None, name: str) -> np.ndarray | None:
         if st is None or name not in st.signals:
@@ -250,22 +269,11 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
 
     # --- baselines from the same signals
     lo, hi = s.arbitration.weight_bounds
-    m_x, r_x = sig["restored"][:, 0], ref[:, 0]
     arb: dict[str, float | None] = dict.fromkeys(
         ("fixed_half", "master_only", "copilot_only", "oracle", "oracle_per_step")
     )
-    # all over the ticks where both commands exist (a co-pilot that starts late has none before)
-    c_x = sig["copilot"][:, 0] if sig["copilot"] is not None else None
-    ok = np.isfinite(m_x) & (np.isfinite(c_x) if c_x is not None else True)
-    m_o, r_o = m_x[ok], r_x[ok]
-    arb["master_only"] = _rms(m_o - r_o)
-    if c_x is not None:
-        c_o = c_x[ok]
-        if ok.any():
-            arb["fixed_half"] = _rms(0.5 * c_o + 0.5 * m_o - r_o)
-            arb["copilot_only"] = _rms(c_o - r_o)
-            arb["oracle"] = _rms(oracle_blend(at[ok], m_o, c_o, r_o, lo, hi, ORACLE_WINDOW_S) - r_o)
-            arb["oracle_per_step"] = _rms(oracle_blend(at[ok], m_o, c_o, r_o, lo, hi, None) - r_o)
+    if ref is not None:
+        arb |= _arbitration_baselines(at, sig, ref, lo, hi)
     X_d = delayed_state.reshape(-1, 3, 3)
     fused_x = sig["master_fused"][:, 0]
 
@@ -299,6 +307,12 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
             return None, None
         d = st.get(name)[1][:, 0]
         return _pct(d, 50), _pct(d, 99)
+
+    # how much of the run each master operator was in the fusion (its enable held; a live pilot's own)
+    engagement = {}
+    if "engaged" in master.signals:
+        engaged = master.get("engaged")[1]
+        engagement = {f"master_{k + 1}": float(engaged[:, k].mean()) for k in range(engaged.shape[1])}
 
     fwd50, fwd99 = delays(slave, "forward_delay_s")
     bwd50, bwd99 = delays(master, "backward_delay_s")
@@ -346,6 +360,8 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
                 "max": float(np.nanmax(w_x)),
             },
             "loop": {name: loop_stats(st) for name, st in stations.items()},
+            "engagement": engagement,
+            "has_target": bool(s.task.target),
             "rejected": rejected,
         }
     )

@@ -101,6 +101,9 @@ class TaskConfig(_Base):
     # ~43 % of the time, so force feedback has contact to make and break (lift_m = 0: a flat path).
     lift_m: NonNegFloat = 0.005
     lift_period_s: PosFloat = 5.0
+    # false: a free task, the path is nobody's target (live pilots explore): no console draws it, the slave
+    # is given no target, and the *_vs_ref metrics are null (synthetic operators still draw the path)
+    target: bool = True
 
 
 class LinkEventSettings(_Base):
@@ -232,6 +235,11 @@ def _check_values(s: Scenario) -> None:
         w = getattr(s.arbitration, key)
         if not lo <= w <= hi:
             raise ScenarioError(f"$.arbitration.{key}: {w} lies outside weight_bounds [{lo}, {hi}]")
+    if not s.task.target and s.arbitration.mode == "ddpg":
+        raise ScenarioError(
+            '$.arbitration.mode: "ddpg" reads the task target, and [task] target is false '
+            '(use "unknown_target", "fixed", "master_only" or "copilot_only")'
+        )
     if s.warmup_s >= s.duration_s:
         raise ScenarioError(f"$.warmup_s: {s.warmup_s} must be shorter than duration_s {s.duration_s}")
     for axis, (a, b) in enumerate(zip(s.safety.workspace_min_m, s.safety.workspace_max_m, strict=True)):

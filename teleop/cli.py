@@ -93,6 +93,10 @@ def summary(m: dict) -> str:
                 f"  loop {name:<8} {lp['rate_hz']:7.1f} Hz, {timing}, "
                 f"step p50 {lp['step_us_p50']:.0f} us p99 {lp['step_us_p99']:.0f} us"
             )
+    if m.get("engagement"):
+        rows.append("  engaged  " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in m["engagement"].items()))
+    if m.get("has_target") is False:
+        rows.append("  a free task ([task] target = false): nothing to compare with a target")
     if m["rejected"]:
         rows.append(f"  rejected {m['rejected']}")
     return "\n".join(rows)

@@ -188,3 +188,28 @@ def test_a_udp_link_that_reorders_counts_out_of_order_not_replays(tmp_path):
     m = write_metrics(_offline_run(tmp_path, "triple_pilot", 3.0, link=link))
     assert m["rejected"].get("out_of_order", 0) > 10, m["rejected"]
     assert "duplicate_or_replay" not in m["rejected"], m["rejected"]
+
+
+def test_a_free_task_writes_null_for_every_target_figure_and_reports_engagement(tmp_path) -> None:
+    """`[task] target = false` (live pilots exploring): no `*_vs_ref` and no target baseline is computed,
+    what needs no target still is (restoration, tracking, delays), and the engagement is reported."""
+    from common.metrics import compute_metrics
+    from common.scenario import scenario_from_dict
+    from common.signals import read_signals
+    from teleop.offline import run_offline
+
+    s = scenario_from_dict(
+        {
+            "duration_s": 4.0,
+            "task": {"target": False},
+            "masters": [{"disengaged": [{"start_s": 1.0, "duration_s": 1.0}]}, {}],
+            "arbitration": {"mode": "unknown_target"},
+        }
+    )
+    run_offline(s, tmp_path, rerun=False)
+    m = compute_metrics(read_signals(tmp_path))
+    assert m["has_target"] is False
+    assert all(v is None for k, v in m["rmse_x"].items() if k.endswith("_vs_ref")), m["rmse_x"]
+    assert set(m["baselines"]["final_vs_ref_x"].values()) == {None}
+    assert None not in (m["rmse_x"]["restored_vs_master_fused"], m["rmse_x"]["slave_ee_vs_final"])
+    assert m["engagement"] == {"master_1": 0.75, "master_2": 1.0}

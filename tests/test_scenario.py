@@ -173,6 +173,13 @@ def test_shipped_scenarios_load(name):
         ),
         ({"masters": [{"errors": [{"start_s": 1, "amplitude_m": 0.1}]}]}, "duration_s"),
         ({"arbitration": {"weight_bounds": [0.6, 0.4]}}, "$.arbitration.weight_bounds"),
+        ({"task": {"target": False}}, "$.arbitration.mode"),  # the default, ddpg, reads the target
+        ({"masters": [{"source": "replay"}]}, "$.masters[0].source"),
+        ({"masters": [{"source": "console", "replay_csv": "x.csv"}]}, "$.masters[0].replay_csv"),
+        (
+            {"masters": [{"source": "console", "disengaged": [{"start_s": 1, "duration_s": 1}]}]},
+            "$.masters[0]",
+        ),
         (
             {"arbitration": {"weight_bounds": [0.0, 0.5], "fixed_copilot_weight": 0.8}},
             "$.arbitration.fixed_copilot_weight",

@@ -169,8 +169,10 @@ def pilot_hello(scenario, op: LiveOperator) -> dict:
     from common.assembly import task_path
 
     s, task = scenario, task_path(scenario)
-    t = np.linspace(0.0, s.task.period_s, PATH_POINTS)
-    path = np.round(task.position_m(t)[:, :2], 6).tolist()
+    path = None  # a free task ([task] target = false): nothing to follow
+    if s.task.target:
+        t = np.linspace(0.0, s.task.period_s, PATH_POINTS)
+        path = np.round(task.position_m(t)[:, :2], 6).tolist()
     lo, hi = np.array(s.safety.workspace_min_m), np.array(s.safety.workspace_max_m)
     center = list(s.task.center_m[:2])
     half = max(1.6 * s.task.radius_m, 0.15)
@@ -227,7 +229,8 @@ def start_console(
     driver = ConsoleDriver(pilots, cfg, run_dir, hello, tls=tls, passwords=passwords, tls_names=tls_names)
     driver.start()
     task = task_path(scenario)
-    feed = LiveFeed(station, pilots, driver, cfg.view_rate_hz, target=task.position_m)
+    target = task.position_m if scenario.task.target else None
+    feed = LiveFeed(station, pilots, driver, cfg.view_rate_hz, target=target)
     return driver, feed
 
 
