@@ -1085,10 +1085,20 @@ def register(subparsers) -> None:
         help="short runs (smoke test; figures are not for reporting, so docs/benchmarks.md is left alone)",
     )
     b.add_argument("--no-doc", action="store_true", help="do not rewrite docs/benchmarks.md")
+    b.add_argument(
+        "--console",
+        action="store_true",
+        help="only the live pilot's part (teleop/bench_console.py) → DIR/bench_console.json, "
+        "docs/bench_console.md unless --no-doc",
+    )
     b.set_defaults(func=cmd_bench)
 
 
 def cmd_bench(args) -> int:
+    if args.console:  # the live pilot: input latency and a flooding page, in headless Chromium
+        from teleop import bench_console
+
+        return bench_console.main([args.out] + ([] if args.no_doc else ["--doc"]))
     if args.quick:
         kw = {"loop_s": 4.0, "transport_s": 2.0, "scaling_s": 3.0, "offline_s": 3.0, "train_steps": 400}
     else:

@@ -44,24 +44,25 @@ class LiveRecordingError(ValueError):
     """A scenario with live pilots needs their recording to run offline."""
 
 
+TICK_SIGNAL = {"master": "master_fused", "copilot": "copilot_filtered", "slave": "final"}
+"""A signal each station records at every one of its ticks (at the tick's time)."""
+
+
 def _live_replay(s: Scenario, live_recording: str | Path | None):
-    """(t0, tick times, the master's recorded signals) of a live run to replay, or None for a scenario
-    without live pilots."""
+    """(t0, each station's recorded tick times, its recorded signals) of a live run to replay, or None for
+    a scenario without live pilots."""
     from common.signals import read_signals
 
-    live = [m for m in (*s.masters, s.copilot) if m.live]
-    if not live:
+    if not any(m.live for m in (*s.masters, s.copilot)):
         return None
     if live_recording is None:
         raise LiveRecordingError(
             f"scenario {s.name!r} has live pilots: run it with `teleop up`, or replay a live run's folder "
             "with `teleop experiment RUN_DIR`"
         )
-    if s.copilot.enabled and s.copilot.live:
-        raise LiveRecordingError("replaying a live co-pilot is not supported yet; only live masters")
-    master = read_signals(live_recording)["master"]
-    t_ns, _ = master.get("master_fused")
-    return int(master.meta["t0_ns"]), [int(t) for t in t_ns.tolist()], master
+    recorded = read_signals(live_recording)
+    ticks = {role: [int(t) for t in sig.get(TICK_SIGNAL[role])[0].tolist()] for role, sig in recorded.items()}
+    return int(recorded["master"].meta["t0_ns"]), ticks, recorded
 
 
 def run_offline(
@@ -74,9 +75,9 @@ def run_offline(
 ) -> dict:
     """Run the scenario offline into `out_dir` (signals, recordings); return timing facts.
 
-    A scenario with live pilots replays the run in `live_recording` (its folder): every station steps at the
-    master's recorded tick times from its t0, and each live pilot gets the sample its tick consumed, through
-    the same mapping, so X_mc is that run's bit for bit."""
+    A scenario with live pilots replays the run in `live_recording` (its folder): each station steps at its
+    own recorded tick times from that run's t0, and each live pilot gets the sample its tick consumed,
+    through the same mapping, so X_mc (and a live co-pilot's X_cpf) are that run's bit for bit."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     replay = _live_replay(s, live_recording)
@@ -130,27 +131,36 @@ def run_offline(
 
     period_ns = int(round(s.control_dt_s * 1e9))
     n_ticks = int(round(s.duration_s / s.control_dt_s))
-    ticks = [t0 + k * period_ns for k in range(n_ticks)]
+    # Which stations step at each instant: all of them on one grid, or, replaying a live run, each at the
+    # times it stepped then (each station's own loop), so every live pilot's sample meets its own tick.
+    schedule = [(t0 + k * period_ns, roles) for k in range(n_ticks)]
     feeds = {}
     if replay is not None:
         from teleoperators.console.driver import RecordedFeed
         from teleoperators.live import LiveOperator
 
-        ticks, recorded = replay[1], replay[2]
-        n_ticks = len(ticks)
-        pilots = [op for op in stations["master"].operators if isinstance(op, LiveOperator)]
-        feeds["master"] = RecordedFeed(pilots, {op.name: recorded.get(f"{op.name}_sample") for op in pilots})
+        _, recorded_ticks, recorded = replay
+        events = sorted((t, roles.index(r), r) for r in roles for t in recorded_ticks[r])
+        schedule = [(t, [r]) for t, _, r in events]
+        n_ticks = len(recorded_ticks["master"])
+        for role in roles:
+            pilots = [op for op in getattr(stations[role], "operators", []) if isinstance(op, LiveOperator)]
+            if pilots:
+                rows = {op.name: recorded[role].get(f"{op.name}_sample") for op in pilots}
+                feeds[role] = RecordedFeed(pilots, rows)
+    steps = {role: 0 for role in roles}
     wall0 = time.perf_counter()
-    for t in ticks:
-        for role in roles:  # deliver what the links released before this tick, at its release time
+    for t, stepping in schedule:
+        for role in stepping:  # deliver what the links released before this tick, at its release time
             for _, inbox in inboxes[role]:
                 for release_ns, msg in inbox.pop_ready_timed(t - 1):
                     stations[role].receive(msg, release_ns)
-        for role in roles:
+        for role in stepping:
             c0, cpu0 = time.perf_counter_ns(), time.thread_time_ns()
             if role in feeds:
                 feeds[role].before_step(t)
             stations[role].step(t, publisher(role, t))
+            steps[role] += 1
             step_ns = time.perf_counter_ns() - c0
             signals[role].record("loop", t, (0, step_ns, 0, time.thread_time_ns() - cpu0))
             if viz[role].due(t, "loop"):
@@ -160,7 +170,7 @@ def run_offline(
     stations["slave"].robot.close()
     for role in roles:
         signals[role].meta["loop"] = {
-            "ticks": n_ticks,
+            "ticks": steps[role],
             "overruns": 0,
             "missed_ticks": 0,
             "period_ns": period_ns,

@@ -326,7 +326,7 @@ port = 0
 def test_a_live_copilot_sees_the_slave_undelayed_and_is_counted_engaged(tmp_path) -> None:
     """The co-pilot station hosts its live pilot's console; beside the robot, it hears the slave over the LAN:
     each view's state was received within a tick of its sample time, and the slave names the co-pilot
-    among the engaged pilots while Space is held."""
+    among the engaged pilots while Space is held. The session replays offline bit for bit."""
     need_chromium()
     from playwright.sync_api import sync_playwright
 
@@ -352,7 +352,7 @@ def test_a_live_copilot_sees_the_slave_undelayed_and_is_counted_engaged(tmp_path
             time.sleep(1.0)
             views = page.evaluate("window.teleopConsole.views")
             browser.close()
-        up.terminate()  # the rest of the run is not needed
+        up.terminate()  # the rest of the run is not needed: it stops as on Ctrl-C, and writes its signals
         up.wait(timeout=60)
     finally:
         if up.poll() is None:
@@ -363,3 +363,12 @@ def test_a_live_copilot_sees_the_slave_undelayed_and_is_counted_engaged(tmp_path
         if v["view"]["slave"]
     ]
     assert len(lags) > 10 and max(abs(x) for x in lags) <= 0.01 + 0.002, max(lags, key=abs)
+    # Replayed offline, each station at its own recorded ticks: the co-pilot's X_cpf bit for bit.
+    cmd = [sys.executable, "-m", "teleop.cli", "experiment", str(out), "--out", str(tmp_path / "replay")]
+    res = subprocess.run([*cmd, "--no-rerun", "--no-plots"], cwd=ROOT, capture_output=True, text=True)
+    assert res.returncode == 0, res.stdout + res.stderr
+    live, replay = read_signals(out)["copilot"], read_signals(tmp_path / "replay")["copilot"]
+    for name in ("copilot_filtered", "copilot_1", "copilot_1_sample"):
+        (ta, va), (tb, vb) = live.get(name), replay.get(name)
+        assert np.array_equal(ta, tb) and np.array_equal(va, vb), name
+    assert live.get("copilot_1_sample")[1][:, 5].any()  # the pilot did hold enable
