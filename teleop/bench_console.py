@@ -118,37 +118,35 @@ def _pct(x) -> dict:
     return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)), "n": int(x.size)}
 
 
+def _start_up(out: Path) -> tuple[subprocess.Popen, str]:
+    """`teleop up` of the bench scenario into `out`; (the process, master_1's console URL) once it serves."""
+    from common.zenoh_net import free_tcp_endpoint
+
+    scenario = out.parent / f"{out.name}.toml"
+    scenario.write_text(_SCENARIO.format(duration=RUN_S))
+    cmd = [sys.executable, "-m", "teleop.cli", "--log-level", "WARNING", "up", str(scenario)]
+    cmd += ["--out", str(out), "--router", free_tcp_endpoint(), "--run-id", out.name]
+    with open(out.parent / f"{out.name}.log", "w") as f:
+        up = subprocess.Popen(cmd, cwd=repo_path("."), stdout=f, stderr=subprocess.STDOUT)
+    urls = out / "live" / "urls.json"
+    deadline = time.monotonic() + 120
+    while not urls.exists():
+        if up.poll() is not None or time.monotonic() > deadline:
+            up.kill()
+            raise RuntimeError(f"the bench run did not start its console: {out.parent / out.name}.log")
+        time.sleep(0.1)
+    time.sleep(3.0)  # t0 follows the console by about START_MARGIN_S
+    return up, json.loads(urls.read_text())["master_1"]
+
+
 def _drive(out: Path, flood_per_s: int) -> dict:
     """One run, driven (and flooded): the page's figures; the recording stays in `out`."""
     from playwright.sync_api import sync_playwright
 
-    from common.zenoh_net import free_tcp_endpoint
     from teleop.snapshot import chromium_path
 
-    scenario = out.parent / f"{out.name}.toml"
-    scenario.write_text(_SCENARIO.format(duration=RUN_S))
-    cmd = [
-        sys.executable,
-        "-m",
-        "teleop.cli",
-        "--log-level",
-        "WARNING",
-        "up",
-        str(scenario),
-        "--out",
-        str(out),
-    ]
-    cmd += ["--router", free_tcp_endpoint(), "--run-id", out.name]
-    with open(out.parent / f"{out.name}.log", "w") as f:
-        up = subprocess.Popen(cmd, cwd=repo_path("."), stdout=f, stderr=subprocess.STDOUT)
+    up, url = _start_up(out)
     try:
-        urls = out / "live" / "urls.json"
-        deadline = time.monotonic() + 120
-        while not urls.exists():
-            if up.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the bench run did not start its console: {out.parent / out.name}.log")
-            time.sleep(0.1)
-        url = json.loads(urls.read_text())["master_1"]
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=chromium_path(), args=["--no-sandbox"])
             page = browser.new_page(viewport={"width": 1000, "height": 740})
@@ -169,6 +167,32 @@ def _drive(out: Path, flood_per_s: int) -> dict:
         if up.poll() is None:
             up.kill()
     return {"sent": sent, "flooded": flooded, "flood_per_s": flooded / drive_s, "echo_ms": echo_ms}
+
+
+def _client(out: Path, rate_hz: float) -> dict:
+    """A run whose pilot's tab is a plain WebSocket client sending valid samples at `rate_hz` (paced in 10 ms
+    batches): the flood a browser page cannot produce here, the same connection a page has."""
+    from websockets.sync.client import connect
+
+    up, url = _start_up(out)
+    base, token = url.split("/pilot/")[0], url.split("token=")[1]
+    sent, start = 0, time.monotonic()
+    try:
+        with connect(base.replace("http", "ws") + f"/ws/master_1?token={token}", origin=base) as ws:
+            while (elapsed := time.monotonic() - start) < DRIVE_S:
+                for _ in range(int(rate_hz * elapsed) - sent):
+                    ws.send(
+                        f'{{"type":"sample","seq":{sent},"t_ms":{time.time_ns() * 1e-6},"x":0.55,"y":0.1,'
+                        '"z":0.2,"enable":true,"drag":false}'
+                    )
+                    sent += 1
+                time.sleep(0.01)
+        if up.wait(timeout=RUN_S + 120) != 0:
+            raise RuntimeError(f"the bench run failed: {out.parent / out.name}.log")
+    finally:
+        if up.poll() is None:
+            up.kill()
+    return {"sent": sent, "rate_hz": sent / (time.monotonic() - start)}
 
 
 def latencies(out: Path, forward_delay_s: float = 0.5) -> dict:
@@ -234,6 +258,19 @@ def bench_console(tmp: Path) -> dict:
         "step_p99_ratio": f["step_us_p99"] / q["step_us_p99"],
         "overrun_ratio_ratio": (f["overrun_ratio"] / q["overrun_ratio"]) if q["overrun_ratio"] else None,
     }
+    for name, rate in (("client_quiet", 50.0), ("client_flood", float(FLOOD_PER_S))):
+        out = tmp / f"console_{name}"
+        log.info("bench: live console, a plain client at %.0f msg/s", rate)
+        sent = _client(out, rate)
+        m = json.loads((out / "metrics.json").read_text())["loop"]["master"]
+        counts = read_signals(out)["master"].meta["console"]["pilots"]["master_1"]
+        res[name] = {"sent": sent["sent"], "sent_per_s": sent["rate_hz"], "master_loop": m, "console": counts}
+    q, f = res["client_quiet"]["master_loop"], res["client_flood"]["master_loop"]
+    res["client_flood_vs_quiet"] = {
+        "overrun_ratio": [q.get("overrun_ratio"), f.get("overrun_ratio")],
+        "step_us_p99": [q["step_us_p99"], f["step_us_p99"]],
+        "step_p99_ratio": f["step_us_p99"] / q["step_us_p99"],
+    }
     goal = res["quiet"]["period_ms"] + GOAL_EXTRA_MS
     p99 = res["quiet"]["input_to_master_tick_ms"]["p99"]
     res["goal_input_to_tick_p99_ms"] = goal
@@ -252,6 +289,34 @@ def _row(name: str, p: dict, unit: str = "ms") -> str:
     if p.get("p50") is None:
         return f"| {name} | – | – | 0 |"
     return f"| {name} | {p['p50']:.2f} {unit} | {p['p99']:.2f} {unit} | {p['n']} |"
+
+
+def _client_rows(res: dict) -> list[str]:
+    """The flood a page could not send here, from a plain WebSocket client on the pilot's connection."""
+    cq, cf, cv = res["client_quiet"], res["client_flood"], res["client_flood_vs_quiet"]
+    within = cv["step_p99_ratio"] <= 1.5 and (cv["overrun_ratio"][1] or 0) <= 1.5 * max(
+        cv["overrun_ratio"][0] or 0, 1e-3
+    )
+    rejected = ", ".join(f"{n:,} as {r}" for r, n in sorted((cf["console"].get("rejected") or {}).items()))
+    return [
+        f"The same through a plain WebSocket client on the pilot's connection (no browser), "
+        f"{cq['sent_per_s']:,.0f} against {cf['sent_per_s']:,.0f} msg/s:",
+        "",
+        "| master station | client at "
+        f"{cq['sent_per_s']:,.0f} msg/s | client at {cf['sent_per_s']:,.0f} msg/s | flood / quiet |",
+        "|---|---|---|---|",
+        f"| overrun ratio | {cv['overrun_ratio'][0]:.4f} | {cv['overrun_ratio'][1]:.4f} | – |",
+        f"| step p99 | {cv['step_us_p99'][0]:.0f} µs | {cv['step_us_p99'][1]:.0f} µs "
+        f"| {cv['step_p99_ratio']:.2f} |",
+        "",
+        f"The console accepted {cf['console'].get('accepted', 0):,} of the flood and refused {rejected}; "
+        + (
+            "the station's overrun ratio and step p99 stayed within 1.5× of the quiet client's."
+            if within
+            else "the station's overrun ratio or step p99 went beyond 1.5× of the quiet client's."
+        ),
+        "",
+    ]
 
 
 def write_markdown(res: dict, path: Path) -> Path:
@@ -302,6 +367,7 @@ def write_markdown(res: dict, path: Path) -> Path:
             else f"Its step p99 grew {fv['step_p99_ratio']:.2f}×, beyond the 1.5× bound."
         ),
         "",
+        *_client_rows(res),
     ]
     path.write_text("\n".join(lines))
     return path

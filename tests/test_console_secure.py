@@ -167,3 +167,52 @@ def test_a_browser_trusting_the_run_ca_drives_with_its_credential_and_not_withou
     while '"event": "refused_unauthenticated", "what": "page"' not in events.read_text():
         assert time.monotonic() < deadline, "the anonymous browser's 401 is not in the event log"
         time.sleep(0.1)
+
+
+def test_every_bad_frame_through_the_real_server_is_counted_by_reason_and_never_handed_over(tmp_path) -> None:
+    """Through a running console (loopback, plain): one frame of each kind of wrong, then a burst beyond the
+    rate limit; the station's slot only ever holds the good samples, and the counts name every reason."""
+    import json as _json
+    import math
+
+    from websockets.sync.client import connect
+
+    op = LiveOperator("master_1", MAPPING, (0.55, 0.0, 0.3))
+    driver = ConsoleDriver([op], ConsoleConfig(port=0), tmp_path, {"master_1": _hello()})
+    url = driver.start()["master_1"]
+    base, token = url.split("/pilot/")[0], url.split("token=")[1]
+
+    def frame(seq, **over) -> str:
+        msg = {"type": "sample", "seq": seq, "t_ms": 0.0, "x": 0.1, "y": 0.2, "z": 0.0, "enable": True}
+        msg |= {"drag": True} | over
+        return _json.dumps(msg)
+
+    bad = {
+        "oversized": "x" * 600,
+        "malformed": "{not json",
+        "non_finite": frame(7, x=math.nan),
+        "out_of_range": frame(8, y=1e308),
+    }
+    try:
+        with connect(base.replace("http", "ws") + f"/ws/master_1?token={token}", origin=base) as ws:
+            ws.send(frame(5))
+            for text in bad.values():
+                ws.send(text)
+            ws.send(frame(4))  # out of order after 5
+            deadline = time.monotonic() + 30
+            while driver.latest("master_1").seq != 5:
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
+            for k in range(400):  # far beyond the burst: most are refused as too fast
+                ws.send(frame(100 + k, x=0.3))
+        deadline = time.monotonic() + 30
+        while (reading := driver.latest("master_1")).connected:  # the server saw the socket close
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert reading.device_m == (0.3, 0.2, 0.0) and reading.seq >= 100  # the last good sample
+    finally:
+        driver.close()
+    counts = driver.counts()["master_1"]
+    rejected = counts["rejected"]
+    assert {k: rejected.get(k) for k in bad} == dict.fromkeys(bad, 1) and rejected["out_of_order"] == 1
+    assert rejected["too_fast"] >= 300 and counts["accepted"] == 1 + (400 - rejected["too_fast"])

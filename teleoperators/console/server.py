@@ -18,6 +18,7 @@ import json
 import logging
 import os
 import secrets
+import signal
 import socket
 import sys
 import time
@@ -301,6 +302,10 @@ def main(argv: list[str] | None = None) -> int:
         for task in tasks:
             task.cancel()
 
+    # uvicorn stops on SIGTERM/SIGINT and then raises the signal again under the handler it found: a no-op
+    # here, so the counts below are still written (the default handler would end the process first).
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: None)
     try:
         asyncio.run(serve())
     finally:
