@@ -59,27 +59,28 @@ def pilot_view(
 
 class EstopButton:
     """A live pilot's stop and reset, as its station sends them: each press goes out on ESTOP_REPEATS ticks
-    in a row, in sequence on the station's estop stream (station id and boot epoch)."""
+    in a row, in sequence, as a new epoch of the station's estop stream (the tick time of its first repeat).
+    A new epoch per press confirms itself (a run of ESTOP_REPEATS) and is newer than any other sender of the
+    same id before it (`teleop estop --as master` uses its own start time as epoch): a reset is never refused
+    as `old_epoch` after one from the command line."""
 
-    def __init__(self, station_id: str, epoch: int) -> None:
-        self.station_id, self.epoch = station_id, epoch
+    def __init__(self, station_id: str) -> None:
+        self.station_id = station_id
+        self.epoch: int | None = None
         self._pending: list[bool] = []
         self._seq = 0
+        self._reason = ""
 
     def press(self, engaged: bool, reason: str) -> None:
         self._pending, self._reason = [engaged] * ESTOP_REPEATS, reason
+        self.epoch, self._seq = None, 0  # the epoch is the tick of its first repeat
 
-    def send_due(self, publish) -> None:
+    def send_due(self, publish, now_ns: int) -> None:
         """Called at the start of each step: publish one pending repeat, if any."""
         if self._pending:
             engaged = self._pending.pop()
-            msg = EmergencyStop(
-                station=self.station_id,
-                epoch=self.epoch,
-                seq=self._seq,
-                send_ns=0,
-                engaged=engaged,
-                reason=self._reason,
-            )
+            if self.epoch is None:
+                self.epoch = now_ns
+            ids = {"station": self.station_id, "epoch": self.epoch, "seq": self._seq, "send_ns": 0}
             self._seq += 1
-            publish("estop", msg)
+            publish("estop", EmergencyStop(**ids, engaged=engaged, reason=self._reason))

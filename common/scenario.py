@@ -9,6 +9,7 @@ afterwards and reported the same way: one line naming the key.
 from __future__ import annotations
 
 import logging
+import math
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -29,6 +30,10 @@ SURFACE_TOP_Z_M = 0.20
 DEFAULT_TASK_CENTER_M = (0.55, 0.0, SURFACE_TOP_Z_M - 0.002)
 """Centre of the task path: 0.55 m in front of the base (well inside the iiwa 14's 0.82 m reach with the
 tool pointing down) and 2 mm below the surface top, so the pen presses lightly on the material."""
+
+
+MAX_SCALE = 100.0
+"""Largest workspace scaling of a live source (robot metres per device metre)."""
 
 
 class ScenarioError(ValueError):
@@ -240,6 +245,9 @@ def _check_values(s: Scenario) -> None:
             '$.arbitration.mode: "ddpg" reads the task target, and [task] target is false '
             '(use "unknown_target", "fixed", "master_only" or "copilot_only")'
         )
+    for key in ("max_ee_speed_m_s", "max_ee_accel_m_s2", "reacquire_speed_m_s", "hold_decel_m_s2"):
+        if not math.isfinite(getattr(s.safety, key)):
+            raise ScenarioError(f"$.safety.{key}: must be finite, got {getattr(s.safety, key)}")
     if s.warmup_s >= s.duration_s:
         raise ScenarioError(f"$.warmup_s: {s.warmup_s} must be shorter than duration_s {s.duration_s}")
     for axis, (a, b) in enumerate(zip(s.safety.workspace_min_m, s.safety.workspace_max_m, strict=True)):
@@ -251,6 +259,8 @@ def _check_values(s: Scenario) -> None:
             raise ScenarioError(f'{where}.source: "replay" needs replay_csv (a t_s,x_m,y_m,z_m file)')
         if m.replay_csv and m.source not in (None, "replay"):
             raise ScenarioError(f'{where}.replay_csv: only a "replay" source takes it, not {m.source!r}')
+        if not (math.isfinite(m.scale) and m.scale <= MAX_SCALE):
+            raise ScenarioError(f"{where}.scale: {m.scale} is not a finite number in (0, {MAX_SCALE}]")
         if m.live and (m.errors or m.disengaged):
             raise ScenarioError(f"{where}: a live pilot makes its own errors and holds its own enable switch")
         for j, e in enumerate(m.errors):

@@ -54,7 +54,7 @@ class CopilotStation:
         ]
         self.latest_slave: SlaveState | None = None
         self._last_slave_ns: int | None = None
-        self.estop_button = EstopButton(cfg.station_id, epoch)  # a live pilot's stop and reset
+        self.estop_button = EstopButton(cfg.station_id)  # a live pilot's stop and reset
         self._X_cpf: np.ndarray | None = None
 
     def receive(self, msg: Message, now_ns: int) -> None:
@@ -80,7 +80,7 @@ class CopilotStation:
             self.signals.record("slave_present", now_ns, float(present))
 
     def step(self, now_ns: int, publish: Publish) -> None:
-        self.estop_button.send_due(publish)
+        self.estop_button.send_due(publish, now_ns)
         t_s = (now_ns - self.t0_ns) * 1e-9
         z, engaged, z_used = sample_operators(self.operators, self.deadmen, t_s)  # (n_copilots, 3)
         X_cpf = self.kf.step(z_used)  # Remark 1: the co-pilot side KF

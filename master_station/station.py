@@ -97,7 +97,7 @@ class MasterStation:
             for name, op in zip(self._operator_signals, self.operators, strict=False)
             if hasattr(op, "last_row")
         ]
-        self.estop_button = EstopButton(cfg.station_id, epoch)  # a live pilot's stop and reset
+        self.estop_button = EstopButton(cfg.station_id)  # a live pilot's stop and reset
         self._X_mc: np.ndarray | None = None  # the last tick's fusion and rendered force, for a pilot's view
         self._force_n = np.zeros(3)
         self._slave_present = True  # until liveliness says otherwise (offline runs have no liveliness)
@@ -164,7 +164,7 @@ class MasterStation:
         )
 
     def step(self, now_ns: int, publish: Publish) -> None:
-        self.estop_button.send_due(publish)
+        self.estop_button.send_due(publish, now_ns)
         t_s = (now_ns - self.t0_ns) * 1e-9
         z, engaged, z_used = sample_operators(self.operators, self.deadmen, t_s)  # (n_masters, 3)
         X_mc = self.fusion.step(z_used)  # Eq. 3–6, sequential scalar updates

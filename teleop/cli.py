@@ -169,6 +169,8 @@ def cmd_experiment(args) -> int:
         return _fail(str(exc))
     except (OSError, KeyError, ValueError) as exc:
         return _fail(f"{args.scenario}: not a run folder with the master's signals ({exc})")
+    if live_recording is not None and (args.seed is not None or args.duration is not None):
+        return _fail("a live run replays as it ran: --seed and --duration do not apply to a run folder")
     try:
         if args.seed is not None:
             s = msgspec.structs.replace(s, seed=args.seed)

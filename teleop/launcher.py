@@ -165,6 +165,13 @@ def launch(
         log.warning("interrupted: stopping the stations")
         raise
     finally:
-        _stop(procs)
-        if router_proc is not None:
-            _stop({"router": router_proc})
+        held = None
+        if threading.current_thread() is threading.main_thread():  # a second signal must not cut the stop
+            held = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            _stop(procs)
+            if router_proc is not None:
+                _stop({"router": router_proc})
+        finally:
+            for sig, handler in (held or {}).items():
+                signal.signal(sig, handler)

@@ -3,6 +3,8 @@
 A reader in a child process keeps a busy page (parsing, a flood of messages) off the station's GIL. The
 hand-over is a seqlock on a memory-mapped file: the writer makes the counter odd, writes, makes it even; a
 reader retries while the counter is odd or changed under it. One writer per slot; readers never block it.
+Python issues no memory barriers: this relies on x86's store order (x86-64 is what the project runs on);
+a weakly ordered CPU (ARM) would need a lock or atomics here.
 
 `SampleSlot`: seq, the host receive time, the device position, enable, clutch, whether a page is connected,
 and an e-stop request counter. `BlobSlot`: a length-prefixed byte string (the console's view, station →

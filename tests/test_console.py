@@ -253,7 +253,10 @@ def test_a_heartbeat_more_than_100_ms_late_releases_the_pilot_at_that_tick(drive
     assert not engaged[late, 0].any()
     edges = np.flatnonzero(np.diff(np.r_[0, late.astype(int), 0]))  # starts and ends of the late runs
     runs = list(zip(edges[::2], edges[1::2], strict=True))
-    k, end = max(runs, key=lambda r: r[1] - r[0])  # the stall: the longest (a busy machine adds short ones)
+    # The stall: the longest with the hold on just before (a busy machine adds short ones; a tab in the
+    # background, once the second opens, beats once a second with its hold released).
+    held = [r for r in runs if rows[r[0] - 1, 5] == 1.0]
+    k, end = max(held, key=lambda r: r[1] - r[0])
     assert end - k > 50, runs
     assert engaged[k - 1, 0] and not engaged[k, 0] and engaged[end, 0], rows[k - 1 : k + 1]
 
@@ -349,7 +352,7 @@ def test_a_live_copilot_sees_the_slave_undelayed_and_is_counted_engaged(tmp_path
             page.wait_for_function(
                 "window.teleopConsole.view.slave.engaged.includes('copilot')", timeout=20_000
             )
-            time.sleep(1.0)
+            time.sleep(3.0)  # past the metrics' warm-up, so the replay below has ticks to measure
             views = page.evaluate("window.teleopConsole.views")
             browser.close()
         up.terminate()  # the rest of the run is not needed: it stops as on Ctrl-C, and writes its signals

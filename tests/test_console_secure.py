@@ -193,18 +193,27 @@ def test_every_bad_frame_through_the_real_server_is_counted_by_reason_and_never_
         "non_finite": frame(7, x=math.nan),
         "out_of_range": frame(8, y=1e308),
     }
+    huge = frame(9).replace('"x": 0.1', '"x": ' + "9" * 400)  # an integer no float holds
     try:
         with connect(base.replace("http", "ws") + f"/ws/master_1?token={token}", origin=base) as ws:
             ws.send(frame(5))
             for text in bad.values():
                 ws.send(text)
             ws.send(frame(4))  # out of order after 5
+            ws.send(huge)
+            ws.send(b"\x00binary")  # not a text frame
             deadline = time.monotonic() + 30
             while driver.latest("master_1").seq != 5:
                 assert time.monotonic() < deadline
                 time.sleep(0.01)
             for k in range(400):  # far beyond the burst: most are refused as too fast
                 ws.send(frame(100 + k, x=0.3))
+            ws.send('{"type": "estop", "engage": true}')  # a stop is never refused for the samples' rate
+            deadline = time.monotonic() + 30
+            while not driver.latest("master_1").estop_requests:
+                assert time.monotonic() < deadline, "the stop was refused"
+                time.sleep(0.01)
+            assert driver.latest("master_1").estop_engage
         deadline = time.monotonic() + 30
         while (reading := driver.latest("master_1")).connected:  # the server saw the socket close
             assert time.monotonic() < deadline
@@ -214,5 +223,7 @@ def test_every_bad_frame_through_the_real_server_is_counted_by_reason_and_never_
         driver.close()
     counts = driver.counts()["master_1"]
     rejected = counts["rejected"]
-    assert {k: rejected.get(k) for k in bad} == dict.fromkeys(bad, 1) and rejected["out_of_order"] == 1
+    expected = {"oversized": 1, "malformed": 2, "non_finite": 1, "out_of_range": 2}
+    assert {k: rejected.get(k) for k in bad} == expected  # + the binary frame, + the huge integer
+    assert rejected["out_of_order"] == 1
     assert rejected["too_fast"] >= 300 and counts["accepted"] == 1 + (400 - rejected["too_fast"])

@@ -204,3 +204,38 @@ def test_the_slot_never_hands_over_a_torn_sample(tmp_path) -> None:
     assert BlobSlot(tmp_path / "v").read() == (2, b'{"a": 1}')
     with pytest.raises(ValueError, match="exceed"):
         views.write(b"x" * 20000)
+
+
+def test_each_console_press_is_a_new_estop_epoch_that_confirms_after_a_command_line_reset() -> None:
+    """`teleop estop --as master` sends as "master" with its own (newer) epoch; a console press after it must
+    not be refused as an old epoch: each press is a new epoch (its first tick), and its repeats confirm it."""
+    from common.assembly import estop_engages
+    from common.messages import EmergencyStop, Rejected, StreamGuard
+    from common.pilot_view import ESTOP_REPEATS, EstopButton
+
+    guard = StreamGuard({"master", "copilot", "slave"}, confirm_run=2, fail_safe=estop_engages)
+    button, out = EstopButton("master"), []
+    publish = lambda _channel, msg: out.append(msg)  # noqa: E731
+
+    def executed(msgs) -> list[bool]:
+        """What the guard lets through, in order (held, unconfirmed or old messages are not)."""
+        done = []
+        for m in msgs:
+            try:
+                done.append(guard.check(m).engaged)
+            except Rejected:
+                pass
+        return done
+
+    button.press(True, "console")
+    for k in range(ESTOP_REPEATS):
+        button.send_due(publish, 1_000 + k)
+    assert [(m.epoch, m.seq, m.engaged) for m in out] == [(1_000, k, True) for k in range(ESTOP_REPEATS)]
+    cli = [EmergencyStop(station="master", epoch=5_000, seq=k, send_ns=0, engaged=False) for k in range(3)]
+    out.clear()
+    button.press(False, "console")
+    for k in range(ESTOP_REPEATS):
+        button.send_due(publish, 9_000 + k)
+    assert {m.epoch for m in out} == {9_000}
+    assert executed(cli) == [False, False], "the command line's reset confirms at its second message"
+    assert executed(out) == [False, False], "the console's reset after the command line's was refused"

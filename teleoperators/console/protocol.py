@@ -90,7 +90,11 @@ def parse_frame(text: str, *, last_seq: int, max_bytes: int, range_m: float) -> 
         raise Refused("malformed", "seq must be an integer, t_ms, x, y, z numbers")
     if not isinstance(msg["enable"], bool) or not isinstance(msg["drag"], bool):
         raise Refused("malformed", "enable and drag must be booleans")
-    if not all(math.isfinite(v) for v in numbers):
+    try:
+        finite = all(math.isfinite(v) for v in numbers)
+    except OverflowError:  # an integer too large for a float
+        raise Refused("out_of_range", "a number beyond a float") from None
+    if not finite:
         raise Refused("non_finite", "NaN or infinity")
     if max(abs(msg["x"]), abs(msg["y"]), abs(msg["z"])) > range_m or not 0 <= seq < 2**53:
         raise Refused("out_of_range", f"beyond {range_m} m, or seq outside [0, 2^53)")

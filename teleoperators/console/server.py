@@ -32,6 +32,11 @@ from teleoperators.slot import BlobSlot, SampleSlot
 log = logging.getLogger("teleoperators.console")
 
 PAGE = Path(__file__).with_name("page.html")
+REFUSALS_LOGGED = 200
+"""Refused connections and frames logged per pilot (all are counted)."""
+REFUSAL_COUNTERS = ("refused_unauthorized", "refused_unauthenticated", "refused_second_tab")
+ESTOP_RATE_HZ, ESTOP_BURST = 20.0, 10
+"""Stop and reset presses have their own rate limit: a page over the samples' limit can still stop."""
 VIEW_POLL_S = 1 / 60
 """How often a connected page's sender looks for a new view."""
 
@@ -117,8 +122,7 @@ def build_app(pilots: dict[str, Pilot], origins: set[str], limits: dict):
         if p is None:
             return PlainTextResponse("unauthorized: this console needs the URL its station printed\n", 401)
         if not authenticated(p, request.headers):
-            p.counts["refused_unauthenticated"] += 1
-            p.log_event(event="refused_unauthenticated", what="page")
+            refused(p, "refused_unauthenticated", what="page")
             return challenge(p)
         return HTMLResponse(
             page_html, headers={"Cache-Control": "no-store", "Referrer-Policy": "no-referrer"}
@@ -133,47 +137,62 @@ def build_app(pilots: dict[str, Pilot], origins: set[str], limits: dict):
                 await ws.send_text(data.decode())
             await asyncio.sleep(VIEW_POLL_S)
 
+    def refused(p: Pilot, counter: str, **what) -> None:
+        """Count a refusal; log the first REFUSALS_LOGGED of each pilot (a stranger cannot fill the disk)."""
+        p.counts[counter] += 1
+        if sum(p.counts[k] for k in REFUSAL_COUNTERS) <= REFUSALS_LOGGED:
+            p.log_event(event=counter, **what)
+
     async def socket_endpoint(ws: WebSocket):
         name = ws.path_params["name"]
         p = pilot_for(name, ws.query_params.get("token"))
         origin = ws.headers.get("origin")
         if p is None or origin not in origins:
             if name in pilots:
-                pilots[name].counts["refused_unauthorized"] += 1
-                pilots[name].log_event(event="refused", origin=origin, token_ok=p is not None)
+                why = {"origin": str(origin)[:100], "token_ok": p is not None}
+                refused(pilots[name], "refused_unauthorized", **why)
             await ws.close(code=1008)  # before accept: the handshake gets HTTP 403
             return
         if not authenticated(p, ws.headers):
-            p.counts["refused_unauthenticated"] += 1
-            p.log_event(event="refused_unauthenticated", what="websocket")
+            refused(p, "refused_unauthenticated", what="websocket")
             await ws.send_denial_response(challenge(p))  # the handshake gets HTTP 401
             return
         await ws.accept()
-        if p.active is not None:
-            if ws.query_params.get("takeover") != "1":
-                p.counts["refused_second_tab"] += 1
-                p.log_event(event="refused_second_tab")
-                await ws.send_text(json.dumps({"type": "refused", "reason": "another tab drives this pilot"}))
-                await ws.close(code=4001)
-                return
-            old, p.active = p.active, None
+        if p.active is not None and ws.query_params.get("takeover") != "1":
+            refused(p, "refused_second_tab")
+            await ws.send_text(json.dumps({"type": "refused", "reason": "another tab drives this pilot"}))
+            await ws.close(code=4001)
+            return
+        # This tab drives from here on (set before any await, so no third tab slips in between).
+        old, p.active = p.active, ws
+        p.last_seq = -1  # each tab counts its own messages
+        p.write_slot(-1, False)  # released until this tab sends a sample (a take-over never inherits a hold)
+        if old is not None:
             p.counts["takeovers"] += 1
             p.log_event(event="taken_over")
-            try:
-                await old.send_text(json.dumps({"type": "taken_over"}))
-                await old.close(code=4002)
-            except Exception:  # the old tab may be gone already
-                pass
-        p.active = ws
-        p.last_seq = -1  # each tab counts its own messages
         p.counts["connections"] += 1
         p.log_event(event="connected")
-        await ws.send_text(json.dumps({"type": "hello", **p.hello}))
-        bucket = TokenBucket(p.max_rate_hz, p.max_burst)
-        sender = asyncio.create_task(send_views(ws, p))
+        samples = TokenBucket(p.max_rate_hz, p.max_burst)
+        stops = TokenBucket(ESTOP_RATE_HZ, ESTOP_BURST)  # never refused for the samples' rate
+        sender = None
         try:
-            while True:
-                text = await ws.receive_text()
+            if old is not None:
+                try:
+                    await old.send_text(json.dumps({"type": "taken_over"}))
+                    await old.close(code=4002)
+                except Exception:  # the old tab may be gone already
+                    pass
+            await ws.send_text(json.dumps({"type": "hello", **p.hello}))
+            sender = asyncio.create_task(send_views(ws, p))
+            while p.active is ws:
+                message = await ws.receive()
+                if message["type"] == "websocket.disconnect" or p.active is not ws:  # gone, or taken over
+                    break
+                text = message.get("text")
+                if text is None:  # a binary frame
+                    p.rejected["malformed"] += 1
+                    continue
+                bucket = stops if '"estop"' in text[:64] else samples
                 if not bucket.take(time.monotonic()):
                     p.rejected["too_fast"] += 1  # counted only: a flood would fill the log
                     continue
@@ -186,7 +205,8 @@ def build_app(pilots: dict[str, Pilot], origins: set[str], limits: dict):
                     )
                 except Refused as exc:
                     p.rejected[exc.reason] += 1
-                    p.log_event(rejected=exc.reason)
+                    if sum(p.rejected.values()) <= REFUSALS_LOGGED:
+                        p.log_event(rejected=exc.reason)
                     continue
                 if isinstance(msg, PageEstop):
                     p.estop_requests += 1
@@ -204,7 +224,8 @@ def build_app(pilots: dict[str, Pilot], origins: set[str], limits: dict):
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:
-            sender.cancel()
+            if sender is not None:
+                sender.cancel()
             if p.active is ws:  # a closed tab releases its pilot at the station's next tick
                 p.active = None
                 p.write_slot(p.last_seq, False)
@@ -214,14 +235,17 @@ def build_app(pilots: dict[str, Pilot], origins: set[str], limits: dict):
         """A bare echo for `teleop bench`: what a WebSocket round trip from the same page costs, beside the
         console's path. Needs a pilot's token and the console's Origin, as the console does."""
         token = ws.query_params.get("token") or ""
-        known = any(secrets.compare_digest(token.encode(), p.token.encode()) for p in pilots.values())
-        if not known or ws.headers.get("origin") not in origins:
+        owner = [p for p in pilots.values() if secrets.compare_digest(token.encode(), p.token.encode())]
+        if not owner or ws.headers.get("origin") not in origins or not authenticated(owner[0], ws.headers):
             await ws.close(code=1008)
             return
         await ws.accept()
+        bucket = TokenBucket(owner[0].max_rate_hz, owner[0].max_burst)
         try:
             while True:
-                await ws.send_text(await ws.receive_text())
+                text = await ws.receive_text()
+                if bucket.take(time.monotonic()):
+                    await ws.send_text(text[:64])
         except (WebSocketDisconnect, RuntimeError):
             pass
 
