@@ -5,7 +5,6 @@
 from __future__ import annotations
 
 import logging
-import os
 
 from common.assembly import copilot_deadmen, copilot_operators
 from common.station_main import StationProcess
@@ -29,13 +28,11 @@ def main(argv: list[str] | None = None) -> int:
         viz=proc.viz,
         deadmen=copilot_deadmen(s),
     )
-    port = os.environ.get("TELEOP_CONSOLE_PORT")  # overrides [console] port (0: any free one)
     console, feed = start_console(
         station,
         s,
         proc.run_dir,
         port_offset=1,
-        port=None if port is None else int(port),
         secure_dir=proc.args.secure,
     )  # a live co-pilot: its browser console, beside the robot
     try:

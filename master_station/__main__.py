@@ -4,8 +4,6 @@
 
 from __future__ import annotations
 
-import os
-
 from common.assembly import master_deadmen, master_operators
 from common.station_main import StationProcess
 from master_station.config import MasterConfig
@@ -27,12 +25,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     # Without --t0-ns the master announces t0 once these stations are alive (DESIGN.md §1).
     required = {"slave", "copilot"} if s.copilot.enabled else {"slave"}
-    port = os.environ.get("TELEOP_CONSOLE_PORT")  # overrides [console] port (0: any free one)
     console, feed = start_console(
         station,
         s,
         proc.run_dir,
-        port=None if port is None else int(port),
         secure_dir=proc.args.secure,
     )
     try:

@@ -198,7 +198,8 @@ def start_console(
     secure_dir: str | Path | None = None,
 ):
     """The console of a station's live pilots (its `operators` that are `LiveOperator`s): started, with the
-    feed its loop calls; (None, None) when it hosts none. With the secure profile (`secure_dir`) it serves
+    feed its loop calls; (None, None) when it hosts none. `port`, else `TELEOP_CONSOLE_PORT`, else the
+    scenario's port (+ `port_offset`). With the secure profile (`secure_dir`) it serves
     HTTPS with `DIR/console/`'s certificate and asks each pilot for its credential."""
     from common.assembly import task_path
 
@@ -206,6 +207,8 @@ def start_console(
     if not pilots:
         return None, None
     c = scenario.console
+    if port is None and os.environ.get("TELEOP_CONSOLE_PORT"):  # overrides [console] port (0: any free one)
+        port = int(os.environ["TELEOP_CONSOLE_PORT"])
     chosen = port if port is not None else (c.port + port_offset if c.port else 0)
     cfg = ConsoleConfig(host=c.host, port=chosen)
     tls = passwords = None
