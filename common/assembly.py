@@ -10,15 +10,36 @@ from common.operators import (
     ReplayOperator,
     SubjectiveError,
     SyntheticOperator,
+    read_csv,
 )
 from common.provenance import repo_path
-from common.scenario import OperatorConfig, Scenario
-from common.task import TaskPath
+from common.scenario import DEFAULT_TREMOR_M, OperatorConfig, Scenario, ScenarioError
+from common.task import RecordedPath, RestPoint, TaskPath
 
 
-def task_path(s: Scenario) -> TaskPath:
+def task_path(s: Scenario) -> TaskPath | RecordedPath:
+    """The task's path: its shape, the recording in `path_csv` (reads the file), or for shape "none" the
+    task centre alone (no target; where live pilots start)."""
     t = s.task
+    if t.shape == "recorded":
+        return RecordedPath(*read_replay_csv(t.path_csv, "$.task.path_csv"))
+    if t.shape == "none":
+        return RestPoint(tuple(t.center_m))
     return TaskPath.from_config(t)
+
+
+def read_replay_csv(csv: str, where: str):
+    """(t_s, xyz_m) of a recording a scenario names (relative to the repo root, as the models are); a
+    missing, unreadable or malformed file is a ScenarioError naming `where` and the file. Reads it."""
+    path = repo_path(csv)
+    try:
+        return read_csv(path)
+    except FileNotFoundError:
+        raise ScenarioError(f"{where}: recording not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{where}: cannot read {path}: {exc}") from None
+    except ValueError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
 
 
 def _errors(cfg: OperatorConfig) -> tuple[SubjectiveError, ...]:
@@ -57,9 +78,10 @@ def make_operator(
             raise ValueError("a live pilot needs the scenario (its safety workspace and rate)")
         return live_operator(cfg, scenario, name)
     if cfg.replay_csv:  # relative to the repo root, as the models are
-        return ReplayOperator.from_csv(repo_path(cfg.replay_csv))
+        return ReplayOperator(*read_replay_csv(cfg.replay_csv, "replay_csv"))
+    tremor_m = DEFAULT_TREMOR_M if cfg.tremor_m is None else cfg.tremor_m
     spec = OperatorSpec(
-        seed=seed, tremor_m=cfg.tremor_m, lag_s=cfg.lag_s, drift_m=cfg.drift_m, errors=_errors(cfg)
+        seed=seed, tremor_m=tremor_m, lag_s=cfg.lag_s, drift_m=cfg.drift_m, errors=_errors(cfg)
     )
     return SyntheticOperator(task, spec, attentive_to=attentive_to)
 

@@ -198,18 +198,20 @@ class SentHistory:
         """Position at (newest sample time − τ) for each τ; empty history: an error."""
         if not self.t_s:
             raise ValueError("no received sample yet")
-        ts, xs, t_new = self.t_s, self.x, self.t_s[-1]
-        out = []
-        for lag in lags_s:
-            t = t_new - lag
-            i = bisect.bisect_right(ts, t)
-            if i == 0:
-                out.append(xs[0])
-            elif i == len(ts):
-                out.append(xs[-1])
-            else:
-                t0, t1 = ts[i - 1], ts[i]
-                w = (t - t0) / (t1 - t0)
-                a, b = xs[i - 1], xs[i]
-                out.append((a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2])))
-        return out
+        t_new = self.t_s[-1]
+        return [self.at(t_new - lag) for lag in lags_s]
+
+    def at(self, t: float) -> tuple[float, float, float]:
+        """Position at sender time t, interpolated; held at the ends; empty history: an error."""
+        ts, xs = self.t_s, self.x
+        if not ts:
+            raise ValueError("no received sample yet")
+        i = bisect.bisect_right(ts, t)
+        if i == 0:
+            return xs[0]
+        if i == len(ts):
+            return xs[-1]
+        t0, t1 = ts[i - 1], ts[i]
+        w = (t - t0) / (t1 - t0)
+        a, b = xs[i - 1], xs[i]
+        return (a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]))

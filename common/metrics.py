@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.assembly import task_path
 from common.control import extrapolate
 from common.scenario import Scenario, scenario_from_dict
 from common.signals import StationSignals
-from common.task import TaskPath
 
 ORACLE_WINDOW_S = 0.5
 
@@ -82,6 +82,12 @@ def rmse_3d(a: np.ndarray, b: np.ndarray) -> float | None:
     return _rms(np.sqrt(np.sum((a - b) ** 2, axis=1)))
 
 
+def peak_abs_x(a: np.ndarray, b: np.ndarray) -> float | None:
+    """The largest |error| of the x axis, metres, over the same ticks as `rmse_x` (a safety figure: one
+    overshoot of the pilot is not averaged away)."""
+    return _peak(a[:, 0] - b[:, 0])
+
+
 def positions(state_flat: np.ndarray) -> np.ndarray:
     """Positions (N, 3) from flattened (N, 9) states [x, ẋ, ẍ] per axis; plain (N, 3) passes through."""
     if state_flat.shape[1] == 9:
@@ -126,6 +132,12 @@ def _rms(e: np.ndarray) -> float | None:
     """Root mean square over the finite entries; None if there are none."""
     e = e[np.isfinite(e)]
     return float(np.sqrt(np.mean(e**2))) if len(e) else None
+
+
+def _peak(e: np.ndarray) -> float | None:
+    """The largest |e| over the finite entries (None if there are none)."""
+    e = e[np.isfinite(e)]
+    return float(np.max(np.abs(e))) if e.size else None
 
 
 def _pct(x: np.ndarray, q: float) -> float | None:
@@ -232,8 +244,8 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
     if len(at) == 0:
         raise ValueError("no slave ticks after the warm-up; the run is too short")
 
-    task = TaskPath.from_config(s.task)
-    ref = task.position_m((at - t0) * 1e-9) if s.task.target else None  # a free task: nothing to compare
+    # a free task (no target): nothing to compare with
+    ref = task_path(s).position_m((at - t0) * 1e-9) if s.task.has_target else None
 
     def sampled(st: StationSignals | None, name: str) -> np.ndarray | None:
         if st is None or name not in st.signals:
@@ -265,6 +277,7 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
         "slave_ee_vs_final": (sig["ee"], sig["final"]),
     }
     rx = {k: (rmse_x(a, b) if a is not None and b is not None else None) for k, (a, b) in pairs.items()}
+    px = {k: (peak_abs_x(a, b) if a is not None and b is not None else None) for k, (a, b) in pairs.items()}
     r3 = {k: (rmse_3d(a, b) if a is not None and b is not None else None) for k, (a, b) in pairs.items()}
 
     # --- baselines from the same signals
@@ -280,10 +293,19 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
     def restore_err(X: np.ndarray) -> float | None:
         return _rms(X[:, 0, 0] - fused_x)
 
+    def restore_peak(X: np.ndarray) -> float | None:
+        return _peak(X[:, 0, 0] - fused_x)
+
+    X_lin, X_quad = extrapolate(X_d, age_s, order=1), extrapolate(X_d, age_s, order=2)
     restoration = {
         "none": restore_err(X_d),
-        "linear_extrapolation": restore_err(extrapolate(X_d, age_s, order=1)),
-        "quadratic_extrapolation": restore_err(extrapolate(X_d, age_s, order=2)),
+        "linear_extrapolation": restore_err(X_lin),
+        "quadratic_extrapolation": restore_err(X_quad),
+    }
+    restoration_peak = {
+        "none": restore_peak(X_d),
+        "linear_extrapolation": restore_peak(X_lin),
+        "quadratic_extrapolation": restore_peak(X_quad),
     }
 
     measured = sampled(slave, "force_measured")
@@ -348,9 +370,11 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
             },
             "rmse_x": rx,
             "rmse_3d": r3,
+            "peak_abs_x": px,
             "baselines": {
                 "final_vs_ref_x": arb,
                 "restored_vs_master_fused_x": restoration,
+                "restored_vs_master_fused_peak_x": restoration_peak,
                 "force_direct_reflection": direct,
             },
             "force": force,
@@ -361,7 +385,7 @@ def compute_metrics(stations: dict[str, StationSignals]) -> dict:
             },
             "loop": {name: loop_stats(st) for name, st in stations.items()},
             "engagement": engagement,
-            "has_target": bool(s.task.target),
+            "has_target": bool(s.task.has_target),
             "rejected": rejected,
         }
     )

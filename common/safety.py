@@ -4,7 +4,8 @@ Anchors: MoveIt Servo (command timeout → smooth halt), ros2_controllers' joint
 timeout), ISO 10218-1 (250 mm/s reduced speed).
 
 Freshness is judged by the message's own timestamp *and* by its arrival, never by arrival alone:
-- a command is **stale** when its age (now − send_ns) exceeds `stale_after_s`. On our link every command is
+- a command is **stale** when its age (now − its sample time; send_ns where it has none) exceeds
+  `stale_after_s`. On our link every command is
   at least the link delay old, so a Servo-style 0.1 s threshold would hold forever; `stale_after_s` must
   exceed the link's delay plus jitter. It is an operator's setting (like a safety bound), not knowledge the
   control logic uses: `derive_stale_after_s` computes a value from *measured* message ages with a margin.
@@ -76,27 +77,28 @@ class SourceMonitor:
     def __init__(self, limits: SafetyLimits) -> None:
         self.limits = limits
         self.last_fresh_ns: int | None = None  # when the last fresh command was consumed
-        self.last_send_ns: int | None = None
+        self.last_stamp_ns: int | None = None  # sample (else send) time of the last fresh command
         self.present = True  # liveliness: is the station alive at all
 
-    def consumed(self, send_ns: int, now_ns: int) -> bool:
-        """A command consumed at `now_ns`; returns whether it is fresh (and so may be executed)."""
-        age_s = (now_ns - send_ns) * 1e-9
+    def consumed(self, stamp_ns: int, now_ns: int) -> bool:
+        """A command consumed at `now_ns`, stamped `stamp_ns` (its sample time, else its send time); returns
+        whether it is fresh (and so may be executed)."""
+        age_s = (now_ns - stamp_ns) * 1e-9
         if age_s > self.limits.stale_after_s:
             return False
         # Keep the latest release: on a short udp link, an arrival fed late can be released earlier.
         last = self.last_fresh_ns
         self.last_fresh_ns = now_ns if last is None else max(last, now_ns)
-        self.last_send_ns = send_ns
+        self.last_stamp_ns = stamp_ns
         return True
 
     def fresh(self, now_ns: int) -> bool:
         """Alive, a fresh command within the watchdog timeout, and the latest one not stale by now."""
-        if not self.present or self.last_fresh_ns is None or self.last_send_ns is None:
+        if not self.present or self.last_fresh_ns is None or self.last_stamp_ns is None:
             return False
         if (now_ns - self.last_fresh_ns) * 1e-6 > self.limits.watchdog_timeout_ms:
             return False
-        return (now_ns - self.last_send_ns) * 1e-9 <= self.limits.stale_after_s
+        return (now_ns - self.last_stamp_ns) * 1e-9 <= self.limits.stale_after_s
 
 
 def choose_authority(

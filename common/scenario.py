@@ -32,6 +32,9 @@ DEFAULT_TASK_CENTER_M = (0.55, 0.0, SURFACE_TOP_Z_M - 0.002)
 tool pointing down) and 2 mm below the surface top, so the pen presses lightly on the material."""
 
 
+DEFAULT_TREMOR_M = 1e-4
+"""A synthetic operator's tremor amplitude when the scenario gives none (a recording carries its own)."""
+
 MAX_SCALE = 100.0
 """Largest workspace scaling of a live source (robot metres per device metre)."""
 
@@ -68,7 +71,7 @@ class OperatorConfig(_Base):
     source: Literal["synthetic", "replay", "console"] | None = None
     scale: PosFloat = 1.0  # live sources: robot metres per device metre (workspace scaling)
     seed: int | None = None  # None: derived from the scenario seed
-    tremor_m: NonNegFloat = 1e-4  # physiological tremor amplitude, 8–12 Hz
+    tremor_m: NonNegFloat | None = None  # physiological tremor amplitude, 8–12 Hz; None: DEFAULT_TREMOR_M
     lag_s: NonNegFloat = 0.0  # reaction lag
     drift_m: NonNegFloat = 0.0  # slow drift amplitude
     errors: tuple[SubjectiveErrorConfig, ...] = ()
@@ -96,7 +99,9 @@ class CopilotConfig(OperatorConfig, frozen=True, kw_only=True):
 class TaskConfig(_Base):
     """The task reference path X_ref, drawn in the horizontal plane over the surface."""
 
-    shape: Literal["circle", "figure8", "line"] = "circle"
+    # "recorded": the target is the path in `path_csv` (t_s,x_m,y_m,z_m); "none": there is no target
+    shape: Literal["circle", "figure8", "line", "recorded", "none"] = "circle"
+    path_csv: str | None = None  # shape "recorded": the target path (relative to the repo root)
     center_m: Vec3 = DEFAULT_TASK_CENTER_M
     radius_m: PosFloat = 0.10
     period_s: PosFloat = 10.0
@@ -109,6 +114,11 @@ class TaskConfig(_Base):
     # false: a free task, the path is nobody's target (live pilots explore): no console draws it, the slave
     # is given no target, and the *_vs_ref metrics are null (synthetic operators still draw the path)
     target: bool = True
+
+    @property
+    def has_target(self) -> bool:
+        """The task has a target the slave may be given and the metrics compare with."""
+        return self.target and self.shape != "none"
 
 
 class LinkEventSettings(_Base):
@@ -158,7 +168,9 @@ class KalmanConfig(_Base):
 class RestorationConfig(_Base):
     """How the slave restores the delayed master command X_d into X_mf."""
 
-    mode: Literal["none", "linear_extrapolation", "ddpg", "ddpg_age", "history_lstsq"] = "ddpg_age"
+    mode: Literal["none", "linear_extrapolation", "ddpg", "ddpg_age", "history_lstsq", "scored_blend"] = (
+        "scored_blend"
+    )
     model: str | None = None  # learned modes: model file (.npz, relative to the repo root); None = shipped
 
 
@@ -240,11 +252,23 @@ def _check_values(s: Scenario) -> None:
         w = getattr(s.arbitration, key)
         if not lo <= w <= hi:
             raise ScenarioError(f"$.arbitration.{key}: {w} lies outside weight_bounds [{lo}, {hi}]")
-    if not s.task.target and s.arbitration.mode == "ddpg":
+    if not s.task.has_target and s.arbitration.mode == "ddpg":
+        why = 'shape is "none"' if s.task.shape == "none" else "target is false"
         raise ScenarioError(
-            '$.arbitration.mode: "ddpg" reads the task target, and [task] target is false '
+            f'$.arbitration.mode: "ddpg" reads the task target, and [task] {why} '
             '(use "unknown_target", "fixed", "master_only" or "copilot_only")'
         )
+    if s.task.shape == "recorded" and not s.task.path_csv:
+        raise ScenarioError('$.task.path_csv: shape "recorded" needs path_csv (a t_s,x_m,y_m,z_m file)')
+    if s.task.path_csv and s.task.shape != "recorded":
+        raise ScenarioError(f'$.task.path_csv: only shape "recorded" takes a path, not {s.task.shape!r}')
+    if s.task.shape == "none":
+        ops = [*s.masters] + ([s.copilot] if s.copilot.enabled else [])
+        if any(op.kind == "synthetic" for op in ops):
+            raise ScenarioError(
+                '$.task.shape: "none" leaves synthetic operators no path to draw '
+                "(give them a shape and set target = false, or replay or live sources)"
+            )
     for key in ("max_ee_speed_m_s", "max_ee_accel_m_s2", "reacquire_speed_m_s", "hold_decel_m_s2"):
         if not math.isfinite(getattr(s.safety, key)):
             raise ScenarioError(f"$.safety.{key}: must be finite, got {getattr(s.safety, key)}")
@@ -263,6 +287,17 @@ def _check_values(s: Scenario) -> None:
             raise ScenarioError(f"{where}.scale: {m.scale} is not a finite number in (0, {MAX_SCALE}]")
         if m.live and (m.errors or m.disengaged):
             raise ScenarioError(f"{where}: a live pilot makes its own errors and holds its own enable switch")
+        if m.live and (m.tremor_m is not None or m.lag_s or m.drift_m):
+            raise ScenarioError(f"{where}: a live pilot's tremor, lag and drift are its own; remove them")
+        if m.kind == "replay":
+            # (the enable switch, `disengaged`, may stand beside it: a t,x,y,z recording does not carry one)
+            given = [k for k in ("tremor_m", "lag_s", "drift_m", "errors") if getattr(m, k)]
+            given += ["tremor_m"] if m.tremor_m == 0.0 else []
+            if given:
+                raise ScenarioError(
+                    f"{where}.{given[0]}: conflicts with replay_csv, whose recording already carries the "
+                    "pilot's tremor, lag, drift and errors"
+                )
         for j, e in enumerate(m.errors):
             if abs(e.amplitude_m) > 1.0:
                 raise ScenarioError(f"{where}.errors[{j}].amplitude_m: |{e.amplitude_m}| exceeds 1 m")
@@ -319,6 +354,29 @@ def load_scenario(path: str | Path) -> Scenario:
         s = scenario_from_dict(data, name=path.stem)
     except ScenarioError as exc:
         raise ScenarioError(f"{path}: {exc}") from None
+    check_recordings(s, path)
     for text in scenario_warnings(s):
         log.warning("%s: %s", path, text)
     return s
+
+
+def check_recordings(s: Scenario, source: str | Path = "scenario") -> None:
+    """Each recording the scenario names (replay_csv, [task] path_csv) is readable, strictly increasing in
+    time and covers the whole run; ScenarioError (one line naming the key) if not. Reads the files."""
+    from common.assembly import read_replay_csv
+
+    named = [(f"$.masters[{k}].replay_csv", m.replay_csv) for k, m in enumerate(s.masters)]
+    named += [("$.copilot.replay_csv", s.copilot.replay_csv if s.copilot.enabled else None)]
+    named += [("$.task.path_csv", s.task.path_csv)]
+    for where, csv in named:
+        if not csv:
+            continue
+        try:
+            t, _ = read_replay_csv(csv, where)
+        except ScenarioError as exc:
+            raise ScenarioError(f"{source}: {exc}") from None
+        if t[0] > 0.0 or t[-1] < s.duration_s:
+            raise ScenarioError(
+                f"{source}: {where}: the recording covers {t[0]:g}–{t[-1]:g} s, the run 0–{s.duration_s:g} s "
+                "(shorten duration_s or give a longer recording)"
+            )

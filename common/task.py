@@ -138,6 +138,49 @@ class TaskPath:
         return out[0] if scalar else out
 
 
+class RecordedPath:
+    """A target path given as samples (t_s (N,), xyz_m (N, 3)), e.g. the recording a replayed pilot draws:
+    linearly interpolated and held at its first and last samples; derivatives by central differences."""
+
+    shape = "recorded"
+
+    def __init__(self, t_s: np.ndarray, xyz_m: np.ndarray) -> None:
+        self.t_s = np.asarray(t_s, dtype=np.float64)
+        self.xyz_m = np.asarray(xyz_m, dtype=np.float64)
+        if self.t_s.ndim != 1 or self.t_s.size < 2 or self.xyz_m.shape != (self.t_s.size, 3):
+            raise ValueError("a recorded path needs at least two samples of (t, x, y, z)")
+        self._v = np.gradient(self.xyz_m, self.t_s, axis=0)
+        self._a = np.gradient(self._v, self.t_s, axis=0)
+        self.center_m = tuple(float(c) for c in self.xyz_m[0])
+
+    def _interp(self, values: np.ndarray, t_s: float | np.ndarray) -> np.ndarray:
+        t, scalar = _times(t_s)
+        out = np.stack([np.interp(t, self.t_s, values[:, a]) for a in range(3)], axis=1)
+        return out[0] if scalar else out
+
+    def position_m(self, t_s: float | np.ndarray) -> np.ndarray:
+        return self._interp(self.xyz_m, t_s)
+
+    def position_xyz_m(self, t: float) -> list[float]:
+        return self.position_m(float(t)).tolist()
+
+    def velocity_m_s(self, t_s: float | np.ndarray) -> np.ndarray:
+        return self._interp(self._v, t_s)
+
+    def acceleration_m_s2(self, t_s: float | np.ndarray) -> np.ndarray:
+        return self._interp(self._a, t_s)
+
+
+class RestPoint(RecordedPath):
+    """No target (`[task] shape = "none"`): only a place, the task centre, where a live pilot starts."""
+
+    shape = "none"
+
+    def __init__(self, center_m: tuple[float, float, float]) -> None:
+        c = np.asarray(center_m, dtype=np.float64)
+        super().__init__(np.array([0.0, 1.0]), np.stack([c, c]))
+
+
 def _times(t_s: float | np.ndarray) -> tuple[np.ndarray, bool]:
     """Times as a 1-D float array, and whether the caller passed a scalar."""
     t = np.asarray(t_s, dtype=float)

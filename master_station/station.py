@@ -107,7 +107,7 @@ class MasterStation:
         self._new_slave = False
         self._cmd_t_ns: deque[int] = deque(maxlen=COMMAND_HISTORY_TICKS)
         self._cmd_pos_m: deque[np.ndarray] = deque(maxlen=COMMAND_HISTORY_TICKS)
-        self._offset_m: np.ndarray | None = None  # δ = X_s − X_mc at the slave state's send time
+        self._offset_m: np.ndarray | None = None  # δ = X_s − X_mc at the slave state's sample time
 
     def receive(self, msg: Message, now_ns: int) -> None:
         """A slave state released by the backward link at `now_ns`."""
@@ -119,7 +119,7 @@ class MasterStation:
             last = self._last_slave_ns
             self._last_slave_ns = now_ns if last is None else max(last, now_ns)
             self.signals.record("backward_delay_s", now_ns, (now_ns - msg.send_ns) * 1e-9)
-            x_cmd = self._command_at(msg.send_ns)
+            x_cmd = self._command_at(msg.sample_ns or msg.send_ns)  # δ at the state's own sample time
             if x_cmd is not None:
                 self._offset_m = np.asarray(msg.ee_pos_m, dtype=np.float64) - x_cmd
 

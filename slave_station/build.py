@@ -27,7 +27,7 @@ def build_slave(s: Scenario, *, epoch: int, signals, viz, gui: bool = False) -> 
         robot,
         make_restoration(cfg),
         make_arbitration(cfg),
-        task=task_path(s) if s.task.target else None,  # a free task has no target to arbitrate on
+        task=task_path(s) if s.task.has_target else None,  # a free task has no target to arbitrate on
         t0_ns=0,
         epoch=epoch,
         signals=signals,

@@ -23,6 +23,7 @@ from common.history import HistoryPredictor
 from common.provenance import MODELS_DIR, repo_path
 from common.safety import SafetyLimits
 from common.scenario import SURFACE_TOP_Z_M, Scenario
+from common.scored_blend import ScoredBlendRestoration
 
 SHIPPED_MODELS = {
     "ddpg": "restoration_ddpg.npz",
@@ -36,7 +37,7 @@ SHIPPED_MODELS = {
 class SlaveConfig:
     station_id: str = "slave"
     control_dt_s: float = 0.01  # control period
-    restoration: str = "ddpg_age"  # "none" | "linear_extrapolation" | "ddpg" | "ddpg_age" | "history_lstsq"
+    restoration: str = "scored_blend"  # see common.scenario.RestorationConfig for the modes
     arbitration: str = "ddpg"  # "fixed" | "master_only" | "copilot_only" | "ddpg" | "unknown_target"
     fixed_copilot_weight: float = 0.5
     weight_bounds: tuple[float, float] = (0.0, 1.0)  # Remark 3
@@ -121,9 +122,14 @@ def make_restoration(cfg: SlaveConfig) -> Restoration:
     if cfg.restoration == "history_lstsq":
         path = model_path(cfg.restoration_model, cfg.restoration)
         return HistoryRestoration(HistoryPredictor.load(path), str(path))
+    if cfg.restoration == "scored_blend":  # its history predictor is history_lstsq's model
+        path = model_path(cfg.restoration_model, "history_lstsq")
+        return ScoredBlendRestoration(
+            HistoryPredictor.load(path), cfg.max_ee_speed_m_s, cfg.control_dt_s, str(path)
+        )
     raise ValueError(
         f"restoration mode {cfg.restoration!r} is not available; "
-        "use 'none', 'linear_extrapolation', 'ddpg', 'ddpg_age' or 'history_lstsq'"
+        "use 'none', 'linear_extrapolation', 'ddpg', 'ddpg_age', 'history_lstsq' or 'scored_blend'"
     )
 
 

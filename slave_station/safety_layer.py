@@ -54,7 +54,8 @@ class SlaveSafety:
         monitor = self.master if isinstance(msg, MasterCommand) else self.copilot
         if not isinstance(msg, MasterCommand | CopilotCommand):
             return True
-        if monitor.consumed(msg.send_ns, now_ns):
+        # a master command is as old as its sample (the tick it belongs to); a co-pilot command as its send
+        if monitor.consumed(getattr(msg, "sample_ns", 0) or msg.send_ns, now_ns):
             return True
         self.signals.reject("stale")
         return False

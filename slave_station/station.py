@@ -89,6 +89,10 @@ class SlaveStation:
         if isinstance(msg, MasterCommand):
             delay_s = (now_ns - msg.send_ns) * 1e-9
             self.signals.record("forward_delay_s", now_ns, delay_s)
+            # its age by its sample time, which freshness judges (send_ns − sample_ns is the publish lag)
+            self.signals.record(
+                "forward_sample_age_s", now_ns, (now_ns - (msg.sample_ns or msg.send_ns)) * 1e-9
+            )
             if self.safety.accept(msg, now_ns):
                 self.latest_master = msg
                 self._forward_delay_s = delay_s
@@ -138,6 +142,10 @@ class SlaveStation:
         used = getattr(self.restoration, "using_history", None)
         if used is not None:  # history strategies: 1 = the predictor ran, 0 = its fallback (start, gap, jump)
             self.signals.record("restoration_history_used", now_ns, float(used))
+        weights = getattr(self.restoration, "weights", None)
+        if weights is not None:  # scored_blend: each predictor's weight and the switch part of the move
+            self.signals.record("restoration_weights", now_ns, weights)
+            self.signals.record("restoration_switch_m", now_ns, self.restoration.last_switch_m)
         self._X_mf = X_mf
         if authority == Authority.MASTER_ONLY or self.latest_copilot is None:
             return X_mf, np.zeros(3)

@@ -272,6 +272,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     snapshot.register(sub)
 
+    from teleop import human_motion  # evaluation data: recorded human motion (GunPoint TRAIN)
+
+    human_motion.register(sub)
+
+    from teleop import restoration_eval  # restoration over the evaluation sets
+
+    restoration_eval.register(sub)
+
     from teleop import console_snapshot  # inspection: the live console, driven by a script
 
     console_snapshot.register(sub)

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
+from common.assembly import task_path
 from common.metrics import positions
 from common.scenario import scenario_from_dict
 from common.signals import read_signals
-from common.task import TaskPath
 from common.viz_style import SCALAR_STYLES, command_style
 
 
@@ -37,7 +37,7 @@ def plot_run(run_dir: str | Path) -> list[Path]:
         t, v = station.get(name)
         return (t - t0) * 1e-9, positions(v)[:, 0]
 
-    task = TaskPath.from_config(s.task)
+    task = task_path(s)
     tt = np.linspace(0.0, s.duration_s, 2000)
     tag = f"{s.name}: restoration {s.restoration.mode}, arbitration {s.arbitration.mode}"
     out = []

@@ -5,9 +5,11 @@ or from `models/ddpg_training.json` (written by `teleop train`). Sections sit be
 `<!-- BEGIN learning -->` / `<!-- END learning -->`; the rest of docs/results.md is left as it is.
 
 Runs per seed: dual-pilot and triple-pilot with the shipped learned arbitration (`ddpg`) and with
-`unknown_target`; triple-pilot with the paper's restoration `ddpg` (trained for 0.5 s) beside the default
-`ddpg_age`. The restoration-vs-delay curve sweeps the forward delay; the generalisation table runs the
-triple-pilot setting with tasks, links and error schedules the agents were not tuned on.
+`unknown_target`; triple-pilot with the paper's restoration `ddpg` (trained for 0.5 s), `ddpg_age` and
+`history_lstsq` beside the shipped `scored_blend`; the restoration section (teleop/restoration_eval.py)
+covers held-out and recorded human motion. The restoration-vs-delay curve sweeps the forward delay; the
+generalisation table runs the triple-pilot setting with tasks, links and error schedules the agents were
+not tuned on.
 """
 
 from __future__ import annotations
@@ -89,15 +91,15 @@ def run(s: Scenario, out: Path, plots: bool = False) -> dict:
 def failover_share(run_dir: Path) -> tuple[int, float, float]:
     """Measured ticks where the slave's safety fail-over, not the arbitration, chose the command (authority
     other than blend), the share of final_vs_ref's squared x error on them, and the x RMSE on the others."""
+    from common.assembly import task_path
     from common.metrics import zoh
     from common.signals import read_signals
-    from common.task import TaskPath
 
     slave = read_signals(run_dir)["slave"]
     s = scenario_from_dict(slave.meta["scenario"])
     ticks, final = slave.get("final")
     at = ticks[ticks >= int(slave.get("delayed")[0][0]) + int(s.warmup_s * 1e9)]
-    ref = TaskPath.from_config(s.task).position_m((at - int(slave.meta["t0_ns"])) * 1e-9)[:, 0]
+    ref = task_path(s).position_m((at - int(slave.meta["t0_ns"])) * 1e-9)[:, 0]
     x = zoh(ticks, final, at).reshape(len(at), 3, -1)[:, 0, 0]
     t_a, auth = slave.get("authority")
     other = zoh(t_a, auth, at)[:, 0] != 0  # 0: Authority.BLEND (slave_station.safety_layer)
@@ -224,6 +226,7 @@ def generate(
         collect("triple_unknown", variant(triple0, **{"arbitration.mode": "unknown_target"}), seed)
         collect("triple_rest_ddpg", variant(triple0, **{"restoration.mode": "ddpg"}), seed)
         collect("triple_rest_age", variant(triple0, **{"restoration.mode": "ddpg_age"}), seed)
+        collect("triple_rest_hist", variant(triple0, **{"restoration.mode": "history_lstsq"}), seed)
 
     def rx(key: str, name: str) -> list[float | None]:
         return [m["rmse_x"][name] for m in runs[key]]
@@ -308,16 +311,18 @@ def generate(
     r_ship = rx("triple_ddpg", "restored_vs_master_fused")
     r_age = rx("triple_rest_age", "restored_vs_master_fused")
     r_ddpg = rx("triple_rest_ddpg", "restored_vs_master_fused")
+    r_hist = rx("triple_rest_hist", "restored_vs_master_fused")
     r_none = bl("triple_ddpg", "restored_vs_master_fused_x", "none")
     r_lin = bl("triple_ddpg", "restored_vs_master_fused_x", "linear_extrapolation")
     r_quad = bl("triple_ddpg", "restored_vs_master_fused_x", "quadratic_extrapolation")
     rows = [
         [f"{rest0} (scenario as shipped)", ms(r_ship), f"{mean(r_ship) / mean(r_none):.2f}"],
         [
-            "ddpg_age (DDPG1 with the message age; station default)",
-            ms(r_age),
-            f"{mean(r_age) / mean(r_none):.2f}",
+            "history_lstsq (least squares over the received history)",
+            ms(r_hist),
+            f"{mean(r_hist) / mean(r_none):.2f}",
         ],
+        ["ddpg_age (DDPG1 with the message age)", ms(r_age), f"{mean(r_age) / mean(r_none):.2f}"],
         ["ddpg (paper DDPG1, trained for 0.5 s)", ms(r_ddpg), f"{mean(r_ddpg) / mean(r_none):.2f}"],
         ["none (X_d as received)", ms(r_none), "1.00"],
         ["linear_extrapolation", ms(r_lin), f"{mean(r_lin) / mean(r_none):.2f}"],
@@ -417,7 +422,7 @@ def generate(
     md += ["### Targets (issue 3)", "", _table(["target", "measured", "verdict"], targets), ""]
 
     # ---- restoration vs delay
-    swept = ("ddpg", "ddpg_age", "history_lstsq")
+    swept = ("ddpg", "ddpg_age", "history_lstsq", "scored_blend")
     curve: dict[str, list[float]] = {k: [] for k in (*swept, "none", "linear", "quadratic")}
     curve_std: dict[str, list[float]] = {k: [] for k in curve}
     for d in delays:
@@ -443,8 +448,8 @@ def generate(
     md += [
         f"### Restoration RMSE against delay (triple pilot, {min(curve_seeds, n)} seeds; mm)",
         "",
-        "`ddpg` is trained for 0.5 s only; `ddpg_age` and `history_lstsq` over 0–1 s; the extrapolations use "
-        "the measured age.",
+        "`ddpg` is trained for 0.5 s only; `ddpg_age` and `history_lstsq` over 0–1 s; `scored_blend` grades "
+        "its predictors as it runs; the extrapolations use the measured age.",
         "",
         _table(["forward delay (s)", *swept, "none", "linear", "quadratic"], rows),
         "",
@@ -601,12 +606,14 @@ def generate(
         "tremor; `linear_extrapolation` and `quadratic_extrapolation` show the same limit. The masters' "
         "errors are smooth once they begin (raised-cosine excursions over 2–2.5 s), so the received "
         "history predicts them: `history_lstsq` (common/history.py) reaches "
-        f"{mean(r_ship) / mean(r_none):.2f}× none with a linear predictor over the last second of "
+        f"{mean(r_hist) / mean(r_none):.2f}× none with a linear predictor over the last second of "
         "received positions, fitted by least squares on the `ddpg_age` training environment, not on "
         "these runs. It is learned by regression, "
         "not by DDPG. The paper's `ddpg` applies its 0.5 s correction whatever the delay, so it "
-        "over-corrects at small delays (delay table); the station's default stays `ddpg_age`, the "
-        "DDPG1 that serves any delay, and the scenario files select `history_lstsq`.",
+        "over-corrects at small delays (delay table). The station's default and the scenario files' "
+        f"choice is `{rest0}` ({mean(r_ship) / mean(r_none):.2f}× none here): it grades its predictors, "
+        "`history_lstsq`'s among them, against the states that arrive later, and its figures on held-out "
+        "and recorded human motion are in the restoration section below.",
         "- Generalisation beyond 1.5× of the training-like row: "
         + ("; ".join(over) if over else "none")
         + ". Ratios to the oracle grow where the oracle itself gets very small (a path with little error "
@@ -761,7 +768,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     update_section(
         docs / "results.md", SECTION, "## Learned restoration and arbitration (issue 3)\n\n" + body
     )
-    print(f"wrote {docs / 'results.md'} (section {SECTION})")
+    from teleop import restoration_eval
+
+    restoration_eval.write_section(out / "restoration", docs)
+    print(f"wrote {docs / 'results.md'} (sections {SECTION}, {restoration_eval.SECTION})")
     return 0
 
 

@@ -477,6 +477,9 @@ def test_lossy_jittery_link_executes_in_order_and_holds_while_stale(make_run):
     code = auth[:, 0]
     t_d, used_age = slave.get("delayed_age_s")  # recorded on every tick a master command drives
     assert used_age.max() <= stale_s, used_age.max()
+    _, sample_age = slave.get("forward_sample_age_s")  # what freshness judges: the age by sample time
+    assert (sample_age[:, 0] >= age[:, 0]).all()
+    age = sample_age
     fresh_ns = t_m[age[:, 0] <= stale_s]
     idx = np.searchsorted(fresh_ns, t_d, side="right") - 1
     assert (idx >= 0).all()

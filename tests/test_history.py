@@ -231,8 +231,8 @@ def test_the_slave_records_when_the_history_predictor_ran(tmp_path):
     from teleop.report import variant
 
     logging.getLogger("teleop").setLevel(logging.WARNING)
-    s = variant(load_scenario(MODELS_DIR.parent / "scenarios" / "triple_pilot.toml"), duration_s=5.0)
-    assert s.restoration.mode == "history_lstsq"
+    s = load_scenario(MODELS_DIR.parent / "scenarios" / "triple_pilot.toml")
+    s = variant(s, duration_s=5.0, **{"restoration.mode": "history_lstsq"})
     run_offline(s, tmp_path / "run", rerun=False)
     t, used = read_signals(tmp_path / "run")["slave"].get("restoration_history_used")
     used = used[:, 0]

@@ -33,7 +33,10 @@ IIWA14_MAX_JOINT_SPEED_DEG_S = np.array([85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 
 SIM_OVERSHOOT_TOLERANCE = 1.0
 
 
-SHIPPED_RESTORATION = '[restoration]\nmode = "history_lstsq"'
+SHIPPED_RESTORATION = (
+    '[restoration]\nmode = "scored_blend"  # predictors graded against the states that arrive later '
+    "(common/scored_blend.py)"
+)
 
 
 def scenario_text(jump: bool, restoration: str = "none") -> str:
@@ -54,16 +57,16 @@ def scenario_text(jump: bool, restoration: str = "none") -> str:
         out.append(line)
     # Without the co-pilot the slave follows the masters alone (the learned arbitration would otherwise
     # hand the attentive co-pilot all authority and the target would never near the workspace's edge).
-    # Restoration `none` hands the slave the step as sent; the shipped `history_lstsq` is run too (its
-    # sharp predictor anticipates the excursion's return, so there the target need not reach the edge).
+    # Restoration `none` hands the slave the step as sent; the shipped `scored_blend` is run too (its
+    # predictors may anticipate the excursion's return, so there the target need not reach the edge).
     text = "\n".join(out).replace("[copilot]\nenabled = true", "[copilot]\nenabled = false") + "\n"
     return text.replace(SHIPPED_RESTORATION, f'[restoration]\nmode = "{restoration}"')
 
 
 @pytest.mark.parametrize(
     ("jump", "restoration"),
-    [(False, "history_lstsq"), (True, "none"), (True, "history_lstsq")],
-    ids=["normal", "1m-jump", "1m-jump-history"],
+    [(False, "scored_blend"), (True, "none"), (True, "scored_blend")],
+    ids=["normal", "1m-jump", "1m-jump-blend"],
 )
 def test_joint_velocity_within_iiwa_limits_and_jump_clamped(tmp_path, jump, restoration):
     path = tmp_path / "scenario.toml"

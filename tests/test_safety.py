@@ -21,10 +21,10 @@ def test_staleness_is_judged_by_timestamp_not_arrival():
     lim = SafetyLimits(stale_after_s=0.8, watchdog_timeout_ms=200)
     m = SourceMonitor(lim)
     assert not m.fresh(T0)  # nothing yet
-    assert m.consumed(send_ns=T0 - int(0.5 * S), now_ns=T0)  # 0.5 s old on a 0.5 s link: fresh
+    assert m.consumed(stamp_ns=T0 - int(0.5 * S), now_ns=T0)  # 0.5 s old on a 0.5 s link: fresh
     assert m.fresh(T0 + int(0.1 * S))
     # a replayed / long-held command arrives now but was sent 2 s ago: stale, not executed
-    assert not m.consumed(send_ns=T0 - 2 * S, now_ns=T0 + int(0.05 * S))
+    assert not m.consumed(stamp_ns=T0 - 2 * S, now_ns=T0 + int(0.05 * S))
     # no fresh command for longer than the watchdog: not fresh any more
     assert not m.fresh(T0 + int(0.25 * S))
 
@@ -33,7 +33,7 @@ def test_the_latest_command_goes_stale_by_its_own_timestamp_before_the_watchdog(
     """Consumed 0.75 s old (stale_after 0.8 s): fresh for 50 ms more, then stale by its send time while
     the 200 ms watchdog has not fired."""
     m = SourceMonitor(SafetyLimits(stale_after_s=0.8, watchdog_timeout_ms=200))
-    assert m.consumed(send_ns=T0 - int(0.75 * S), now_ns=T0)
+    assert m.consumed(stamp_ns=T0 - int(0.75 * S), now_ns=T0)
     assert m.fresh(T0 + int(0.04 * S))
     assert not m.fresh(T0 + int(0.06 * S))
     assert not m.fresh(T0 + int(0.15 * S))  # the watchdog alone would still say fresh here
@@ -43,15 +43,15 @@ def test_a_command_released_before_the_last_one_does_not_move_the_watchdog_back(
     """Commands are consumed at their link release time, which a short udp link need not deliver in order:
     the watchdog counts from the latest release, not from the one handed over last."""
     m = SourceMonitor(SafetyLimits(stale_after_s=0.8, watchdog_timeout_ms=200))
-    assert m.consumed(send_ns=T0, now_ns=T0 + int(0.1 * S))
-    assert m.consumed(send_ns=T0, now_ns=T0 + int(0.02 * S))  # handed over later, released earlier
+    assert m.consumed(stamp_ns=T0, now_ns=T0 + int(0.1 * S))
+    assert m.consumed(stamp_ns=T0, now_ns=T0 + int(0.02 * S))  # handed over later, released earlier
     assert m.last_fresh_ns == T0 + int(0.1 * S)
     assert m.fresh(T0 + int(0.25 * S))  # 150 ms after the latest release; 230 ms after the earlier one
 
 
 def test_a_servo_style_threshold_would_hold_forever_on_our_link():
     m = SourceMonitor(SafetyLimits(stale_after_s=0.1))
-    assert not m.consumed(send_ns=T0 - int(0.5 * S), now_ns=T0)
+    assert not m.consumed(stamp_ns=T0 - int(0.5 * S), now_ns=T0)
 
 
 def test_liveliness_loss_means_not_fresh():

@@ -9,7 +9,13 @@ import pytest
 
 from common.assembly import copilot_deadmen, copilot_operators, master_deadmen, master_operators, task_path
 from common.operators import ReplayOperator, SyntheticOperator, write_csv
-from common.scenario import ScenarioError, load_scenario, scenario_from_dict, scenario_warnings
+from common.scenario import (
+    DEFAULT_TREMOR_M,
+    ScenarioError,
+    load_scenario,
+    scenario_from_dict,
+    scenario_warnings,
+)
 from common.signals import SignalLog
 from master_station.config import MasterConfig
 from master_station.station import MasterStation
@@ -93,6 +99,11 @@ def check_defaults(rows, tmp_path: Path, strict: bool) -> int:
     s = scenario_from_dict({})
     d = s.to_dict()
     d["masters"] = d["masters"][0]  # the default masters are alike
+    for op in (
+        d["masters"],
+        d["copilot"],
+    ):  # unset (None) means the synthetic default; a recording has its own
+        op["tremor_m"] = DEFAULT_TREMOR_M if op["tremor_m"] is None else op["tremor_m"]
     assert s.masters[0] == s.masters[1]
     (tmp_path / "stem_here.toml").write_text("")
     path = task_path(s).position_m(np.linspace(0.0, 10.0, 1001))
@@ -242,6 +253,8 @@ def test_replay_csv_and_disengaged_build_the_operators_and_deadmen(tmp_path):
     f = tmp_path / "s.toml"
     f.write_text(
         f"""
+duration_s = 4.0
+
 [[masters]]
 replay_csv = "{rec}"
 disengaged = [{{ start_s = 1.0, duration_s = 0.5 }}]

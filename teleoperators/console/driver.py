@@ -170,7 +170,7 @@ def pilot_hello(scenario, op: LiveOperator) -> dict:
 
     s, task = scenario, task_path(scenario)
     path = None  # a free task ([task] target = false): nothing to follow
-    if s.task.target:
+    if s.task.has_target:
         t = np.linspace(0.0, s.task.period_s, PATH_POINTS)
         path = np.round(task.position_m(t)[:, :2], 6).tolist()
     lo, hi = np.array(s.safety.workspace_min_m), np.array(s.safety.workspace_max_m)
@@ -232,7 +232,7 @@ def start_console(
     driver = ConsoleDriver(pilots, cfg, run_dir, hello, tls=tls, passwords=passwords, tls_names=tls_names)
     driver.start()
     task = task_path(scenario)
-    target = task.position_m if scenario.task.target else None
+    target = task.position_m if scenario.task.has_target else None
     feed = LiveFeed(station, pilots, driver, cfg.view_rate_hz, target=target)
     return driver, feed
 
