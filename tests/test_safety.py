@@ -216,3 +216,24 @@ def test_acceleration_is_bounded_from_standstill():
     v = np.diff(np.vstack([np.zeros(3), xs])[:, 0]) / 0.01
     assert v[0] == pytest.approx(0.025) and np.all(np.diff(v) <= 2.5 * 0.01 + 1e-12)
     assert v[-1] == pytest.approx(0.25)  # then cruises at the speed limit
+
+
+def test_a_master_command_is_as_old_as_its_sample_not_its_publish():
+    """Freshness of a master command counts from its sample time (the master's tick it belongs to): one
+    sampled 0.85 s ago but published 0.1 s later is stale at stale_after 0.8 s; without a sample time
+    (0) its send time counts."""
+    from common.messages import MasterCommand
+    from common.signals import SignalLog
+    from slave_station.safety_layer import SlaveSafety
+
+    def cmd(sample_ns: int, send_ns: int) -> MasterCommand:
+        state = [[0.5, 0.0, 0.0], [0.0, 0.0, 0.0], [0.2, 0.0, 0.0]]
+        return MasterCommand(station="m", epoch=1, seq=0, send_ns=send_ns, sample_ns=sample_ns,
+                             state_m=state, n_operators=1)  # fmt: skip
+
+    lim = SafetyLimits(stale_after_s=0.8, watchdog_timeout_ms=200)
+    safety = SlaveSafety(lim, copilot_enabled=False, home_m=np.zeros(3), signals=SignalLog("slave"))
+    now = T0
+    assert not safety.accept(cmd(now - int(0.85 * S), now - int(0.75 * S)), now)
+    assert safety.accept(cmd(0, now - int(0.75 * S)), now)
+    assert safety.accept(cmd(now - int(0.79 * S), now - int(0.75 * S)), now)

@@ -77,6 +77,25 @@ def test_master_publishes_fused_state_and_logs_received_force():
     assert sig.signals["backward_delay_s"].values[-1].tolist() == [pytest.approx(0.05)]
 
 
+def test_the_master_takes_delta_at_the_slave_states_sample_time():
+    """δ = X_s − X_mc at the state's sample time (SlaveState.sample_ns), not at its later publish."""
+    s = scenario_from_dict({})
+    st = MasterStation(
+        MasterConfig.from_scenario(s), master_operators(s), t0_ns=T0, epoch=1, signals=SignalLog("master")
+    )
+    out, pub = collect()
+    for k in range(100):
+        st.step(T0 + k * DT_NS, pub)
+    x_mc = {m.sample_ns: np.asarray(m.state_m)[:, 0] for _, m in out}
+    sampled, sent = T0 + 40 * DT_NS, T0 + 60 * DT_NS
+    ee = [0.5, 0.0, 0.2]
+    state = dict(ee_vel_m_s=[0, 0, 0], force_n=[0, 0, 0], joint_pos_rad=[0.0] * 7, ee_pos_m=ee)
+    st.receive(SlaveState(station="slave", epoch=1, seq=0, send_ns=sent, sample_ns=sampled, **state), sent)
+    np.testing.assert_allclose(st._offset_m, np.asarray(ee) - x_mc[sampled], atol=1e-15)
+    st.receive(SlaveState(station="slave", epoch=1, seq=1, send_ns=sent, **state), sent)  # no sample time
+    np.testing.assert_allclose(st._offset_m, np.asarray(ee) - x_mc[sent], atol=1e-15)
+
+
 def test_copilot_publishes_its_filtered_state():
     s = scenario_from_dict({"copilot": {"n_operators": 3}, "kalman": {"preset": "consistent"}})
     sig = SignalLog("copilot")
