@@ -59,8 +59,10 @@ def live_operator(cfg: OperatorConfig, s: Scenario, name: str) -> Operator:
         workspace_max_m=s.safety.workspace_max_m,
         max_speed_m_s=s.safety.max_ee_speed_m_s,
         control_dt_s=s.control_dt_s,
+        control=cfg.control_mode,
+        max_rate_m_s=cfg.max_rate_m_s,
     )
-    return LiveOperator(name, mapping, start_m=task_path(s).position_m(0.0))
+    return LiveOperator(name, mapping, start_m=task_path(s).position_m(0.0), source=cfg.kind)
 
 
 def make_operator(

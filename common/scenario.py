@@ -35,6 +35,11 @@ tool pointing down) and 2 mm below the surface top, so the pen presses lightly o
 DEFAULT_TREMOR_M = 1e-4
 """A synthetic operator's tremor amplitude when the scenario gives none (a recording carries its own)."""
 
+LIVE_SOURCES = ("console", "gamepad", "keyboard", "spacemouse", "haptic_sim", "omega")
+"""Sources a person drives at run time (the live-source framework, teleoperators/)."""
+DEVICE_SOURCES = LIVE_SOURCES[1:]
+"""Live sources read from a device beside the station (teleoperators/devices.py), not from a page."""
+
 MAX_SCALE = 100.0
 """Largest workspace scaling of a live source (robot metres per device metre)."""
 
@@ -66,10 +71,21 @@ class WindowConfig(_Base):
 class OperatorConfig(_Base):
     """One operator (a master, or the co-pilot): synthetic, a replayed recording, or a live pilot."""
 
-    # "synthetic" (a simulated human on the task path), "replay" (`replay_csv`), "console" (a person at the
-    # browser console, teleoperators/console); unset: "replay" when replay_csv is given, else "synthetic"
-    source: Literal["synthetic", "replay", "console"] | None = None
+    # "synthetic" (a simulated human on the task path), "replay" (`replay_csv`), or a live pilot: "console"
+    # (the browser console, teleoperators/console), "gamepad", "keyboard", "spacemouse", "haptic_sim" (the
+    # simulated haptic device), "omega" (Force Dimension, untested); unset: "replay" when replay_csv is
+    # given, else "synthetic"
+    source: (
+        Literal["synthetic", "replay", "console", "gamepad", "keyboard", "spacemouse", "haptic_sim", "omega"]
+        | None
+    ) = None
     scale: PosFloat = 1.0  # live sources: robot metres per device metre (workspace scaling)
+    # live devices: "position" (device displacement → command) or "rate" (deflection → velocity); None: the
+    # device's own (position: console, haptic; rate: gamepad, keyboard, spacemouse)
+    control: Literal["position", "rate"] | None = None
+    max_rate_m_s: PosFloat = 0.1  # rate control: full deflection commands this speed (≤ max_ee_speed_m_s)
+    device_index: Annotated[int, Meta(ge=0)] = 0  # which gamepad / SpaceMouse, when several are connected
+    max_force_n: PosFloat | None = None  # force to the hand is clamped to this; None: the device's maximum
     seed: int | None = None  # None: derived from the scenario seed
     tremor_m: NonNegFloat | None = None  # physiological tremor amplitude, 8–12 Hz; None: DEFAULT_TREMOR_M
     lag_s: NonNegFloat = 0.0  # reaction lag
@@ -85,7 +101,12 @@ class OperatorConfig(_Base):
 
     @property
     def live(self) -> bool:
-        return self.kind == "console"
+        return self.kind in LIVE_SOURCES
+
+    @property
+    def control_mode(self) -> str:
+        """`control`, else the device's own."""
+        return self.control or ("rate" if self.kind in ("gamepad", "keyboard", "spacemouse") else "position")
 
 
 class CopilotConfig(OperatorConfig, frozen=True, kw_only=True):
@@ -287,6 +308,13 @@ def _check_values(s: Scenario) -> None:
             raise ScenarioError(f"{where}.scale: {m.scale} is not a finite number in (0, {MAX_SCALE}]")
         if m.live and (m.errors or m.disengaged):
             raise ScenarioError(f"{where}: a live pilot makes its own errors and holds its own enable switch")
+        if m.kind in ("gamepad", "keyboard") and m.control == "position":
+            raise ScenarioError(f"{where}.control: a {m.kind} is a rate device (sticks and keys spring back)")
+        if m.live and m.kind != "console" and m.max_rate_m_s > s.safety.max_ee_speed_m_s:
+            raise ScenarioError(
+                f"{where}.max_rate_m_s: {m.max_rate_m_s} exceeds [safety] max_ee_speed_m_s "
+                f"{s.safety.max_ee_speed_m_s}"
+            )
         if m.live and (m.tremor_m is not None or m.lag_s or m.drift_m):
             raise ScenarioError(f"{where}: a live pilot's tremor, lag and drift are its own; remove them")
         if m.kind == "replay":

@@ -11,6 +11,7 @@ from common.station_main import StationProcess
 from copilot_station.config import CopilotConfig
 from copilot_station.station import CopilotStation
 from teleoperators.console.driver import start_console
+from teleoperators.devices import DeviceError, Feeds, start_devices
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,6 +36,13 @@ def main(argv: list[str] | None = None) -> int:
         port_offset=1,
         secure_dir=proc.args.secure,
     )  # a live co-pilot: its browser console, beside the robot
+    try:
+        devices = start_devices(station, s, [s.copilot] * len(station.operators))  # device pilots
+    except DeviceError as exc:
+        if console is not None:
+            console.close()
+        raise SystemExit(f"{proc.role}: {exc}") from None
+    feed = Feeds(feed, devices) if devices is not None else feed
     try:
         with proc.open_session() as session:
             return proc.run(session, station, feed=feed)

@@ -9,6 +9,7 @@ from common.station_main import StationProcess
 from master_station.config import MasterConfig
 from master_station.station import MasterStation
 from teleoperators.console.driver import start_console
+from teleoperators.devices import DeviceError, Feeds, start_devices
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,6 +32,13 @@ def main(argv: list[str] | None = None) -> int:
         proc.run_dir,
         secure_dir=proc.args.secure,
     )
+    try:
+        devices = start_devices(station, s, list(s.masters))  # device pilots
+    except DeviceError as exc:
+        if console is not None:
+            console.close()
+        raise SystemExit(f"{proc.role}: {exc}") from None
+    feed = Feeds(feed, devices) if devices is not None else feed
     try:
         with proc.open_session() as session:
             return proc.run(session, station, required_roles=required, feed=feed)

@@ -145,6 +145,11 @@ class MasterStation:
             self._slave_present = present
             self.signals.record("slave_present", now_ns, float(present))
 
+    @property
+    def rendered_force_n(self) -> np.ndarray | None:
+        """The force rendered at the last step (zero while the force stream is stale); None before it."""
+        return self._force_n
+
     def request_estop(self, engaged: bool, reason: str) -> None:
         """A pilot pressed stop (or reset) on its console; `SlaveState.estop_engaged` confirms it."""
         self.estop_button.press(engaged, reason)

@@ -7,6 +7,13 @@ Position control with workspace scaling and a clutch (indexing), as on a haptic 
     every tick:                      command += clip_norm(goal − command, max_speed · dt)
                                      command = clip(command, workspace_min, workspace_max)
 
+Rate control, for devices that spring back to centre (a gamepad's sticks, keys, a SpaceMouse's cap):
+the sample's `device_m` is a deflection in [−1, 1] per axis, and
+
+    while engaged and not clutched:  command += clip_norm(max_rate · deflection, max_speed) · dt
+
+which is bumpless by construction (a centred device commands no motion).
+
 A sample older than `heartbeat_timeout_s` (measured at the tick as its age), or none, counts as released:
 the pilot leaves the fusion at that tick and the command holds where it is. `map_position` is a pure
 function of (state, sample, age, settings), so a recorded run replays bit for bit.
@@ -52,6 +59,10 @@ class MappingConfig:
     """The command moves at most this fast ([safety] max_ee_speed_m_s): engaging never jumps."""
     control_dt_s: float
     heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S
+    control: str = "position"
+    """"position" or "rate" (module docstring)."""
+    max_rate_m_s: float = 0.1
+    """Rate control: the speed of a full deflection on one axis."""
 
 
 @dataclass(frozen=True)
@@ -83,11 +94,17 @@ def map_position(
     if sample.clutch:  # indexing: still engaged (in the fusion), the command holds
         return replace(state, engaged=True, anchor_device_m=None, anchor_robot_m=None)
     anchor_dev, anchor_rob = state.anchor_device_m, state.anchor_robot_m
-    if anchor_dev is None:  # a new stroke starts where the command is: bumpless
-        anchor_dev, anchor_rob = sample.device_m, state.command_m
     step_max = cfg.max_speed_m_s * cfg.control_dt_s
-    goal = [r + cfg.scale * (d - a) for r, d, a in zip(anchor_rob, sample.device_m, anchor_dev, strict=True)]
-    delta = [g - c for g, c in zip(goal, state.command_m, strict=True)]
+    if cfg.control == "rate":
+        rate = cfg.max_rate_m_s * cfg.control_dt_s
+        delta = [rate * max(-1.0, min(1.0, d)) for d in sample.device_m]
+    else:
+        if anchor_dev is None:  # a new stroke starts where the command is: bumpless
+            anchor_dev, anchor_rob = sample.device_m, state.command_m
+        goal = [
+            r + cfg.scale * (d - a) for r, d, a in zip(anchor_rob, sample.device_m, anchor_dev, strict=True)
+        ]
+        delta = [g - c for g, c in zip(goal, state.command_m, strict=True)]
     norm = math.sqrt(sum(d * d for d in delta))
     if norm > step_max:
         delta = [d * (step_max / norm) for d in delta]
@@ -115,9 +132,10 @@ class LiveOperator:
     """An `Operator` and its `Deadman` in one: the shell hands it each tick's sample (`hand_over`) before
     the station steps; `position_m` and `engaged` then answer for that tick. No clock, no I/O."""
 
-    def __init__(self, name: str, cfg: MappingConfig, start_m) -> None:
+    def __init__(self, name: str, cfg: MappingConfig, start_m, source: str = "console") -> None:
         self.name = name
         self.cfg = cfg
+        self.source = source  # the scenario's `source`: which shell feeds it (console, a device)
         self.state = initial_state(start_m, cfg)
         self._command = np.array(self.state.command_m)
         self.last_row: list[float] = sample_row(None, -1.0)

@@ -78,3 +78,13 @@ def need_chromium() -> None:
         if STRICT:
             pytest.fail(f"CI: {reason}")
         pytest.skip(reason)
+
+
+def need(ok: bool, reason: str) -> None:
+    """Skip when a system package a test needs is missing, except under CI (`STRICT`), where it fails."""
+    import pytest
+
+    if not ok:
+        if STRICT:
+            pytest.fail(f"CI: {reason}")
+        pytest.skip(reason)

@@ -203,7 +203,7 @@ def start_console(
     HTTPS with `DIR/console/`'s certificate and asks each pilot for its credential."""
     from common.assembly import task_path
 
-    pilots = [op for op in station.operators if isinstance(op, LiveOperator)]
+    pilots = [op for op in station.operators if isinstance(op, LiveOperator) and op.source == "console"]
     if not pilots:
         return None, None
     c = scenario.console

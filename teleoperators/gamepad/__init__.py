@@ -1,0 +1,1 @@
+"""A gamepad as a rate-control pilot through pygame-ce (SDL): sticks, deadman and e-stop buttons, rumble."""

@@ -1,0 +1,1 @@
+"""A 3Dconnexion SpaceMouse as a pilot through pyspacemouse (hidapi): rate or position control, a clutch."""
