@@ -7,6 +7,8 @@ task seconds (since t0): a page's JSON numbers are doubles and cannot hold ns si
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from common.messages import EmergencyStop, SlaveState
@@ -84,3 +86,16 @@ class EstopButton:
             ids = {"station": self.station_id, "epoch": self.epoch, "seq": self._seq, "send_ns": 0}
             self._seq += 1
             publish("estop", EmergencyStop(**ids, engaged=engaged, reason=self._reason))
+
+
+def hand_force(force_n, engaged: bool, max_force_n: float) -> tuple[float, float, float]:
+    """The force a pilot's hand gets this tick: the station's rendered force, zero unless the pilot is
+    engaged, scaled down (direction kept) to at most `max_force_n`."""
+    if not engaged:
+        return (0.0, 0.0, 0.0)
+    f = [float(v) for v in force_n]
+    n = math.sqrt(f[0] ** 2 + f[1] ** 2 + f[2] ** 2)
+    if not math.isfinite(n):
+        return (0.0, 0.0, 0.0)
+    k = 1.0 if n <= max_force_n else max_force_n / n
+    return (k * f[0], k * f[1], k * f[2])

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import bisect
 import logging
+import math
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -28,7 +29,7 @@ from common.force_estimator import MATERIAL_CODES, load_estimator, material_one_
 from common.kalman import FusionKalman, make_preset
 from common.messages import MasterCommand, Message, SlaveState
 from common.operators import Deadman, Operator, deadmen_for, sample_operators
-from common.pilot_view import EstopButton, pilot_view
+from common.pilot_view import EstopButton, hand_force, pilot_view
 from common.provenance import sha256_file
 from common.rerun_log import RunLog
 from common.signals import SignalLog
@@ -156,7 +157,8 @@ class MasterStation:
 
     def pilot_view(self, op, now_ns: int) -> dict:
         """What a live master pilot's console shows (`common.pilot_view`): the remote side only as the
-        latest `SlaveState` this station's backward link released, so the pilot sees it as late as it is."""
+        latest `SlaveState` this station's backward link released, so the pilot sees it as late as it is;
+        the force bar as any device's hand gets it (`hand_force`: zero while the pilot is not engaged)."""
         return pilot_view(
             op,
             now_ns,
@@ -164,7 +166,7 @@ class MasterStation:
             self.latest_slave,
             self._last_slave_ns,
             self._X_mc,
-            self._force_n,
+            np.asarray(hand_force(self._force_n, op.engaged(0.0), math.inf)),  # the bar: force to the hand
             self._received_force_n,
         )
 

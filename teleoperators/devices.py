@@ -20,12 +20,14 @@ from __future__ import annotations
 
 import importlib
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass
 
+from common.pilot_view import hand_force
 from teleoperators.live import LiveOperator, Sample
+
+__all__ = ["DeviceError", "DeviceFeed", "Feeds", "Reading", "ThreadedReader", "hand_force", "start_devices"]
 
 log = logging.getLogger(__name__)
 
@@ -63,19 +65,6 @@ class Reading:
     recv_ns: int  # host clock (time.time_ns) when `sample` was read; 0 without a sample
     estop_presses: int  # e-stop button presses seen so far
     connected: bool
-
-
-def hand_force(force_n, engaged: bool, max_force_n: float) -> tuple[float, float, float]:
-    """The force a pilot's hand gets this tick: the station's rendered force, zero unless the pilot is
-    engaged, scaled down (direction kept) to at most `max_force_n`."""
-    if not engaged:
-        return (0.0, 0.0, 0.0)
-    f = [float(v) for v in force_n]
-    n = math.sqrt(f[0] ** 2 + f[1] ** 2 + f[2] ** 2)
-    if not math.isfinite(n):
-        return (0.0, 0.0, 0.0)
-    k = 1.0 if n <= max_force_n else max_force_n / n
-    return (k * f[0], k * f[1], k * f[2])
 
 
 class ThreadedReader:
