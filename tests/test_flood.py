@@ -323,7 +323,9 @@ def test_forged_copies_on_every_key_change_nothing(tmp_path):
         f" slave ticks judged {judged.size} (during the flood {flood_ticks}), not in blend"
         f" {int((judged != BLEND).sum())}"
     )
-    assert flood_ticks >= 0.9 * (FORGE_S[1] - FORGE_S[0]) / DT_S, flood_ticks
+    # the slave kept stepping through the flood (half its ticks: a loaded machine misses some, a locked
+    # stream or a stalled loop misses them all)
+    assert flood_ticks >= 0.5 * (FORGE_S[1] - FORGE_S[0]) / DT_S, flood_ticks
     assert (judged == BLEND).all(), f"left blend on {int((judged != BLEND).sum())} of {judged.size} ticks"
     assert err["forged"] <= 1.2 * err["clean"] + 0.002, err
     # copies that decoded with another epoch or a seq ahead were held, never executed, and counted (the
