@@ -149,6 +149,10 @@ class ArbitrationInput:
     X_cpf: np.ndarray  # co-pilot filtered state (3, 3)
     x_ref_m: np.ndarray | None  # task target (3,), when the task is known
     dt_s: float
+    X_d: np.ndarray | None = None  # the master command as received (3, 3): the fusion x_mc at its sample
+    operators_m: list[tuple[int, list[float]]] | None = None  # (k, z_k) of each engaged master operator
+    master_sample_s: float = 0.0  # the master command's sample time (the sender's clock, s)
+    copilot_sample_s: float = 0.0  # the co-pilot command's
 
 
 class Arbitration(Protocol):

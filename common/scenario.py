@@ -198,7 +198,8 @@ class RestorationConfig(_Base):
 class ArbitrationConfig(_Base):
     """How the slave blends co-pilot and restored master commands, Eq. 13."""
 
-    mode: Literal["fixed", "master_only", "copilot_only", "ddpg", "unknown_target"] = "ddpg"
+    # None: "ddpg" (the paper's, reads the task target) where the task has a target, else "consensus"
+    mode: Literal["fixed", "master_only", "copilot_only", "ddpg", "unknown_target", "consensus"] | None = None
     weight_bounds: tuple[UnitFloat, UnitFloat] = (0.0, 1.0)
     initial_copilot_weight: UnitFloat = 0.5
     fixed_copilot_weight: UnitFloat = 0.5
@@ -249,6 +250,14 @@ class Scenario(_Base):
     def control_dt_s(self) -> float:
         return 1.0 / self.control_rate_hz
 
+    @property
+    def arbitration_mode(self) -> str:
+        """The arbitration mode; unset: "ddpg" (the paper's, reads the target) with a target, else
+        "consensus" (never reads it)."""
+        if self.arbitration.mode is not None:
+            return self.arbitration.mode
+        return "ddpg" if self.task.has_target else "consensus"
+
     def master_seed(self, k: int) -> int:
         """Seed of master k (from 0): its own, else derived from the scenario seed."""
         own = self.masters[k].seed
@@ -277,7 +286,7 @@ def _check_values(s: Scenario) -> None:
         why = 'shape is "none"' if s.task.shape == "none" else "target is false"
         raise ScenarioError(
             f'$.arbitration.mode: "ddpg" reads the task target, and [task] {why} '
-            '(use "unknown_target", "fixed", "master_only" or "copilot_only")'
+            '(use "consensus", "unknown_target", "fixed", "master_only" or "copilot_only")'
         )
     if s.task.shape == "recorded" and not s.task.path_csv:
         raise ScenarioError('$.task.path_csv: shape "recorded" needs path_csv (a t_s,x_m,y_m,z_m file)')
@@ -365,6 +374,10 @@ def scenario_from_dict(data: dict, *, name: str = "scenario") -> Scenario:
         raise ScenarioError(str(exc).replace("\n", " ")) from None
     if not s.name:
         s = msgspec.structs.replace(s, name=name)
+    if s.arbitration.mode is None:  # written out, so a run's resolved scenario names the mode it ran
+        s = msgspec.structs.replace(
+            s, arbitration=msgspec.structs.replace(s.arbitration, mode=s.arbitration_mode)
+        )
     _check_values(s)
     return s
 

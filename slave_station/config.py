@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.consensus import ConsensusArbitration
 from common.control import (
     Arbitration,
     FixedArbitration,
@@ -38,7 +39,7 @@ class SlaveConfig:
     station_id: str = "slave"
     control_dt_s: float = 0.01  # control period
     restoration: str = "scored_blend"  # see common.scenario.RestorationConfig for the modes
-    arbitration: str = "ddpg"  # "fixed" | "master_only" | "copilot_only" | "ddpg" | "unknown_target"
+    arbitration: str = "ddpg"  # see common.scenario.ArbitrationConfig for the modes
     fixed_copilot_weight: float = 0.5
     weight_bounds: tuple[float, float] = (0.0, 1.0)  # Remark 3
     initial_copilot_weight: float = 0.5
@@ -77,7 +78,7 @@ class SlaveConfig:
             station_id=station_id,
             control_dt_s=s.control_dt_s,
             restoration=s.restoration.mode,
-            arbitration=s.arbitration.mode,
+            arbitration=s.arbitration_mode,
             fixed_copilot_weight=s.arbitration.fixed_copilot_weight,
             weight_bounds=tuple(s.arbitration.weight_bounds),
             initial_copilot_weight=s.arbitration.initial_copilot_weight,
@@ -153,7 +154,9 @@ def make_arbitration(cfg: SlaveConfig) -> Arbitration:
         return UnknownTargetArbitration(
             cfg.weight_bounds, cfg.initial_copilot_weight, cfg.max_weight_rate_per_s
         )
+    if cfg.arbitration == "consensus":
+        return ConsensusArbitration(cfg.weight_bounds, cfg.initial_copilot_weight, cfg.max_weight_rate_per_s)
     raise ValueError(
         f"arbitration mode {cfg.arbitration!r} is not available; "
-        "use 'fixed', 'master_only', 'copilot_only', 'ddpg' or 'unknown_target'"
+        "use 'fixed', 'master_only', 'copilot_only', 'ddpg', 'unknown_target' or 'consensus'"
     )

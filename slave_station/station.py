@@ -153,10 +153,24 @@ class SlaveStation:
         x_ref = None
         if self.task is not None:
             x_ref = self.task.position_m((now_ns - self.t0_ns) * 1e-9)
-        W_m = self.arbitration.weights(ArbitrationInput(X_mf, X_cpf, x_ref, dt))
+        m = self.latest_master
+        engaged = zip(m.operators_m, m.operators_engaged, strict=True)  # (checked at decode: same length)
+        ops = [(k, z) for k, (z, e) in enumerate(engaged, start=1) if e]
+        c = self.latest_copilot
+        W_m = self.arbitration.weights(
+            ArbitrationInput(
+                X_mf, X_cpf, x_ref, dt, X_d, ops or None, (m.sample_ns or m.send_ns) * 1e-9, c.send_ns * 1e-9
+            )
+        )
         W_m = clip(W_m, 0.0, 1.0)
         self.signals.record("copilot_received", now_ns, X_cpf)
         self._X_cpf = X_cpf
+        offset = getattr(self.arbitration, "master_offset_m", None)
+        if offset is not None:  # consensus: the master operators re-weighted inside X_mf
+            self.signals.record("master_offset_m", now_ns, offset)
+            self.signals.record("source_weights", now_ns, self.arbitration.source_weights[:, 0])
+            X_mf = X_mf.copy()
+            X_mf[:, 0] += offset
         return blend(W_m, X_cpf, X_mf), W_m  # Eq. 13
 
     def step(self, now_ns: int, publish: Publish) -> None:

@@ -280,6 +280,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     restoration_eval.register(sub)
 
+    from teleop import arbitration_eval  # target-free arbitration over the evaluation sets
+
+    arbitration_eval.register(sub)
+
     from teleop import console_snapshot  # inspection: the live console, driven by a script
 
     console_snapshot.register(sub)

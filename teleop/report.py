@@ -4,7 +4,8 @@ Every number in the generated section comes from runs this command makes (offlin
 or from `models/ddpg_training.json` (written by `teleop train`). Sections sit between
 `<!-- BEGIN learning -->` / `<!-- END learning -->`; the rest of docs/results.md is left as it is.
 
-Runs per seed: dual-pilot and triple-pilot with the shipped learned arbitration (`ddpg`) and with
+Runs per seed: dual-pilot and triple-pilot with the shipped learned arbitration (`ddpg`, which observes the
+closed-form weight computed from the known target) and with the target-free `consensus` and
 `unknown_target`; triple-pilot with the paper's restoration `ddpg` (trained for 0.5 s), `ddpg_age` and
 `history_lstsq` beside the shipped `scored_blend`; the restoration section (teleop/restoration_eval.py)
 covers held-out and recorded human motion. The restoration-vs-delay curve sweeps the forward delay; the
@@ -143,6 +144,7 @@ def bench_inference(n: int = 20_000) -> dict:
 
     cfg = SlaveConfig()
     rest, arb = make_restoration(cfg), make_arbitration(cfg)
+    cons = make_arbitration(SlaveConfig(arbitration="consensus"))
     hist = make_restoration(SlaveConfig(restoration="history_lstsq"))
     rng = np.random.default_rng(0)
     t = 0.01 * np.arange(256)  # 2.56 s of a 0.1 m circle at 100 Hz: a full, plausible history
@@ -168,6 +170,21 @@ def bench_inference(n: int = 20_000) -> dict:
         (
             "arbitration_" + arb.name,
             lambda k: arb.weights(ArbitrationInput(X[k % 256], X[-k % 256], ref, 0.01)),
+        ),
+        (  # two master operators beside the fusion, sample times 0.5 s apart (tick k at k·10 ms)
+            "arbitration_" + cons.name,
+            lambda k: cons.weights(
+                ArbitrationInput(
+                    X[k % 256],
+                    X[-k % 256],
+                    None,
+                    0.01,
+                    X[(k + 1) % 256],
+                    [(1, X[k % 256][:, 0].tolist()), (2, X[(k + 7) % 256][:, 0].tolist())],
+                    0.01 * k - 0.5,
+                    0.01 * k,
+                )
+            ),
         ),
         (
             f"one tick: {hist.name} + {arb.name} (as the scenarios ship)",
@@ -222,8 +239,10 @@ def generate(
         first = seed == seeds[0]
         collect("dual_ddpg", variant(dual0, **{"arbitration.mode": "ddpg"}), seed, plots=first)
         collect("dual_unknown", variant(dual0, **{"arbitration.mode": "unknown_target"}), seed)
+        collect("dual_consensus", variant(dual0, **{"arbitration.mode": "consensus"}), seed)
         collect("triple_ddpg", variant(triple0, **{"arbitration.mode": "ddpg"}), seed, plots=first)
         collect("triple_unknown", variant(triple0, **{"arbitration.mode": "unknown_target"}), seed)
+        collect("triple_consensus", variant(triple0, **{"arbitration.mode": "consensus"}), seed)
         collect("triple_rest_ddpg", variant(triple0, **{"restoration.mode": "ddpg"}), seed)
         collect("triple_rest_age", variant(triple0, **{"restoration.mode": "ddpg_age"}), seed)
         collect("triple_rest_hist", variant(triple0, **{"restoration.mode": "history_lstsq"}), seed)
@@ -251,8 +270,17 @@ def generate(
     rows = [
         ["master X_mc vs ref", ms(d_master), f"{PAPER['dual']['master'] * 1e3:.2f}"],
         ["co-pilot X_cpf vs ref", ms(d_cop), f"{PAPER['dual']['copilot'] * 1e3:.2f}"],
-        ["final X_sc vs ref, **ddpg** (DDPG2)", ms(d_final), f"{PAPER['dual']['final'] * 1e3:.2f}"],
-        ["final X_sc vs ref, unknown_target", ms(d_unk), ""],
+        [
+            "final X_sc vs ref, **ddpg** (DDPG2: observes the closed-form weight from the known target)",
+            ms(d_final),
+            f"{PAPER['dual']['final'] * 1e3:.2f}",
+        ],
+        [
+            "final X_sc vs ref, consensus (never reads the target)",
+            ms(rx("dual_consensus", "final_vs_ref")),
+            "",
+        ],
+        ["final X_sc vs ref, unknown_target (never reads the target)", ms(d_unk), ""],
     ] + [
         [f"baseline {b}", ms(bl("dual_ddpg", "final_vs_ref_x", b)), ""]
         for b in ("fixed_half", "master_only", "copilot_only", "oracle", "oracle_per_step")
@@ -280,11 +308,17 @@ def generate(
     rows = [
         ["master fused X_mc vs ref", ms(t_mf), f"{PAPER['triple']['master_fused'] * 1e3:.2f}"],
         [
-            f"final X_sc vs ref, **{rest0} + ddpg** (scenario as shipped)",
+            f"final X_sc vs ref, **{rest0} + ddpg** (as shipped; DDPG2 observes the closed-form weight "
+            "from the known target)",
             ms(t_final),
             f"{PAPER['triple']['final'] * 1e3:.2f}",
         ],
-        [f"final X_sc vs ref, {rest0} + unknown_target", ms(t_unk), ""],
+        [
+            f"final X_sc vs ref, {rest0} + consensus (never reads the target)",
+            ms(rx("triple_consensus", "final_vs_ref")),
+            "",
+        ],
+        [f"final X_sc vs ref, {rest0} + unknown_target (never reads the target)", ms(t_unk), ""],
         ["final X_sc vs ref, ddpg_age + ddpg", ms(t_final_age), ""],
         ["final X_sc vs ref, ddpg (paper DDPG1) + ddpg", ms(rx("triple_rest_ddpg", "final_vs_ref")), ""],
     ] + [
@@ -498,7 +532,7 @@ def generate(
     floor_mf: list[float] = []
     base_ratio: tuple[float, float] | None = None
     for label, fn in variants.items():
-        r_rest, r_none_v, r_fin, r_orc, r_half, r_age_v = [], [], [], [], [], []
+        r_rest, r_none_v, r_fin, r_orc, r_half, r_age_v, r_cons = [], [], [], [], [], [], []
         fo: list[tuple[int, float, float]] = []
         for seed in seeds[:general_seeds]:
             run_dir = out / "general" / f"{len(rows)}_seed{seed}"
@@ -510,6 +544,8 @@ def generate(
                 r_age_v.append(m_age["rmse_x"]["restored_vs_master_fused"])
             else:
                 r_age_v.append(m["rmse_x"]["restored_vs_master_fused"])
+            s_c = variant(s_v, **{"arbitration.mode": "consensus"})  # the target-free mode, same world
+            r_cons.append(run(s_c, out / "general_consensus" / run_dir.name)["rmse_x"]["final_vs_ref"])
             fo.append(failover_share(run_dir))
             if label == NO_ERRORS:
                 floor_cop.append(m["rmse_x"]["copilot_vs_ref"])
@@ -549,9 +585,11 @@ def generate(
                 f"{rr:.2f} ({rr / base_ratio[0]:.2f}×)",
                 f"{rg:.2f} ({rg / base_ratio[2]:.2f}×)",
                 ms(r_fin),
+                ms(r_cons),
                 ms(r_half),
                 ms(r_orc),
                 f"{ra:.2f} ({ra / base_ratio[1]:.2f}×)",
+                f"{mean(r_cons) / mean(r_orc):.2f}",
             ]
         )
     md += [
@@ -566,10 +604,12 @@ def generate(
                 "none",
                 f"{rest0} ÷ none",
                 "ddpg_age ÷ none",
-                "final (ddpg)",
+                "final (ddpg, reads X_ref)",
+                "final (consensus)",
                 "fixed_half",
                 "oracle",
                 "final ÷ oracle",
+                "consensus ÷ oracle",
             ],
             rows,
         ),
@@ -644,8 +684,10 @@ def generate(
             or "nowhere"
         )
         + ".",
-        "- `unknown_target` never reads X_ref; compare it with `fixed_half` and the known-target agent "
-        "in the dual and triple tables above.",
+        "- `ddpg` (DDPG2) observes φ = atanh(2·w_ls − 1), w_ls being Eq. 13's per-step least-squares weight "
+        "solved against the known target X_ref, so its nearness to the oracle is largely built in. "
+        "`consensus` and `unknown_target` never read X_ref; the arbitration section below has all three on "
+        "the shipped, held-out and recorded-human sets.",
         "",
     ]
     md += notes
@@ -746,32 +788,44 @@ def _plot_curve(path: Path, delays, curve: dict[str, list[float]]) -> None:
     plt.close(fig)
 
 
+REPORT_SECTIONS = ("learning", "restoration", "arbitration")
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     import shutil
+
+    from teleop import arbitration_eval, restoration_eval
 
     out = Path(args.out)
     docs = Path(args.docs)
     (docs / "figures").mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.seeds))
-    body = generate(
-        out,
-        seeds,
-        docs,
-        duration_s=args.duration,
-        curve_seeds=args.curve_seeds,
-        general_seeds=args.general_seeds,
-        delays=tuple(args.delays) if args.delays else DELAYS_S,
-    )
-    for key, name in (("dual_ddpg", "dual_pilot"), ("triple_ddpg", "triple_pilot")):
-        for png in (out / key / "seed0").glob("*.png"):
-            shutil.copyfile(png, docs / "figures" / f"{name}_{png.name}")
-    update_section(
-        docs / "results.md", SECTION, "## Learned restoration and arbitration (issue 3)\n\n" + body
-    )
-    from teleop import restoration_eval
-
-    restoration_eval.write_section(out / "restoration", docs)
-    print(f"wrote {docs / 'results.md'} (sections {SECTION}, {restoration_eval.SECTION})")
+    if "learning" in args.sections:
+        body = generate(
+            out,
+            seeds,
+            docs,
+            duration_s=args.duration,
+            curve_seeds=args.curve_seeds,
+            general_seeds=args.general_seeds,
+            delays=tuple(args.delays) if args.delays else DELAYS_S,
+        )
+        for key, name in (("dual_ddpg", "dual_pilot"), ("triple_ddpg", "triple_pilot")):
+            for png in (out / key / "seed0").glob("*.png"):
+                shutil.copyfile(png, docs / "figures" / f"{name}_{png.name}")
+        update_section(
+            docs / "results.md", SECTION, "## Learned restoration and arbitration (issue 3)\n\n" + body
+        )
+    if "restoration" in args.sections:
+        restoration_eval.write_section(out / "restoration", docs)
+    if "arbitration" in args.sections:
+        rows = {
+            f"{name}/{mode}": arbitration_eval.evaluate(name, mode, out / "arbitration")
+            for name in arbitration_eval.SETS
+            for mode in arbitration_eval.MODES
+        }
+        arbitration_eval.write_section(rows, docs)
+    print(f"wrote {docs / 'results.md'} (sections {', '.join(args.sections)})")
     return 0
 
 
@@ -784,4 +838,11 @@ def register(subparsers) -> None:
     rp.add_argument("--general-seeds", type=int, default=3)
     rp.add_argument("--duration", type=float, default=None, help="override every run's duration (tests)")
     rp.add_argument("--delays", type=float, nargs="*", default=None)
+    rp.add_argument(
+        "--sections",
+        nargs="+",
+        default=list(REPORT_SECTIONS),
+        choices=REPORT_SECTIONS,
+        help="which sections of docs/results.md to regenerate (default: all)",
+    )
     rp.set_defaults(func=cmd_report)

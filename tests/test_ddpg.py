@@ -144,10 +144,12 @@ def test_report_writes_its_section_and_leaves_the_others(tmp_path):
     other = "<!-- BEGIN force -->\nforce table\n<!-- END force -->"
     (docs / "results.md").write_text(f"# Results\n\n{other}\n")
     argv = ["report", "--out", str(tmp_path / "runs"), "--docs", str(docs), "--seeds", "1", "--duration", "3"]
+    argv += ["--sections", "learning"]  # the evaluation sets' sections: tests/test_*_eval.py
     assert main(argv + ["--curve-seeds", "1", "--general-seeds", "1", "--delays", "0.5"]) == 0
     text = (docs / "results.md").read_text()
     assert other in text and text.count("<!-- BEGIN learning -->") == 1
     assert "### Triple pilot" in text and "### Generalisation" in text and "µs p99" in text
+    assert "consensus (never reads the target)" in text and "observes the closed-form weight" in text
     assert (docs / "figures" / "restoration_vs_delay.png").stat().st_size > 1000
     assert (docs / "figures" / "triple_pilot_weight.png").is_file()
     assert (tmp_path / "runs" / "triple_ddpg" / "seed0" / "profile_arbitration.png").is_file()

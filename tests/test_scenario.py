@@ -124,6 +124,10 @@ def check_defaults(rows, tmp_path: Path, strict: bool) -> int:
         ("copilot", "source"): {"unset": s.copilot.source is None and s.copilot.kind == "synthetic"},
         ("restoration", "model"): {"shipped": s.restoration.model is None},
         ("arbitration", "model"): {"shipped": s.arbitration.model is None},
+        ("arbitration", "mode"): {  # resolved from the task: the default task has a target
+            '`"ddpg"` if the task has a target else `"consensus"`': s.arbitration.mode == "ddpg"
+            and scenario_from_dict({"task": {"target": False}}).arbitration.mode == "consensus"
+        },
         ("safety", "workspace_min_m"): {"box around the task": in_box},
         ("safety", "workspace_max_m"): {"box around the task": in_box},
     }
@@ -184,7 +188,7 @@ def test_shipped_scenarios_load(name):
         ),
         ({"masters": [{"errors": [{"start_s": 1, "amplitude_m": 0.1}]}]}, "duration_s"),
         ({"arbitration": {"weight_bounds": [0.6, 0.4]}}, "$.arbitration.weight_bounds"),
-        ({"task": {"target": False}}, "$.arbitration.mode"),  # the default, ddpg, reads the target
+        ({"task": {"target": False}, "arbitration": {"mode": "ddpg"}}, "$.arbitration.mode"),  # reads it
         ({"masters": [{"source": "replay"}]}, "$.masters[0].source"),
         ({"masters": [{"source": "console", "replay_csv": "x.csv"}]}, "$.masters[0].replay_csv"),
         (
