@@ -317,12 +317,21 @@ def test_fuzzed_payloads_at_every_subscriber_are_all_rejected_and_none_executes(
     blending = code[(t_a > run.t0_ns + int(1.2e9)) & (t_a < run.t0_ns + int((RUN_S - 0.2) * 1e9))]
     # it kept stepping (half its ticks: a loaded machine misses some) and never left blend
     assert blending.size > 0.5 * (RUN_S - 1.4) / DT_S and (blending == BLEND).all(), "left blend"
-    t_e, ee = slave.get("ee")  # on the task throughout (offline this scenario stays within 6.5 mm of it)
+    # A fuzzed command that ran would be in what the slave chose to execute, X_sc: on the task throughout
+    # once started (offline within 6.5 mm). The tool itself lags X_sc when a starved loop misses ticks
+    # (a fresh clone beside a busy core missed 485 of 1351 and trailed the approach by 46 mm at 1.2 s, its
+    # X_sc on the task), so the tool is held to the task in the median, X_sc at every tick.
     task = task_path(load_scenario(run.scenario))
-    after = t_e > run.t0_ns + int(1.2e9)
-    ref = np.array([task.position_m((t - run.t0_ns) * 1e-9) for t in t_e[after]])
-    off_task_m = np.linalg.norm(ee[after] - ref, axis=1).max()
-    assert off_task_m < 0.02, f"the tool left the task by {off_task_m * 1e3:.1f} mm: a fuzzed command ran"
+
+    def off_task_m(name: str) -> np.ndarray:
+        t, v = slave.get(name)
+        keep = t > run.t0_ns + int(2.0e9)
+        ref = np.array([task.position_m((k - run.t0_ns) * 1e-9) for k in t[keep]])
+        return np.linalg.norm(v[keep].reshape(int(keep.sum()), 3, -1)[:, :, 0] - ref, axis=1)
+
+    final_off, ee_off = off_task_m("final").max(), float(np.median(off_task_m("ee")))
+    assert final_off < 0.02, f"X_sc left the task by {final_off * 1e3:.1f} mm: a fuzzed command ran"
+    assert ee_off < 0.01, f"the tool was {ee_off * 1e3:.1f} mm off the task in the median"
 
     receptions = sum(expected.values())
     by_reason = Counter()
