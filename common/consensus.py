@@ -140,15 +140,12 @@ class ConsensusArbitration:
             raise ValueError(f"consensus settings must be positive: {s}")
         self.settings = s
         self.weight_bounds = weight_bounds
-        self.initial_copilot_weight = initial_copilot_weight
         self.max_weight_rate_per_s = max_weight_rate_per_s
-        self._dt_s: float | None = None
         self._rough: dict[str, _Roughness] = {}
-        self._w_c = initial_copilot_weight  # applied co-pilot weight (rate-limited), per axis below
-        self._W_c: np.ndarray = np.full(3, initial_copilot_weight)
-        self._cp_t: deque[float] = deque()
+        self._W_c: np.ndarray = np.full(3, initial_copilot_weight)  # applied (rate-limited), per axis
+        self._cp_t: deque[float] = deque()  # the co-pilot's sample times and positions, ≤ MAX_HISTORY_S
         self._cp_x: deque[list[float]] = deque()
-        self._v: dict[str, np.ndarray] = {}  # applied master-side operator weights, per axis
+        self._v: dict[str, list[float]] = {}  # applied master-side operator shares, per axis
         self.master_offset_m = np.zeros(3)  # added to X_mf's position before Eq. 13
         self.source_names: list[str] = []
         self.source_weights = np.zeros((0, 3))  # target weights of this tick (S, 3), rows as source_names
